@@ -22,8 +22,7 @@ from diffdem.errors import InputError
 from diffdem.records import Record
 from diffdem.scenes.drop import DropParams, DropSetup
 
-OPTS = FitOptions(impacts=3, steps=1000, feature_steps=500, feature_iterations=30,
-                  sample_iterations=25, rounds=2)
+OPTS = FitOptions(impacts=3, steps=1000, feature_steps=500)
 LENGTH = 256  # common window length of the batch (one compiled shape)
 
 
@@ -90,12 +89,12 @@ def batch():
     rest = [i for i in range(len(plans)) if i not in allow]
     outs.update(zip(rest, run_plans([plans[i] for i in rest])[0], strict=True))
     reports = [summary(plans[i], outs[i]) for i in range(len(plans))]
-    return plans, truths, reports
+    return plans, truths, reports, [outs[i] for i in range(len(plans))]
 
 
 @pytest.mark.parametrize("case", range(len(CASES)), ids=[c[0] for c in CASES])
 def test_recovers_e_within_floor_and_error_bar(batch, case):
-    plans, truths, reports = batch
+    plans, truths, reports, _outs = batch
     r = reports[case]
     floor = 0.005 if plans[case].prep.sample_interval < 2e-6 else 0.01
     assert r["converged"], r["warnings"]
@@ -108,21 +107,32 @@ def test_recovers_e_within_floor_and_error_bar(batch, case):
 
 
 def test_same_optimum_from_both_ends_of_the_start_range(batch):
-    _plans, _truths, reports = batch
+    _plans, _truths, reports, _outs = batch
     a, b = reports[1], reports[2]
     assert (a["start"], b["start"]) == (0.2, 0.95)
     assert abs(a["e_n"] - b["e_n"]) < 0.1 * a["e_n_std"]
 
 
 def test_inconsistent_record_is_not_converged(batch):
-    _plans, _truths, reports = batch
+    _plans, _truths, reports, _outs = batch
     r = reports[-1]
     assert not r["converged"] and r["e_n"] is None and r["e_n_std"] is None
     assert any("NOT CONVERGED" in w for w in r["warnings"])
 
 
+def test_reduced_chi2_gate_withholds_e(batch):
+    """A fit worse than fit.max_chi2_red reports no e_n; the same fit is accepted above it."""
+    plans, _truths, reports, outs = batch
+    r = reports[1]
+    assert r["converged"] and r["max_chi2_red"] == 4.0
+    assert len(r["start_chi2_red"]) == r["starts"] == 5
+    strict = summary(replace(plans[1], max_chi2_red=0.5 * r["chi2_red"]), outs[1])
+    assert not strict["converged"] and strict["e_n"] is None
+    assert any("fit.max_chi2_red" in w for w in strict["warnings"])
+
+
 def test_noise_and_offset_estimated_from_record(batch):
-    plans, _truths, reports = batch
+    plans, _truths, reports, _outs = batch
     assert reports[1]["noise_sigma_N"] == pytest.approx(0.1, rel=0.03)
     assert reports[1]["nuisance"]["offset"]["value"] == pytest.approx(-0.3, abs=0.003)
     assert reports[0]["noise_sigma_N"] == pytest.approx(0.3, rel=0.03)
@@ -188,6 +198,7 @@ def _write_case(tmp_path, name="drop.toml", extra=""):
     ("start = 1.5\n", "fit.start must lie in"),
     ("fit_modulus = 'maybe'\n", "fit.fit_modulus must be"),
     ("height_tolerance = 0.02\n", "must be below the drop height"),
+    ("max_chi2_red = 0.5\n", "fit.max_chi2_red must be a number >= 1"),
     ("[ball]\nradius = -1.0\n", "ball.radius must be finite and > 0"),
 ])
 def test_cli_bad_config_exit_2_nothing_written(tmp_path, capsys, extra, message):

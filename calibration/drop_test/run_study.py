@@ -9,8 +9,9 @@ Records come from diffdem.calibrate.synthetic (scipy solve_ivp of the Hertz-Tsuj
 diffdem's integrator), with a random sampling phase, 5 ms before the release, a sensor offset and
 white noise. Two sensor settings (the issue's floors): 1 MHz with 0.1 N noise (|error| <= 0.005)
 and 250 kHz with 0.3 N noise (|error| <= 0.01). Fits go through diffdem's own path
-(prepare -> one vmapped, jitted fit per group), starting from e = 0.6 for the grid and from a
-random start in [0.2, 0.95] for the coverage trials.
+(prepare -> one vmapped, jitted fit per group), starting from e = 0.6 for the grid, from a
+random start in [0.2, 0.95] for the coverage trials, and from six starts across [0.2, 0.95] for
+three records (e = 0.3, 0.68, 0.95) to show that the start does not change the answer.
 
 Writes, beside this script: results.csv (one row per fit), coverage.csv, summary.json (floors,
 coverage, machine, command) and recovered_vs_true.png; records/ keeps a few of the records used
@@ -119,10 +120,18 @@ def main(argv=None):
               "tension": "allow", "height_bias": 1.0 + rng.uniform(-0.03, 0.03)}
              for j, e in enumerate(cov_es) for k in range(trials)]
 
+    # the same record fitted from starts across [0.2, 0.95]: one optimum, whatever the start
+    start_es = [0.3, 0.68, 0.95] if not args.quick else [0.68]
+    start_grid = [0.2, 0.35, 0.5, 0.65, 0.8, 0.95] if not args.quick else [0.2, 0.95]
+    starts = [{"kind": "starts", "e": e, "radius": 3.0e-3, "height": 0.010, "seed": 2000 + j,
+               "start": s0, "tension": "allow", "height_bias": hb}
+              for j, (e, hb) in enumerate((e, 1.0 + rng.uniform(-0.03, 0.03)) for e in start_es)
+              for s0 in start_grid]
+
     rows, walls = [], {}
     kept = []
     for sensor in SENSORS:
-        for kind, specs in (("grid", grid), ("coverage", cover)):
+        for kind, specs in (("grid", grid), ("coverage", cover), ("starts", starts)):
             for n_imp in sorted({impacts_for(s["e"], sensor) for s in specs}):
                 group = [s for s in specs if impacts_for(s["e"], sensor) == n_imp]
                 out, syns, wall = fit_group(group, sensor)
@@ -178,6 +187,17 @@ def main(argv=None):
             "coverage_max_abs_error": float(max(abs(r["error"]) for r in c)),
             "median_std": float(np.median([r["std"] for r in c])),
         }
+        st = [r for r in rows if r["sensor"] == sensor and r["kind"] == "starts"]
+        spread, ratio = 0.0, 0.0
+        for seed in sorted({r["seed"] for r in st}):
+            es_ = [r["e_fit"] for r in st if r["seed"] == seed and r["converged"]]
+            sd_ = [r["std"] for r in st if r["seed"] == seed and r["converged"]]
+            if len(es_) > 1:
+                spread = max(spread, max(es_) - min(es_))
+                ratio = max(ratio, (max(es_) - min(es_)) / min(sd_))
+        summary["sensors"][sensor].update({
+            "start_fits": len(st), "start_converged": sum(r["converged"] for r in st),
+            "start_max_spread_e": spread, "start_max_spread_over_sigma": ratio})
     (HERE / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     plot(rows)
     table(rows, summary)
@@ -206,6 +226,14 @@ def table(rows, summary):
                      f"{g_err:.2e} | {s['grid_max_abs_error']:.2e} | {s['coverage_trials']} | "
                      f"{s['coverage_converged']} | {c_cov:.1%} | {s['coverage_2sigma']:.1%} | "
                      f"{s['coverage_1sigma']:.1%} | {s['median_std']:.2e} |")
+    lines += ["", "Same record from starts 0.2 ... 0.95 (kind 'starts' in results.csv):", "",
+              "| sensor | fits | converged | largest spread of e over starts | "
+              "... in units of sigma |", "|---|---|---|---|---|"]
+    for sensor, s in summary["sensors"].items():
+        if "start_fits" in s:
+            lines.append(f"| {sensor} | {s['start_fits']} | {s['start_converged']} | "
+                         f"{s['start_max_spread_e']:.2e} | "
+                         f"{s['start_max_spread_over_sigma']:.3f} |")
     lines += ["", "| sensor | e true | radius [mm] | height [mm] | e fitted | error | sigma | "
               "converged | chi2_red |", "|---|---|---|---|---|---|---|---|---|"]
     for r in rows:

@@ -32,7 +32,7 @@ DROP_SCHEMA: dict[str, dict[str, tuple[str, str | None]]] = {
              "time_dataset": (_STR, None), "force_dataset": (_STR, None)},
     "fit": {"height_tolerance": (_NUM, None), "fit_modulus": (_STR, None),
             "start": (_NUM, None), "max_iterations": (_INT, None),
-            "steps_per_contact": (_INT, None)},
+            "steps_per_contact": (_INT, None), "max_chi2_red": (_NUM, None)},
 }
 
 

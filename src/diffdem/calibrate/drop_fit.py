@@ -37,6 +37,8 @@ from diffdem.restitution import min_restitution
 from diffdem.scenes.drop import DropParams, DropSetup, simulate_drop_jit
 
 DEFAULT_START = 0.6
+#: a fit whose reduced chi^2 exceeds this reports no e_n (fit.max_chi2_red overrides)
+DEFAULT_MAX_CHI2_RED = 4.0
 #: fit the modulus factor under fit_modulus = "auto" when a contact spans this many samples
 MODULUS_SAMPLES = 10.0
 SAMPLE_CONFIG = Path(__file__).resolve().parent.parent / "data" / "sample_drop.toml"
@@ -61,6 +63,7 @@ class Plan:
     height_tolerance: float
     fit_modulus: bool
     modulus_reason: str
+    max_chi2_red: float = DEFAULT_MAX_CHI2_RED
 
     def data(self, length: int | None = None) -> FitData:
         return fit_data(self.prep, self.config.params, self.start, self.height_tolerance,
@@ -107,7 +110,11 @@ def plan(cfg: DropConfig, data: str | Path | None = None, tension: str | None = 
     if mode not in ("auto", "yes", "no"):
         raise InputError(f"{cfg.source}: fit.fit_modulus must be 'auto', 'yes' or 'no', "
                          f"got {mode!r}")
-    return plan_record(cfg, read_record(path, cfg.data), setup, start, tol, iters, steps, mode)
+    max_chi2 = fit.get("max_chi2_red", DEFAULT_MAX_CHI2_RED)
+    if not (math.isfinite(max_chi2) and max_chi2 >= 1.0):
+        raise InputError(f"{cfg.source}: fit.max_chi2_red must be a number >= 1, got {max_chi2}")
+    p = plan_record(cfg, read_record(path, cfg.data), setup, start, tol, iters, steps, mode)
+    return replace(p, max_chi2_red=float(max_chi2))
 
 
 def plan_record(cfg: DropConfig, record: Record, setup: DropSetup, start: float, tol: float,
@@ -160,7 +167,7 @@ def run_plans(plans: list[Plan], batch: bool = True) -> tuple[list[FitOutput], f
 def _iterations(losses: np.ndarray, opts: FitOptions) -> int:
     """Optimizer steps until each stage's loss stopped changing (the rest of the budget idles)."""
     n = 0
-    stages = [opts.feature_iterations] + [opts.sample_iterations] * opts.rounds
+    stages = [opts.feature_iterations, opts.sample_iterations]
     pos = 0
     for size in stages:
         seg = losses[pos:pos + size]
@@ -175,7 +182,8 @@ def summary(p: Plan, out: FitOutput) -> dict:
     prep = p.prep
     sd = std_of(out)
     theta = np.asarray(out.theta, float)
-    converged = bool(out.converged)
+    misfit = sd["chi2_red"] > p.max_chi2_red
+    converged = bool(out.converged) and not misfit
     e = float(theta[0])
     free = np.asarray(out.free) > 0
     sim_samples = np.asarray(out.sim_samples)
@@ -209,16 +217,22 @@ def summary(p: Plan, out: FitOutput) -> dict:
     if free[1] and abs(theta[1] - p.config.params.drop_height) > 0.99 * p.height_tolerance:
         warnings.append("the release height sits at its tolerance bound (fit.height_tolerance): "
                         "widen it or check test.drop_height")
-    if sd["chi2_red"] > 4.0:
+    if 2.0 < sd["chi2_red"] <= p.max_chi2_red:
         warnings.append(f"reduced chi^2 = {sd['chi2_red']:.3g}: the model does not describe the "
                         "record to its noise level; e_n_std is inflated by sqrt(chi^2_red)")
     if not converged:
         why = []
+        if misfit:
+            why.append(f"reduced chi^2 = {sd['chi2_red']:.3g} > fit.max_chi2_red = "
+                       f"{p.max_chi2_red:g}: the best of {len(out.start_losses)} starts does not "
+                       "describe the record (a false optimum, or an effect the model lacks: "
+                       "sensor dynamics, plate ringing); raise fit.max_chi2_red to accept it "
+                       "with its inflated sigma")
         if not out.matched.all():
             why.append("a simulated impact does not line up with the measured one")
         if not np.asarray(out.separated).all():
             why.append("a simulated contact did not end")
-        if float(out.decrement) >= 0.01 * max(1.0, sd["chi2_red"]):
+        if not bool(out.converged) and float(out.decrement) >= 0.01 * max(1.0, sd["chi2_red"]):
             why.append(f"the loss was still decreasing (Newton decrement "
                        f"{float(out.decrement):.3g})")
         if not (min_restitution(p.opts.tension) + 1e-6 < e < 1 - 1e-6):
@@ -248,7 +262,11 @@ def summary(p: Plan, out: FitOutput) -> dict:
         "sample_rate_Hz": 1.0 / prep.sample_interval,
         "chi2_red": sd["chi2_red"],
         "birge_ratio": sd["birge"],
+        "max_chi2_red": p.max_chi2_red,
         "newton_decrement": float(out.decrement),
+        "starts": len(out.start_losses),
+        "start_chi2_red": [2.0 * float(v) / max(float(out.dof), 1.0)
+                           for v in np.asarray(out.start_losses)],
         "steps_per_contact": p.opts.steps,
         "warnings": warnings,
     }

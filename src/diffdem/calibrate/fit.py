@@ -1,16 +1,25 @@
 """Fitting e_n (and the nuisance parameters) to a prepared drop record, by gradients.
 
-Two stages, both optax L-BFGS, both pure functions of array data so that one jitted function
-fits one record and its ``vmap`` fits a batch:
+Two stages, both Levenberg-Marquardt (:mod:`diffdem.calibrate.lm`, an optax gradient
+transformation with a fixed number of iterations and no data-dependent control flow), both
+pure functions of array data so that one jitted function fits one record and its ``vmap`` fits
+a batch at a fraction of the per-record cost:
 
-1. *features*: the times between impact centroids and the impulses of the pulses. These are
+1. *features*: the times between impact centroids and the impulses of the pulses, with e and
+   the release height free (a soft prior keeps the height inside its tolerance). These are
    smooth and monotone in e over the whole range, so the fit gets into the right basin from any
-   start in (0, 1), but they are biased by sampling and noise.
+   start in (0, 1), but they are biased by sampling and noise. It runs from the requested start
+   and from the e of the first flight time (2 e v0 / g), and keeps the better.
 2. *samples*: the measured force at the record's own time stamps in the windows around each
    impact against the simulated force at the same times (:func:`sample_force`), with nuisance
    parameters offset, time of the first impact, release height within its tolerance, and
-   optionally a common factor on the elastic moduli (E_eq). L-BFGS runs on variables whitened
-   by the Gauss-Newton curvature at the start of each round, so all directions have unit scale.
+   optionally a common factor on the elastic moduli (E_eq). Jacobians are forward mode (five
+   tangents through the contact scan cost a few forwards; reverse mode through it costs ~70).
+   This loss is not convex: each later pulse must overlap its measured one (a weak timing
+   anchor, :func:`anchor_residuals`, pulls it back if not), the Tsuji force rises as t^{1/4}
+   at onset so a sample crossed by a pulse edge adds a cusp, and with two impacts e and the
+   height trade off along a long, narrow, curved valley. The stage therefore runs from five
+   starts along that valley (:func:`_valley_starts`) and keeps the lowest loss.
 
 Parametrisation: e = e_min + (1 - e_min) sigmoid(z_e) keeps e in (e_min, 1) (e_min of the
 tension variant); h = h_0 + tol tanh(z_h) keeps the release height within its tolerance.
@@ -20,8 +29,9 @@ Gauss-Newton matrix J^T J is the Fisher information and its inverse the covarian
 is worse than the noise (reduced chi^2 > 1: the model does not describe the data to the noise
 level) the standard deviations are inflated by sqrt(chi^2_red) (Birge ratio). At high sampling
 rates the statistical error can fall below the time-discretisation error of the simulated
-contact; a final Gauss-Newton step with twice the contact resolution measures that error,
-corrects e by it, and adds it to the reported standard deviation (``e_n_std_numerical``).
+contact; a few Levenberg-Marquardt steps with twice the contact resolution measure that error,
+correct e by it, and add it to the reported standard deviation (``e_n_std_numerical``), at
+least the change of the restitution each grid realises.
 """
 
 from __future__ import annotations
@@ -33,8 +43,8 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
 
+from diffdem.calibrate import lm
 from diffdem.calibrate.preprocess import Prepared, pad_to
 from diffdem.restitution import min_restitution
 from diffdem.scenes.drop import DropParams, DropSetup, sample_force, simulate_drop
@@ -43,6 +53,9 @@ from diffdem.scenes.drop import DropParams, DropSetup, sample_force, simulate_dr
 THETA = ("e_n", "drop_height", "first_impact_time", "offset", "modulus_factor")
 T_SCALE = 1e-6  # s, unit of the first-impact-time variable
 E_SCALE = 0.1  # log-modulus per unit of its variable
+#: release heights the sample stage starts from, in units of the height tolerance around the
+#: feature optimum (see :func:`_valley_starts`)
+START_HEIGHTS = (0.0, -0.5, 0.5, -0.9, 0.9)
 
 
 @dataclass(frozen=True)
@@ -53,16 +66,16 @@ class FitOptions:
     tension: str = "allow"
     steps: int = 4000  # contact grid of the sample stage
     feature_steps: int = 1000  # contact grid of the feature stage (features are coarse anyway)
-    feature_iterations: int = 40
-    sample_iterations: int = 40  # per round
-    rounds: int = 2
+    feature_iterations: int = 30  # Levenberg-Marquardt iterations of the feature stage
+    sample_iterations: int = 30  # ... and of the sample stage (per start)
+    correction_iterations: int = 3  # ... on the grid twice as fine, from the optimum
 
     def setup(self, steps: int) -> DropSetup:
         return DropSetup(impacts=self.impacts, tension=self.tension, steps_per_contact=steps)
 
     @property
     def iterations(self) -> int:
-        return self.feature_iterations + self.rounds * self.sample_iterations
+        return self.feature_iterations + self.sample_iterations
 
 
 class FitData(NamedTuple):
@@ -95,7 +108,7 @@ class FitOutput(NamedTuple):
     decrement: jnp.ndarray  # loss (chi^2/2 units) a Gauss-Newton step would still gain
     numerical_shift: jnp.ndarray  # (5,) numerical error estimate (fine-grid correction; for e
     # at least the change of the realised restitution between the grids)
-    losses: jnp.ndarray  # (iterations,) loss per iteration: feature stage, then sample rounds
+    losses: jnp.ndarray  # (iterations,) loss per iteration: feature stage, then sample stage
     matched: jnp.ndarray  # (K,) simulated pulse lies within the measured window
     separated: jnp.ndarray  # (K,)
     sim_peak: jnp.ndarray  # (K,) N at the fitted parameters
@@ -104,6 +117,7 @@ class FitOutput(NamedTuple):
     sim_duration: jnp.ndarray  # (K,) s
     sim_samples: jnp.ndarray  # (K, L) N fitted force at the window times (offset included)
     converged: jnp.ndarray  # bool
+    start_losses: jnp.ndarray  # (starts,) final sample-stage loss of each start (chi^2/2)
 
 
 def fit_data(prep: Prepared, params: DropParams, start: float, height_tolerance: float,
@@ -156,7 +170,12 @@ def feature_residuals(z, d: FitData, opts: FitOptions):
     rt = ((c[1:] - c[0]) - (d.centroid[1:] - d.centroid[0])) / jnp.sqrt(
         d.centroid_sigma[1:] ** 2 + d.centroid_sigma[0] ** 2)
     rj = (impulse - d.impulse) / d.impulse_sigma
-    return jnp.concatenate([rt, rj]), (res, cen)
+    # a soft prior on the height variable as well (1 sigma at tanh(2) = 96 % of the tolerance):
+    # where the features hardly tell height from e (two impacts), the bound alone lets one
+    # Levenberg-Marquardt step throw the height into the flat, saturated edge of its tanh, from
+    # where no later step (nor the sample stage) brings it back
+    rh = 0.5 * z[1:2] * (d.height_tolerance > 0)
+    return jnp.concatenate([rt, rj, rh]), (res, cen)
 
 
 # ---------------------------------------------------------------- stage 2: samples
@@ -172,6 +191,25 @@ def sample_residuals(theta, d: FitData, setup: DropSetup):
     return jnp.concatenate([r.reshape(-1), prior[None]]), (res, f + off)
 
 
+#: width of the timing anchor in window half-widths (see :func:`anchor_residuals`)
+ANCHOR_WIDTH = 0.125
+
+
+def anchor_residuals(theta, res, d: FitData):
+    """Soft anchor of each simulated pulse centroid to the measured one (record clock).
+
+    The sample loss only sees a pulse while it overlaps its measured samples: a pulse pushed a
+    contact duration away (e.g. a later rebound when e moves by 0.1 %) leaves a flat plateau and
+    the fit a false minimum. The anchor (sigma = an eighth of the window half-width, about 0.4
+    contact durations) pulls such a pulse back from anywhere; at the optimum, where the samples
+    pin the timing to a small fraction of a sample interval, it weighs ~1e-4 of them: it steers
+    the fit without biasing it. It is left out of chi^2 and of the covariance.
+    """
+    cen, _ = _pulse_features(res)
+    sim = theta[2] + (res.impact_time - res.impact_time[0]) + cen
+    return (sim - d.centroid) / (ANCHOR_WIDTH * d.half_width)
+
+
 def _theta_of_z(z, d: FitData, t1_0, lo):
     return jnp.stack([
         _e_of(z[0], lo),
@@ -180,6 +218,31 @@ def _theta_of_z(z, d: FitData, t1_0, lo):
         d.baseline + d.sigma * z[3],
         jnp.exp(E_SCALE * z[4] * d.fit_modulus),
     ])
+
+
+def _valley_starts(z1, d: FitData, lo):
+    """Sample-stage starts: heights across the tolerance, e keeping the first rebound speed.
+
+    The time to the second impact fixes the first rebound speed v1 = e sqrt(2 g h) to ~1e-4,
+    while e and h along it are told apart only by the pulse shapes: a long, narrow, curved
+    valley (e = 0.3 at 250 kHz with two impacts: the loss changes by ~7 over 0.01 in e), along
+    which a local method crawls. Starting on that curve at several heights puts one start near
+    the optimum; every start keeps the pulses where the features put them.
+    """
+    tol = d.height_tolerance
+    t0 = jnp.tanh(z1[1])
+    h1 = d.params.drop_height + tol * t0
+    e1 = _e_of(z1[0], lo)  # nominal: the realised restitution on the coarse feature grid differs
+    # by ~1e-4, enough to move the second pulse by a third of its width
+    rows = []
+    for frac in START_HEIGHTS:
+        t = jnp.clip(t0 + frac, -0.95, 0.95)
+        h = d.params.drop_height + tol * t
+        e = jnp.clip(e1 * jnp.sqrt(h1 / h), lo + 1e-4, 1.0 - 1e-4)
+        z_h = jnp.where(tol > 0, jnp.arctanh(t), 0.0)
+        rows.append(jnp.stack([_z_of_e(e, lo), z_h, 0.0, 0.0, 0.0]))
+    rows[0] = jnp.concatenate([z1, jnp.zeros(3)])  # the feature optimum itself, exactly
+    return jnp.stack(rows)
 
 
 def _free(d: FitData):
@@ -194,20 +257,6 @@ def _gn_matrix(jac, free):
     return h + 1e-12 * jnp.trace(h) / h.shape[0] * jnp.eye(h.shape[0])
 
 
-def _lbfgs(fun, x0, iterations: int):
-    opt = optax.lbfgs()
-    value_and_grad = optax.value_and_grad_from_state(fun)
-
-    def step(carry, _):
-        x, state = carry
-        value, grad = value_and_grad(x, state=state)
-        updates, state = opt.update(grad, state, x, value=value, grad=grad, value_fn=fun)
-        return (optax.apply_updates(x, updates), state), value
-
-    (x, _), losses = jax.lax.scan(step, (x0, opt.init(x0)), None, length=iterations)
-    return x, losses
-
-
 def fit_core(d: FitData, opts: FitOptions) -> FitOutput:
     """Fit one record. Pure and jittable with ``opts`` static; vmap over ``d`` batches."""
     lo = _e_min(opts)
@@ -215,41 +264,44 @@ def fit_core(d: FitData, opts: FitOptions) -> FitOutput:
 
     # stage 1: features, from the requested start
     z_e0 = _z_of_e(jnp.clip(d.start, lo + 1e-6, 1.0 - 1e-6), lo)
-
-    def f_loss(z):
-        return 0.5 * jnp.sum(feature_residuals(z, d, opts)[0] ** 2)
-
-    z1, loss1 = _lbfgs(f_loss, jnp.stack([z_e0, 0.0]), opts.feature_iterations)
+    # ... and from the e that the time to the second impact gives in free flight, 2 e v0 / g
+    # (the better of the two is kept: a far start costs iterations, not the answer)
+    v0 = jnp.sqrt(2.0 * d.params.gravity * d.params.drop_height)
+    e_flight = (d.params.gravity * (d.centroid[1] - d.centroid[0]) / (2.0 * v0)
+                if d.centroid.shape[0] > 1 else d.start)
+    z_f = _z_of_e(jnp.clip(e_flight, lo + 1e-3, 1.0 - 1e-3), lo)
+    free1 = jnp.stack([1.0, (d.height_tolerance > 0).astype(float)])
+    z1s, loss1s = jax.vmap(lambda z: lm.minimize(lambda y: feature_residuals(y, d, opts)[0], z,
+                                                 opts.feature_iterations, free1))(
+        jnp.stack([jnp.stack([z_e0, 0.0]), jnp.stack([z_f, 0.0])]))
+    pick = jnp.argmin(jnp.where(jnp.isfinite(loss1s[:, -1]), loss1s[:, -1], jnp.inf))
+    z1, loss1 = z1s[pick], loss1s[pick]
     res1, cen1 = feature_residuals(z1, d, opts)[1]
     t1_0 = d.centroid[0] - cen1[0]  # onset of the first impact in the record clock
-    z = jnp.concatenate([z1, jnp.zeros(3)])
     free = _free(d)
 
     def r_of_z(z):
-        return sample_residuals(_theta_of_z(z, d, t1_0, lo), d, setup)[0]
+        theta = _theta_of_z(z, d, t1_0, lo)
+        r, (res, _) = sample_residuals(theta, d, setup)
+        return jnp.concatenate([r, anchor_residuals(theta, res, d)])
 
     def s_loss(z):
         return 0.5 * jnp.sum(r_of_z(z) ** 2)
 
-    def one_round(z, _):
-        # whiten by the Gauss-Newton curvature here, then L-BFGS on the whitened variables
-        chol = jnp.linalg.cholesky(_gn_matrix(jax.jacfwd(r_of_z)(z), free))
-
-        def z_of_u(u):
-            return z + jax.scipy.linalg.solve_triangular(chol.T, u, lower=False)
-
-        u, loss2 = _lbfgs(lambda u: s_loss(z_of_u(u)), jnp.zeros(5), opts.sample_iterations)
-        return z_of_u(u), loss2
-
-    z, loss2 = jax.lax.scan(one_round, z, None, length=opts.rounds)
-    losses = [loss1, loss2.reshape(-1)]
+    # stage 2: samples, from several starts along the valley of the feature optimum; the best
+    z0 = _valley_starts(z1, d, lo)
+    zs, loss2s = jax.vmap(lambda z: lm.minimize(r_of_z, z, opts.sample_iterations, free))(z0)
+    best = jnp.argmin(jnp.where(jnp.isfinite(loss2s[:, -1]), loss2s[:, -1], jnp.inf))
+    z, loss2 = zs[best], loss2s[best]
+    losses = [loss1, loss2]
 
     # convergence: the loss a Gauss-Newton step from the optimum would still gain. (The Newton
     # decrement g^T H^-1 g / 2 predicts it for a smooth loss; the interpolated contact grids make
     # the loss piecewise smooth at the 1e-10 level, so the gain is measured, not predicted.)
-    g = jax.grad(s_loss)(z) * free
-    h_z = _gn_matrix(jax.jacfwd(r_of_z)(z), free)
-    loss_z = s_loss(z)
+    r_z, jac_z = lm.residual_and_jacobian(r_of_z, z)
+    g = (jac_z.T @ r_z) * free  # the gradient, without a reverse pass through the scan
+    h_z = _gn_matrix(jac_z * free[None, :], free)
+    loss_z = 0.5 * jnp.sum(r_z**2)
     gain = loss_z - s_loss(z - jnp.linalg.solve(h_z, g) * free)
     decrement = jnp.maximum(gain, 0.0)
 
@@ -261,15 +313,18 @@ def fit_core(d: FitData, opts: FitOptions) -> FitOutput:
     def r_fine(delta):
         return sample_residuals(theta_c + scale * delta, d, fine)[0]
 
-    r_f = r_fine(jnp.zeros(5))
-    jac = jax.jacfwd(r_fine)(jnp.zeros(5)) * free[None, :]
-    h_f = _gn_matrix(jac, free)
-    h_inv = jnp.linalg.inv(h_f) * free[:, None] * free[None, :]
-    shift = -(h_inv @ (jac.T @ r_f)) * scale
-    theta = theta_c + shift  # the correction applied; its size also serves as an error estimate
+    # a few Levenberg-Marquardt steps on the fine grid, from the coarse optimum: the shift is
+    # the discretisation error the fit can see. (A plain Gauss-Newton step is not enough: a
+    # sample a few ns from a pulse edge sits on the t^{1/4} cusp of the Tsuji force, and the
+    # finer grid moves the edge by ns; the linearised step then jumps far along a flat valley.)
     h_lo = d.params.drop_height - d.height_tolerance
     h_hi = d.params.drop_height + d.height_tolerance
+    delta, _ = lm.minimize(r_fine, jnp.zeros(5), opts.correction_iterations, free)
+    theta = theta_c + scale * delta
     theta = theta.at[1].set(jnp.clip(theta[1], h_lo, h_hi))
+    shift = theta - theta_c  # the correction applied; its size also serves as an error estimate
+    jac = jax.jacfwd(r_fine)((theta - theta_c) / scale) * free[None, :]
+    h_inv = jnp.linalg.inv(_gn_matrix(jac, free)) * free[:, None] * free[None, :]
     cov = h_inv * scale[:, None] * scale[None, :]
 
     r_final, (res, fitted) = sample_residuals(theta, d, fine)
@@ -278,7 +333,8 @@ def fit_core(d: FitData, opts: FitOptions) -> FitOutput:
     # grid for the tension-allowed variant), so the larger of the two is kept
     res_c = simulate_drop(_sim_params(d, theta[0], theta[1], theta[4]), setup)
     realised = jnp.max(jnp.abs(res_c.restitution - res.restitution))
-    shift = shift.at[0].set(jnp.sign(shift[0]) * jnp.maximum(jnp.abs(shift[0]), realised))
+    shift = shift.at[0].set(jnp.where(shift[0] < 0, -1.0, 1.0) * jnp.maximum(jnp.abs(shift[0]),
+                                                                         realised))
     chi2 = jnp.sum(r_final**2)
     dof = jnp.sum(d.mask) + 1.0 - jnp.sum(free)
     cen, _ = _pulse_features(res)
@@ -300,7 +356,8 @@ def fit_core(d: FitData, opts: FitOptions) -> FitOutput:
                  & (e > lo + 1e-6) & (e < 1.0 - 1e-6))
     return FitOutput(theta, theta_c, cov, free, chi2, dof, decrement, shift,
                      jnp.concatenate(losses), matched, res.separated, res.peak_force, onset,
-                     centroid, res.contact_duration, fitted * d.mask, converged)
+                     centroid, res.contact_duration, fitted * d.mask, converged,
+                     loss2s[:, -1])
 
 
 fit_one = jax.jit(fit_core, static_argnums=1)
@@ -336,8 +393,8 @@ def options_for(impacts: int, tension: str, max_iterations: int | None = None,
     if steps is not None:
         opts = replace(opts, steps=steps)
     if max_iterations is not None:
-        # split the budget: a quarter for the features, the rest over the sample rounds
-        feat = max(10, max_iterations // 4)
-        per_round = max(5, (max_iterations - feat) // opts.rounds)
-        opts = replace(opts, feature_iterations=feat, sample_iterations=per_round)
+        # split the budget like the defaults: half for the (cheap) features, half for the samples
+        feat = max(10, max_iterations // 2)
+        opts = replace(opts, feature_iterations=feat,
+                       sample_iterations=max(10, max_iterations - feat))
     return opts

@@ -165,8 +165,10 @@ def write_csv(path, time, force, gzip: bool | None = None, digits: int = 6):
     if gzip is None:
         gzip = path.endswith(".gz")
     if gzip:
-        with gz.open(path, "wt", compresslevel=9) as fh:
-            fh.write(body)
+        # mtime 0: the same record gives the same bytes (the study's records are regenerated)
+        with open(path, "wb") as raw, gz.GzipFile(fileobj=raw, mode="wb", compresslevel=9,
+                                                  mtime=0) as fh:
+            fh.write(body.encode())
     else:
         with open(path, "w") as fh:
             fh.write(body)

@@ -104,8 +104,10 @@ def _print_report(r: dict) -> None:
           f"{n['drop_height']['tolerance'] * 1e3:g} mm), offset {n['offset']['value']:.4g} N, "
           f"modulus factor {n['modulus_factor']['value']:.4f} "
           f"({n['modulus_factor']['why']})")
-    print(f"  reduced chi^2 {r['chi2_red']:.3f}, iterations {r['iterations']} of "
-          f"{r['iteration_budget']}, converged: {'yes' if r['converged'] else 'NO'}")
+    print(f"  reduced chi^2 {r['chi2_red']:.3f} (limit {r['max_chi2_red']:g}), iterations "
+          f"{r['iterations']} of {r['iteration_budget']}, best of {r['starts']} starts "
+          f"(chi^2_red {' '.join(f'{c:.3g}' for c in r['start_chi2_red'])}), converged: "
+          f"{'yes' if r['converged'] else 'NO'}")
     print(f"  {'impact':>6} {'t - t1 meas [ms]':>16} {'t - t1 sim [ms]':>15} "
           f"{'peak sample meas [N]':>20} {'sim [N]':>8} {'peak sim [N]':>12}")
     for imp in r["impacts"]:
