@@ -21,7 +21,23 @@ def positive_pow(x, p):
     """x**p for x > 0 and 0 otherwise, with a finite derivative everywhere."""
     pos = x > 0
     safe = jnp.where(pos, x, 1.0)
-    return jnp.where(pos, safe**p, 0.0)
+    return jnp.where(pos, _pow(safe, p), 0.0)
+
+
+def _pow(x, p):
+    """x**p for x > 0, by square roots for the exponents of the contact laws (exp/log otherwise).
+
+    The Hertz-Tsuji force needs x^1.5 and x^0.25 at every contact of every step; two square roots
+    and a product cost far less than pow's exp and log.
+    """
+    if isinstance(p, (int, float)):
+        if p == 0.5:
+            return jnp.sqrt(x)
+        if p == 1.5:
+            return x * jnp.sqrt(x)
+        if p == 0.25:
+            return jnp.sqrt(jnp.sqrt(x))
+    return x**p
 
 
 def safe_norm(v, axis=-1, keepdims=False):

@@ -16,6 +16,7 @@ import jax
 import numpy as np
 
 from diffdem.calibrate.fit import (
+    DECREMENT_TOL,
     THETA,
     FitData,
     FitOptions,
@@ -232,7 +233,8 @@ def summary(p: Plan, out: FitOutput) -> dict:
             why.append("a simulated impact does not line up with the measured one")
         if not np.asarray(out.separated).all():
             why.append("a simulated contact did not end")
-        if not bool(out.converged) and float(out.decrement) >= 0.01 * max(1.0, sd["chi2_red"]):
+        if not bool(out.converged) and float(out.decrement) >= DECREMENT_TOL * max(
+                1.0, sd["chi2_red"]):
             why.append(f"the loss was still decreasing (Newton decrement "
                        f"{float(out.decrement):.3g})")
         if not (min_restitution(p.opts.tension) + 1e-6 < e < 1 - 1e-6):

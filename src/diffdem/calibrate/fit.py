@@ -56,6 +56,9 @@ E_SCALE = 0.1  # log-modulus per unit of its variable
 #: release heights the sample stage starts from, in units of the height tolerance around the
 #: feature optimum (see :func:`_valley_starts`)
 START_HEIGHTS = (0.0, -0.5, 0.5, -0.9, 0.9)
+#: converged when a Gauss-Newton step would still gain less than this (chi^2 / 2 units, scaled
+#: by chi^2_red when above 1): the optimum then lies within ~0.3 sigma in every direction
+DECREMENT_TOL = 0.05
 
 
 @dataclass(frozen=True)
@@ -351,7 +354,7 @@ def fit_core(d: FitData, opts: FitOptions) -> FitOutput:
     e = theta[0]
     chi2_red = chi2 / dof
     converged = (jnp.all(jnp.isfinite(theta)) & jnp.all(jnp.isfinite(cov))
-                 & (decrement < 0.01 * jnp.maximum(1.0, chi2_red))
+                 & (decrement < DECREMENT_TOL * jnp.maximum(1.0, chi2_red))
                  & jnp.all(matched) & jnp.all(res.separated)
                  & (e > lo + 1e-6) & (e < 1.0 - 1e-6))
     return FitOutput(theta, theta_c, cov, free, chi2, dof, decrement, shift,
