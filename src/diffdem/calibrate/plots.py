@@ -38,7 +38,8 @@ def plot_fit(plan, out, report: dict, path) -> None:
     nf = plan.opts.feature_iterations
     it = np.arange(1, losses.size + 1)
     ax.semilogy(it[:nf], np.maximum(losses[:nf], 1e-300), color="C1", label="features")
-    ax.semilogy(it[nf:], np.maximum(losses[nf:], 1e-300), color="C0", label="samples (chi²/2)")
+    ax.semilogy(it[nf:], np.maximum(losses[nf:], 1e-300), color="C0",
+                label="samples, best start (chi²/2)")
     ax.set_xlabel("iteration")
     ax.set_ylabel("loss")
     ax.set_title("loss per iteration")
