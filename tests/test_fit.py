@@ -247,3 +247,23 @@ def test_coverage_small():
         assert r["converged"]
         z.append(abs(r["e_n"] - truths[i]) / r["e_n_std"])
     assert np.mean(np.array(z) <= 2) >= 0.9
+
+
+def test_cli_several_configs_are_fitted_together(tmp_path, capsys):
+    """Two CONFIGs in one call: one vmapped fit, each its own report and folder."""
+    (tmp_path / "a").mkdir()
+    a = _write_case(tmp_path / "a", name="a.toml")
+    rec, _ = _record(10, restitution=0.55, sample_rate=250e3, noise=0.2, offset=-0.2)
+    (tmp_path / "b").mkdir()
+    write_csv(tmp_path / "b" / "rec.csv", rec.time, rec.force)
+    b = tmp_path / "b" / "b.toml"
+    b.write_text(a.read_text())
+    out = tmp_path / "out"
+    assert main(["fit-restitution", str(a), str(b), "--json", "--out", str(out),
+                 "--compare-sequential"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["converged"] and [f["config"] for f in doc["fits"]] == [str(a), str(b)]
+    assert abs(doc["fits"][0]["e_n"] - 0.75) < 0.01 and abs(doc["fits"][1]["e_n"] - 0.55) < 0.01
+    assert doc["timing"]["records"] == 2 and doc["timing"]["speedup"] > 0
+    assert sorted(p.name for p in out.iterdir()) == ["01_a", "02_b"]
+    assert (out / "02_b" / "fit.json").exists()
