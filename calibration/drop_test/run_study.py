@@ -3,7 +3,7 @@
 Regenerate everything with one command (from the repository root):
 
     python calibration/drop_test/run_study.py            # full grid + coverage trials
-    python calibration/drop_test/run_study.py --quick    # a smaller run (smoke test)
+    python calibration/drop_test/run_study.py --quick    # a smaller run (smoke test), to quick/
 
 Records come from diffdem.calibrate.synthetic (scipy solve_ivp of the Hertz-Tsuji contact, not
 diffdem's integrator), with a random sampling phase, 5 ms before the release, a sensor offset and
@@ -11,7 +11,8 @@ white noise. Two sensor settings (the issue's floors): 1 MHz with 0.1 N noise (|
 and 250 kHz with 0.3 N noise (|error| <= 0.01). Fits go through diffdem's own path
 (prepare -> one vmapped, jitted fit per group), starting from e = 0.6 for the grid, from a
 random start in [0.2, 0.95] for the coverage trials, and from six starts across [0.2, 0.95] for
-three records (e = 0.3, 0.68, 0.95) to show that the start does not change the answer.
+three records (e = 0.3, 0.68, 0.95) to show that the start does not change the answer; ten
+records of the no-tension (clamped) variant check that its fit returns its own e_n.
 
 Writes, beside this script: results.csv (one row per fit), coverage.csv, summary.json (floors,
 coverage, machine, command) and recovered_vs_true.png; records/ keeps a few of the records used
@@ -31,6 +32,7 @@ from pathlib import Path
 import numpy as np
 
 HERE = Path(__file__).resolve().parent
+OUT = HERE  # where results go; --quick writes to quick/ (git-ignored) so it never replaces them
 SENSORS = {"1MHz": (1e6, 0.1, 0.005), "250kHz": (250e3, 0.3, 0.01)}
 
 
@@ -102,6 +104,10 @@ def main(argv=None):
     ap.add_argument("--redraw", action="store_true",
                     help="only redraw the figure and results.md from the last run's files")
     args = ap.parse_args(argv)
+    global OUT
+    if args.quick:
+        OUT = HERE / "quick"
+        OUT.mkdir(exist_ok=True)
     if args.redraw:
         return from_files()
     t_start = time.time()
@@ -128,10 +134,17 @@ def main(argv=None):
               for j, (e, hb) in enumerate((e, 1.0 + rng.uniform(-0.03, 0.03)) for e in start_es)
               for s0 in start_grid]
 
+    # the no-tension variant (normal force clamped at zero, as in Yade): its own e_n
+    clamp_es = [0.3, 0.5, 0.68, 0.85, 0.95] if not args.quick else [0.68]
+    clamp = [{"kind": "clamp", "e": e, "radius": 3.0e-3, "height": h, "seed": 3000 + i,
+              "start": 0.6, "tension": "clamp", "height_bias": 1.0 + rng.uniform(-0.03, 0.03)}
+             for i, (e, h) in enumerate((e, h) for e in clamp_es for h in (0.010, 0.020))]
+
     rows, walls = [], {}
     kept = []
     for sensor in SENSORS:
-        for kind, specs in (("grid", grid), ("coverage", cover), ("starts", starts)):
+        for kind, specs in (("grid", grid), ("coverage", cover), ("starts", starts),
+                            ("clamp", clamp)):
             for n_imp in sorted({impacts_for(s["e"], sensor) for s in specs}):
                 group = [s for s in specs if impacts_for(s["e"], sensor) == n_imp]
                 out, syns, wall = fit_group(group, sensor)
@@ -144,7 +157,7 @@ def main(argv=None):
                       flush=True)
 
     # the records: a few kept as files, all reproducible from their specs
-    rec_dir = HERE / "records"
+    rec_dir = OUT / "records"
     rec_dir.mkdir(exist_ok=True)
     from diffdem.calibrate.synthetic import write_csv
 
@@ -164,7 +177,7 @@ def main(argv=None):
     keys = ["kind", "sensor", "e", "radius", "height", "height_bias", "seed", "start", "e_fit",
             "error", "std", "std_stat", "std_num", "converged", "chi2_red", "modulus_fitted",
             "iterations"]
-    with (HERE / "results.csv").open("w", newline="") as fh:
+    with (OUT / "results.csv").open("w", newline="") as fh:
         w = csv.DictWriter(fh, keys, extrasaction="ignore")
         w.writeheader()
         w.writerows(rows)
@@ -195,10 +208,14 @@ def main(argv=None):
             if len(es_) > 1:
                 spread = max(spread, max(es_) - min(es_))
                 ratio = max(ratio, (max(es_) - min(es_)) / min(sd_))
+        cl = [r for r in rows if r["sensor"] == sensor and r["kind"] == "clamp"]
         summary["sensors"][sensor].update({
+            "clamp_fits": len(cl), "clamp_converged": sum(r["converged"] for r in cl),
+            "clamp_max_abs_error": max((abs(r["error"]) for r in cl), default=float("nan")),
+            "clamp_within_2sigma": sum(abs(r["error"]) <= 2 * r["std"] for r in cl),
             "start_fits": len(st), "start_converged": sum(r["converged"] for r in st),
             "start_max_spread_e": spread, "start_max_spread_over_sigma": ratio})
-    (HERE / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    (OUT / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     plot(rows)
     table(rows, summary)
     print(json.dumps(summary["sensors"], indent=2))
@@ -234,6 +251,14 @@ def table(rows, summary):
             lines.append(f"| {sensor} | {s['start_fits']} | {s['start_converged']} | "
                          f"{s['start_max_spread_e']:.2e} | "
                          f"{s['start_max_spread_over_sigma']:.3f} |")
+    lines += ["", "No-tension variant (clamped normal force, kind 'clamp'; e = 0.3 ... 0.95, "
+              "h = 10 and 20 mm):", "",
+              "| sensor | fits | converged | max abs error | within 2 sigma |",
+              "|---|---|---|---|---|"]
+    for sensor, s in summary["sensors"].items():
+        if "clamp_fits" in s:
+            lines.append(f"| {sensor} | {s['clamp_fits']} | {s['clamp_converged']} | "
+                         f"{s['clamp_max_abs_error']:.2e} | {s['clamp_within_2sigma']} |")
     lines += ["", "| sensor | e true | radius [mm] | height [mm] | e fitted | error | sigma | "
               "converged | chi2_red |", "|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
@@ -242,7 +267,7 @@ def table(rows, summary):
         lines.append(f"| {r['sensor']} | {r['e']} | {r['radius'] * 1e3:g} | "
                      f"{r['height'] * 1e3:g} | {r['e_fit']:.6f} | {r['error']:+.2e} | "
                      f"{r['std']:.2e} | {r['converged']} | {r['chi2_red']:.2f} |")
-    (HERE / "results.md").write_text("\n".join(lines) + "\n")
+    (OUT / "results.md").write_text("\n".join(lines) + "\n")
 
 
 def from_files():
@@ -255,9 +280,9 @@ def from_files():
                 pass
         return {"True": True, "False": False}.get(v, v)
 
-    with (HERE / "results.csv").open() as fh:
+    with (OUT / "results.csv").open() as fh:
         rows = [{k: parse(v) for k, v in r.items()} for r in csv.DictReader(fh)]
-    summary = json.loads((HERE / "summary.json").read_text())
+    summary = json.loads((OUT / "summary.json").read_text())
     plot(rows)
     table(rows, summary)
 
@@ -294,7 +319,7 @@ def plot(rows):
     for ax in axes:
         ax.legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(HERE / "recovered_vs_true.png", dpi=110)
+    fig.savefig(OUT / "recovered_vs_true.png", dpi=110)
     plt.close(fig)
 
 
