@@ -7,7 +7,9 @@ steps whatever its speed. Within a contact the 1-D equation for the overlap d,
     m d'' = m g - F_n(d, d'),
 
 is integrated by velocity Verlet (damping evaluated at the predicted velocity) on a grid graded
-near onset (see ``contact_grid``), for a window long enough for the ball to leave. After
+near onset (see ``contact_grid``) and, with tension allowed, on both sides of the separation
+found by a first pass on a quarter of the steps (``separation_grid``), for a window long enough
+for the ball to leave. After
 separation the state is in free flight, which Verlet integrates exactly, so the separation time
 and rebound speed follow in closed form from the state at the end of the window: both are
 smooth functions of the parameters (no step index enters), which keeps gradients of impact
@@ -118,13 +120,42 @@ GRADING = 0.05
 
 
 def contact_grid(steps: int):
-    """Normalised grid times psi(s_k) in [0, 1], s_k = k/steps (numpy, static)."""
+    """Normalised grid times psi(s_k) in [0, 1], s_k = k/steps, graded at 0 (numpy, static)."""
     import numpy as np
 
     s = np.linspace(0.0, 1.0, steps + 1)
     c = GRADING
     psi = s - c * (1.0 - np.exp(-s / c))
     return psi / psi[-1]
+
+
+def _graded_both_ends(steps: int):
+    """Normalised grid in [0, 1] whose spacing falls to zero at both ends (numpy, static)."""
+    import numpy as np
+
+    u = np.linspace(0.0, 1.0, steps + 1)
+    c = GRADING
+    # integral of (1 - exp(-u/c)) (1 - exp(-(1-u)/c)): spacing ~ distance to the nearer end
+    g = (u * (1.0 + np.exp(-1.0 / c)) + c * np.exp(-u / c) - c * np.exp(-(1.0 - u) / c))
+    return (g - g[0]) / (g[-1] - g[0])
+
+
+#: share of the steps spent before the estimated separation (the rest covers the tail)
+CONTACT_SHARE = 0.85
+
+
+def separation_grid(steps: int, r):
+    """Grid in [0, 1] graded at 0 and at both sides of ``r`` (traced), the estimated separation.
+
+    The Tsuji term makes the force vary as (t_s - t)^{1/4} before a tensile separation as it
+    does after onset; on a uniform grid that costs the restitution its second order (~dt^1.25,
+    and not monotone). A first pass on a quarter of the steps locates t_s to ~1e-5 of the
+    window; steps shrinking towards it from both sides restore the order.
+    """
+    n1 = int(round(CONTACT_SHARE * steps))
+    a = jnp.asarray(_graded_both_ends(n1))
+    b = jnp.asarray(contact_grid(steps - n1)[1:])
+    return jnp.concatenate([r * a, r + (1.0 - r) * b])
 
 
 def _parabola_peak(t, f, k):
@@ -140,7 +171,6 @@ def _parabola_peak(t, f, k):
 def _one_impact(p: DropParams, alpha, kn, mass, v_in, steps: int, tension: str):
     d_star = (mass * v_in**2 / kn) ** 0.4
     window = _contact_window_scaled(alpha) * d_star / v_in
-    grid = window * jnp.asarray(contact_grid(steps))
     g = p.gravity
 
     def accel(d, ddot):
@@ -156,13 +186,25 @@ def _one_impact(p: DropParams, alpha, kn, mass, v_in, steps: int, tension: str):
 
     d0, ddot0 = jnp.zeros_like(v_in), v_in
     acc0, fn0 = accel(d0, ddot0)
-    (d_end, ddot_end, _), forces = jax.lax.scan(body, (d0, ddot0, acc0), jnp.diff(grid))
-    forces = jnp.concatenate([fn0[None], forces])
-    # free flight since separation: back out separation speed and time exactly
-    v_out = jnp.sqrt(jnp.maximum(ddot_end**2 - 2.0 * g * d_end, 0.0))
-    t_back = 2.0 * d_end / (jnp.abs(ddot_end) + v_out)  # < 0: separation before window end
-    duration = window + t_back
-    separated = (d_end < 0) & (ddot_end < 0)
+
+    def run(grid):
+        (d_end, ddot_end, _), forces = jax.lax.scan(body, (d0, ddot0, acc0), jnp.diff(grid))
+        # free flight since separation: back out separation speed and time exactly
+        v_out = jnp.sqrt(jnp.maximum(ddot_end**2 - 2.0 * g * d_end, 0.0))
+        t_back = 2.0 * d_end / (jnp.abs(ddot_end) + v_out)  # < 0: separated before the end
+        separated = (d_end < 0) & (ddot_end < 0)
+        return window + t_back, v_out, separated, jnp.concatenate([fn0[None], forces])
+
+    if tension == "allow":
+        # locate the separation on a quarter of the steps, then grade the grid around it
+        dur_a, _, sep_a, _ = run(window * jnp.asarray(contact_grid(max(steps // 4, 20))))
+        r = jnp.where(sep_a, jnp.clip(dur_a / window, 0.05, 0.98), 0.98)
+        grid = window * separation_grid(steps, r)
+    else:
+        # clamped: the force reaches zero with finite slope before the overlap does; the
+        # separation itself is smooth and the onset grading alone gives second order
+        grid = window * jnp.asarray(contact_grid(steps))
+    duration, v_out, separated, forces = run(grid)
     k = jnp.clip(jnp.argmax(forces), 1, forces.shape[0] - 2)
     peak = _parabola_peak(grid, forces, k)
     return peak, duration, v_out, separated, grid, forces
