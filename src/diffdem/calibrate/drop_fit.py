@@ -267,6 +267,8 @@ def summary(p: Plan, out: FitOutput) -> dict:
         "max_chi2_red": p.max_chi2_red,
         "newton_decrement": float(out.decrement),
         "starts": len(out.start_losses),
+        # per start: its final sample-stage loss as a reduced chi^2 (the loss also holds the
+        # offset prior and the weak timing anchor, so the best start reads a hair above chi2_red)
         "start_chi2_red": [2.0 * float(v) / max(float(out.dof), 1.0)
                            for v in np.asarray(out.start_losses)],
         "steps_per_contact": p.opts.steps,
