@@ -1,5 +1,111 @@
+"""Test-suite set-up: float64, and host values at the boundary of every assertion.
+
+pytest's ``approx`` and NumPy's ``assert_allclose``/``assert_array_equal`` each have their own
+idea of a foreign array type, and those ideas change between releases (pytest 9.2's ``approx``
+reads ``expected.flat``, which JAX arrays do not implement). The suite therefore hands them
+Python floats or NumPy arrays only, and the guard below makes a JAX array passed to any of them
+a test failure on every version, instead of a failure on some versions only.
+"""
+
 import os
 
 os.environ.setdefault("DIFFDEM_PRECISION", "float64")
 
+import jax  # noqa: E402
+import numpy.testing  # noqa: E402
+import pytest  # noqa: E402
+
 import diffdem  # noqa: E402,F401  (enables float64 before any test builds arrays)
+
+
+def _refuse_jax(value, where: str):
+    leaves = value if isinstance(value, list | tuple) else [value]
+    if any(isinstance(leaf, jax.Array) for leaf in leaves):
+        raise TypeError(f"{where} was given a JAX array: convert it with float() or "
+                        "np.asarray() first (the suite compares host values only)")
+
+
+def _guarded_approx(approx):
+    def guarded(expected, *args, **kwargs):
+        _refuse_jax(expected, "pytest.approx(expected)")
+        inner = approx(expected, *args, **kwargs)
+
+        class Guarded(type(inner)):  # keeps pytest's own failure explanation for approx
+            def __eq__(self, actual):
+                _refuse_jax(actual, "a comparison with pytest.approx")
+                return super().__eq__(actual)
+
+            __hash__ = None
+
+        inner.__class__ = Guarded
+        return inner
+
+    return guarded
+
+
+def _guarded_assert(fn, name):
+    def guarded(actual, desired, *args, **kwargs):
+        _refuse_jax(actual, f"numpy.testing.{name}(actual)")
+        _refuse_jax(desired, f"numpy.testing.{name}(desired)")
+        return fn(actual, desired, *args, **kwargs)
+
+    return guarded
+
+
+pytest.approx = _guarded_approx(pytest.approx)
+for _name in ("assert_allclose", "assert_array_equal", "assert_array_less", "assert_equal"):
+    setattr(numpy.testing, _name, _guarded_assert(getattr(numpy.testing, _name), _name))
+
+
+def _declared_requirements():
+    """Names of the packages pyproject.toml declares (runtime and the test extra)."""
+    import tomllib
+    from pathlib import Path
+
+    from packaging.requirements import Requirement
+
+    project = tomllib.loads((Path(__file__).parents[1] / "pyproject.toml").read_text())["project"]
+    reqs = [*project["dependencies"], *project["optional-dependencies"]["test"]]
+    return [Requirement(r) for r in reqs]
+
+
+def _constraints():
+    from pathlib import Path
+
+    path = Path(__file__).parents[1] / "constraints.txt"
+    pins = {}
+    for line in path.read_text().splitlines() if path.is_file() else []:
+        line = line.split("#", 1)[0].strip()
+        if line:
+            name, _, version = line.partition("==")
+            pins[name.strip().lower().replace("_", "-")] = version.strip()
+    return pins
+
+
+def pytest_report_header(config):
+    """The versions pip chose for what pyproject declares, beside those of constraints.txt, so
+    a CI log shows which new release a failure came with."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    pins = _constraints()
+    parts = []
+    for req in _declared_requirements():
+        name = req.name.lower().replace("_", "-")
+        try:
+            have = version(req.name)
+        except PackageNotFoundError:
+            have = "MISSING"
+        pinned = pins.get(name)
+        note = "" if pinned in (None, have) else f" (constraints.txt: {pinned})"
+        parts.append(f"{name} {have}{note}")
+    return "dependencies: " + ", ".join(parts)
+
+
+@pytest.fixture
+def declared_requirements():
+    return _declared_requirements()
+
+
+@pytest.fixture
+def constraint_pins():
+    return _constraints()

@@ -28,8 +28,8 @@ def test_reverse_mode_is_finite_at_contact_onset_and_separation(delta):
         return jnp.sum(res.force**2) + jnp.sum(res.spring)
 
     g = jax.grad(total, argnums=(0, 1))(jnp.asarray(delta), jnp.asarray(0.1))
-    assert all(np.isfinite(x) for x in g)
-    assert np.isfinite(jax.grad(lambda x: positive_pow(x, 0.25))(0.0))
+    assert all(np.isfinite(float(x)) for x in g)
+    assert np.isfinite(float(jax.grad(lambda x: positive_pow(x, 0.25))(0.0)))
     assert jax.grad(lambda v: safe_norm(v))(jnp.zeros(3)).tolist() == [0.0, 0.0, 0.0]
 
 
@@ -38,8 +38,8 @@ def test_normal_force_variants():
     # separating fast at small overlap: the damped force is tensile unless clamped
     f_allow, _ = normal_force(1e-9, -1.0, kn, m, 0.5, "allow")
     f_clamp, _ = normal_force(1e-9, -1.0, kn, m, 0.5, "clamp")
-    assert f_allow < 0 and f_clamp == 0
-    assert normal_force(-1e-9, 1.0, kn, m, 0.5, "allow")[0] == 0
+    assert float(f_allow) < 0 and float(f_clamp) == 0
+    assert float(normal_force(-1e-9, 1.0, kn, m, 0.5, "allow")[0]) == 0
     assert float(normal_force(1e-6, 0.0, kn, m, 0.5)[0]) == pytest.approx(kn * 1e-9)
 
 
@@ -53,16 +53,16 @@ def test_coulomb_cap_binds_the_total_and_history_keeps_the_cap():
 
     res = tf(1e6, 10.0)  # spring alone beyond the cap
     assert bool(res.sliding)
-    np.testing.assert_allclose(res.force, [-0.6, 0.0, 0.0], rtol=1e-12)
-    np.testing.assert_allclose(res.spring, [-0.6, 0.0, 0.0], rtol=1e-12)
+    np.testing.assert_allclose(np.asarray(res.force), [-0.6, 0.0, 0.0], rtol=1e-12)
+    np.testing.assert_allclose(np.asarray(res.spring), [-0.6, 0.0, 0.0], rtol=1e-12)
     res = tf(100.0, 10.0)  # spring below, spring + damping beyond: total capped, spring kept
     assert bool(res.sliding)
-    np.testing.assert_allclose(res.force, [-0.6, 0.0, 0.0], rtol=1e-12)
-    np.testing.assert_allclose(res.spring, [-0.1, 0.0, 0.0], rtol=1e-12)
+    np.testing.assert_allclose(np.asarray(res.force), [-0.6, 0.0, 0.0], rtol=1e-12)
+    np.testing.assert_allclose(np.asarray(res.spring), [-0.1, 0.0, 0.0], rtol=1e-12)
     res = tf(100.0, 0.1)  # sticking: spring grows by k_t v_t dt, damping added, not stored
     assert not bool(res.sliding)
-    np.testing.assert_allclose(res.spring, [-0.1, 0.0, 0.0], rtol=1e-12)
-    np.testing.assert_allclose(res.force, [-0.2, 0.0, 0.0], rtol=1e-12)
+    np.testing.assert_allclose(np.asarray(res.spring), [-0.1, 0.0, 0.0], rtol=1e-12)
+    np.testing.assert_allclose(np.asarray(res.force), [-0.2, 0.0, 0.0], rtol=1e-12)
 
 
 def test_history_is_rotated_into_the_new_tangent_plane_keeping_its_magnitude():
@@ -74,4 +74,4 @@ def test_history_is_rotated_into_the_new_tangent_plane_keeping_its_magnitude():
     assert float(jnp.linalg.norm(out)) == pytest.approx(1.0, rel=1e-12)
     # a twist about the normal turns it within the plane by omega dt
     out = rotate_history(ft, jnp.array([0.0, 0.0, 1.0]), jnp.asarray(2.0), 1e-3)
-    np.testing.assert_allclose(out, [1.0, 2e-3, 0.0], rtol=1e-12)
+    np.testing.assert_allclose(np.asarray(out), [1.0, 2e-3, 0.0], rtol=1e-12)

@@ -26,11 +26,11 @@ def params_for_speed(v, **kw):
 
 
 def closed_form(p: DropParams, v):
-    m = sphere_mass(p.radius, p.density)
-    kn = hertz_stiffness(effective_modulus(p.youngs_modulus, p.poisson_ratio,
-                                           p.plate_youngs_modulus, p.plate_poisson_ratio),
-                         p.radius)
-    return hertz_impact(m, kn, v), kn
+    m = float(sphere_mass(p.radius, p.density))
+    kn = float(hertz_stiffness(effective_modulus(p.youngs_modulus, p.poisson_ratio,
+                                                 p.plate_youngs_modulus, p.plate_poisson_ratio),
+                               p.radius))
+    return hertz_impact(m, kn, v), kn  # floats in, floats out (host values for the asserts)
 
 
 @pytest.mark.parametrize("v", [0.05, 0.2, 0.443, 1.0, 5.0])
@@ -71,7 +71,7 @@ def test_paper_drop_first_peak_and_contact_time():
     gaps = np.diff(np.asarray(r.impact_time))
     flights = gaps - np.asarray(r.contact_duration[:-1])
     np.testing.assert_allclose(flights, 2 * np.asarray(r.v_out[:-1]) / 9.81, rtol=1e-12)
-    np.testing.assert_allclose(flights, 2 * 0.68 ** np.arange(1, 3) * r.v_in[0] / 9.81,
+    np.testing.assert_allclose(flights, 2 * 0.68 ** np.arange(1, 3) * float(r.v_in[0]) / 9.81,
                                rtol=2e-3)
 
 
@@ -131,7 +131,7 @@ def test_changing_traced_parameters_does_not_recompile():
     first = peak(DropParams())
     for kw in ({"restitution": 0.5}, {"youngs_modulus": 50e9}, {"radius": 2e-3},
                {"drop_height": 0.02}):
-        assert not np.allclose(peak(DropParams().replace(**kw)), first)
+        assert not np.allclose(np.asarray(peak(DropParams().replace(**kw))), np.asarray(first))
     assert len(traces) == 1
 
 
@@ -139,4 +139,4 @@ def test_gradient_has_no_nan_for_a_grazing_drop():
     # a drop from a tiny height: the contact is shallow, onset terms dominate
     g = jax.grad(lambda h: simulate_drop(DropParams(drop_height=h), DropSetup(impacts=2))
                  .peak_force.sum())(jnp.asarray(1e-7))
-    assert np.isfinite(g) and g > 0
+    assert np.isfinite(float(g)) and float(g) > 0

@@ -21,7 +21,7 @@ from diffdem.integrate import (
 from diffdem.scales import check_time_step, rayleigh_time
 from diffdem.walls import Plane
 
-# materials: 0 ceramic, 1 steel (PHYSICS.md)
+# materials: 0 ceramic, 1 steel (docs/model.md)
 E, NU, RHO = jnp.array([77e9, 210e9]), jnp.array([0.19, 0.30]), jnp.array([2656.0, 7610.0])
 
 
@@ -66,7 +66,8 @@ def test_pair_collision_conserves_linear_and_angular_momentum():
     assert float(jnp.max(jnp.abs(final.velocity - s.velocity))) > 0.1  # they did collide
     for a, b in zip(momenta(s), momenta(final), strict=True):
         # exact in exact arithmetic (forces equal and opposite at one point); rounding only
-        np.testing.assert_allclose(b, a, rtol=0, atol=1e-10 * float(jnp.max(jnp.abs(a))))
+        np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=0,
+                                   atol=1e-10 * float(jnp.max(jnp.abs(a))))
 
 
 @pytest.mark.parametrize("tension", ["allow", "clamp"])
@@ -189,7 +190,7 @@ def test_step_changes_no_shape_and_traced_params_do_not_recompile():
     a = one(p)
     b = one(params([2.5e-3], e=0.3, mu=0.1, walls=(floor(),)))
     assert a.position.shape == s.position.shape and len(traces) == 1
-    assert not np.allclose(a.velocity, b.velocity)
+    assert not np.allclose(np.asarray(a.velocity), np.asarray(b.velocity))
 
 
 def test_time_step_helper_refuses_and_warns():

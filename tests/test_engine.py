@@ -128,4 +128,4 @@ def test_overflowing_start_lists_are_rebuilt_not_trusted():
     s, n2, _, grown = engine.simulate(replace(sim, spec=tight, nbrs=nbrs, state=start), params,
                                       4, 50, chunk_records=4)
     assert not nb.did_overflow(n2) and grown.spec.pair_capacity >= int(nbrs.max_pairs)
-    np.testing.assert_allclose(s.position, ref.position, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(np.asarray(s.position), np.asarray(ref.position), rtol=0, atol=1e-15)

@@ -162,7 +162,7 @@ def test_gradient_of_sample_loss_matches_finite_differences():
     g = jax.grad(loss)(0.701)
     h = 1e-8
     fd = (loss(0.701 + h) - loss(0.701 - h)) / (2 * h)
-    assert abs(g) > 1e4
+    assert abs(float(g)) > 1e4
     assert float(g) == pytest.approx(float(fd), rel=1e-4)
 
 

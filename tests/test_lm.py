@@ -15,7 +15,7 @@ def rosenbrock(x):
 
 def test_rosenbrock_from_the_classic_start():
     x, losses = minimize(rosenbrock, jnp.array([-1.2, 1.0]), 40)
-    np.testing.assert_allclose(x, [1.0, 1.0], atol=1e-6)
+    np.testing.assert_allclose(np.asarray(x), [1.0, 1.0], atol=1e-6)
     # the loss never goes up: rejected steps leave the parameters where they were
     assert np.all(np.diff(np.asarray(losses)) <= 1e-15)
 
@@ -25,7 +25,7 @@ def test_linear_least_squares_is_solved_in_one_step():
     b = jnp.array(np.random.default_rng(1).normal(size=30))
     x, _ = minimize(lambda x: a @ x - b, jnp.zeros(4), 3, initial_damping=1e-12)
     exact = np.linalg.lstsq(np.asarray(a), np.asarray(b), rcond=None)[0]
-    np.testing.assert_allclose(x, exact, rtol=1e-8)
+    np.testing.assert_allclose(np.asarray(x), np.asarray(exact), rtol=1e-8)
 
 
 def test_fixed_parameters_do_not_move():
@@ -34,7 +34,7 @@ def test_fixed_parameters_do_not_move():
     x, _ = minimize(lambda x: x[0] * jnp.exp(-x[1] * t) + x[2] - y, jnp.array([1.0, 1.0, 0.5]),
                     40, free=jnp.array([1.0, 1.0, 0.0]))
     assert float(x[2]) == 0.5
-    np.testing.assert_allclose(x[:2], [2.0, 1.3], rtol=1e-8)
+    np.testing.assert_allclose(np.asarray(x[:2]), [2.0, 1.3], rtol=1e-8)
 
 
 def test_vmap_over_starts_and_data_equals_one_by_one():
@@ -48,8 +48,9 @@ def test_vmap_over_starts_and_data_equals_one_by_one():
     rates = jnp.array([0.7, 1.3, 2.1])
     batched = jax.jit(jax.vmap(fit))(starts, rates)
     for i in range(3):
-        np.testing.assert_allclose(batched[i], fit(starts[i], rates[i]), rtol=1e-12, atol=1e-12)
-        np.testing.assert_allclose(batched[i], [2.0, float(rates[i]), 0.5], rtol=1e-7)
+        np.testing.assert_allclose(np.asarray(batched[i]), np.asarray(fit(starts[i], rates[i])),
+                                   rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(np.asarray(batched[i]), [2.0, float(rates[i]), 0.5], rtol=1e-7)
 
 
 def test_an_uphill_step_is_rejected_and_damping_grows():
@@ -72,5 +73,5 @@ def test_is_an_optax_transformation_and_jacobian_is_exact():
     opt = levenberg_marquardt()
     assert isinstance(opt, optax.GradientTransformationExtraArgs)
     r, jac = residual_and_jacobian(rosenbrock, jnp.array([0.5, 2.0]))
-    np.testing.assert_allclose(r, [17.5, 0.5])
-    np.testing.assert_allclose(jac, [[-10.0, 10.0], [-1.0, 0.0]])
+    np.testing.assert_allclose(np.asarray(r), [17.5, 0.5])
+    np.testing.assert_allclose(np.asarray(jac), [[-10.0, 10.0], [-1.0, 0.0]])

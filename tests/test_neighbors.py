@@ -130,7 +130,8 @@ def test_history_through_rebuilds_equals_all_pairs_reference():
     layout = make_layout(np.zeros(n, int), [1, 1])
     s0 = initial_state(x, n_pairs=len(layout.pair_i), n_walls=2)
     s_ref, _ = jax.jit(rollout, static_argnums=(3, 4, 5))(s0, params, layout, model, 15, 200)
-    np.testing.assert_allclose(s_nl.position, s_ref.position, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(np.asarray(s_nl.position), np.asarray(s_ref.position), rtol=0,
+                               atol=1e-12)
     ref = {(int(a), int(b)): np.asarray(s_ref.pair_spring[k])
            for k, (a, b) in enumerate(zip(layout.pair_i, layout.pair_j, strict=True))}
     loaded = 0
@@ -138,7 +139,8 @@ def test_history_through_rebuilds_equals_all_pairs_reference():
                                    strict=True)):
         if a == b:
             continue
-        np.testing.assert_allclose(s_nl.pair_spring[k], ref[(int(a), int(b))], atol=1e-12)
+        np.testing.assert_allclose(np.asarray(s_nl.pair_spring[k]),
+                                   np.asarray(ref[(int(a), int(b))]), atol=1e-12)
         loaded += bool(np.linalg.norm(ref[(int(a), int(b))]) > 1e-4)
     assert loaded >= 2  # tangentially loaded contacts were carried
 
@@ -165,7 +167,8 @@ def test_overflow_detected_and_recovered_equal_to_ample_capacity():
                                              progress=seen.append)
     assert seen[-1].redone >= 1 and not nb.did_overflow(n_s)  # detected and redone
     assert grown.spec.pair_capacity > 4
-    np.testing.assert_allclose(s_s.position, s_a.position, rtol=0, atol=1e-13)
+    np.testing.assert_allclose(np.asarray(s_s.position), np.asarray(s_a.position), rtol=0,
+                               atol=1e-13)
     np.testing.assert_allclose(rec_s.wall_force, rec_a.wall_force, rtol=1e-11, atol=1e-12)
 
 

@@ -98,10 +98,14 @@ def test_sphere_on_triangulated_flat_gets_the_plane_force(jitter):
     f_plane = _forces(x, v, w, (Plane.make(),))
     # (one centre lies 1e-14 m off a vertex, inside the tie band: its contact point snaps to
     # the vertex, which tilts the normal by ~1e-11 rad)
-    np.testing.assert_allclose(f_mesh.force, f_plane.force, rtol=1e-9, atol=1e-14)
-    np.testing.assert_allclose(f_mesh.torque, f_plane.torque, rtol=1e-9, atol=1e-14)
-    np.testing.assert_allclose(f_mesh.wall_force, f_plane.wall_force, rtol=1e-10)
-    np.testing.assert_allclose(f_mesh.wall_torque, f_plane.wall_torque, rtol=1e-9, atol=1e-16)
+    np.testing.assert_allclose(np.asarray(f_mesh.force), np.asarray(f_plane.force), rtol=1e-9,
+                               atol=1e-14)
+    np.testing.assert_allclose(np.asarray(f_mesh.torque), np.asarray(f_plane.torque), rtol=1e-9,
+                               atol=1e-14)
+    np.testing.assert_allclose(np.asarray(f_mesh.wall_force), np.asarray(f_plane.wall_force),
+                               rtol=1e-10)
+    np.testing.assert_allclose(np.asarray(f_mesh.wall_torque), np.asarray(f_plane.wall_torque),
+                               rtol=1e-9, atol=1e-16)
     assert np.all(np.asarray(f_plane.force[:, 2]) > 0)
 
 
@@ -137,7 +141,8 @@ def test_convex_edge_of_a_box_gives_one_rounded_contact():
         gap = np.linalg.norm(np.subtract(p, nearest))
         assert d[d > 0][0] == pytest.approx(0.2 - gap, rel=1e-12)
         k = int(np.argmax(d))
-        np.testing.assert_allclose(wc.normal[k], np.subtract(p, nearest) / gap, atol=1e-12)
+        np.testing.assert_allclose(np.asarray(wc.normal[k]), np.subtract(p, nearest) / gap,
+                                   atol=1e-12)
 
 
 def _flat_hertz(delta, radius=R):
@@ -205,7 +210,7 @@ def test_solid_cylinder_rim_and_disc_are_single_rounded_contacts():
     for wall in (solid, disc):
         wc = wall.contact(jnp.asarray(p), jnp.array([2e-3]), 0.0)
         assert float(wc.delta[0]) == pytest.approx(2e-3 - g, rel=1e-12)
-        np.testing.assert_allclose(wc.normal[0], [1 / np.sqrt(2), 0, -1 / np.sqrt(2)],
+        np.testing.assert_allclose(np.asarray(wc.normal[0]), [1 / np.sqrt(2), 0, -1 / np.sqrt(2)],
                                    atol=1e-12)
     wc = solid.contact(jnp.array([[7e-3, 0.0, 0.05]]), jnp.array([2.5e-3]), 0.0)
     assert float(wc.delta[0]) == pytest.approx(0.5e-3) and float(wc.wall_radius[0]) == 5e-3
@@ -222,11 +227,12 @@ def test_rotating_wall_surface_velocity_is_exact_and_corotating_sphere_feels_no_
     x = (body_pts - c) @ np.array([[ca, sa, 0], [-sa, ca, 0], [0, 0, 1]]) + c
     wc = paddle.contact(jnp.asarray(x), jnp.full(2, R), t)
     n_lab = np.array([-ca, -sa, 0.0])
-    np.testing.assert_allclose(wc.normal, np.tile(n_lab, (2, 1)), atol=1e-14)
-    np.testing.assert_allclose(wc.delta, [1e-5, 2e-5], rtol=1e-9)
+    np.testing.assert_allclose(np.asarray(wc.normal), np.tile(n_lab, (2, 1)), atol=1e-14)
+    np.testing.assert_allclose(np.asarray(wc.delta), [1e-5, 2e-5], rtol=1e-9)
     q = x - (R - 0.5 * np.asarray(wc.delta))[:, None] * n_lab
     expect = np.cross([0, 0, omega], q - c)
-    np.testing.assert_allclose(wc.point_velocity, expect, rtol=1e-13, atol=1e-16)
+    np.testing.assert_allclose(np.asarray(wc.point_velocity), np.asarray(expect), rtol=1e-13,
+                               atol=1e-16)
     # before the start time the paddle is at rest
     assert np.all(np.asarray(paddle.contact(jnp.asarray(x), jnp.full(2, R), 0.05).point_velocity)
                   == 0.0)
@@ -250,8 +256,8 @@ def test_wall_torque_is_the_moment_of_the_contact_forces():
     fw = -np.asarray(f.force)
     delta = np.array([1e-5, 2e-5])
     q = x - (R - 0.5 * delta)[:, None] * [0, 0, 1]
-    np.testing.assert_allclose(f.wall_torque[0], np.sum(np.cross(q, fw), 0), rtol=1e-12)
-    np.testing.assert_allclose(f.wall_force[0], fw.sum(0), rtol=1e-12)
+    np.testing.assert_allclose(np.asarray(f.wall_torque[0]), np.sum(np.cross(q, fw), 0), rtol=1e-12)
+    np.testing.assert_allclose(np.asarray(f.wall_force[0]), np.asarray(fw.sum(0)), rtol=1e-12)
 
 
 def _settled_on(walls, gravity, n_steps, dt=2e-6, skin=1e-4, x0=(0.0, 0.0), records=10,
