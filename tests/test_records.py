@@ -70,7 +70,7 @@ def test_hdf5_nan(tmp_path):
      "line 5, column 'force_N': 'nan' is not a finite number"),
     (lambda p: _csv(p, rows=[f"{t},{f}" if i != 9 else f"{T[2]},{f}"
                              for i, (t, f) in enumerate(zip(T, F, strict=True))]),
-     "'time_s' is not increasing at line 11"),
+     rf"'time_s' is not increasing at line 11 \({float(T[8])!r} then {float(T[2])!r}\)"),
     (lambda p: _csv(p, rows=[f"{t},{f}" for t, f in zip(T[:5], F[:5], strict=True)]),
      "only 5 samples"),
 ])
@@ -79,6 +79,7 @@ def test_bad_files(tmp_path, make, message):
     with pytest.raises(InputError, match=message) as info:
         read_record(path)
     assert str(path) in str(info.value) and "\n" not in str(info.value)
+    assert "np." not in str(info.value) and "Array(" not in str(info.value)  # plain numbers
 
 
 def test_corrupt_gzip(tmp_path):

@@ -1,4 +1,4 @@
-"""Materials and the pair properties of a contact (PHYSICS.md eqs. 3, 4, 6).
+"""Materials and the pair properties of a contact (docs/model.md; the paper's eqs. 3, 4, 6).
 
 A rigid body (a wall, a prescribed body) has ``youngs_modulus = inf``; walls have infinite radius
 and prescribed bodies infinite mass. All functions below are written so that an infinite input
@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 import jax
 import jax.numpy as jnp
 
-from diffdem.errors import InputError
+from diffdem.errors import InputError, plain
 
 
 @jax.tree_util.register_dataclass
@@ -49,7 +49,7 @@ def _number(value, name: str) -> float:
         try:
             value = float(value)
         except (TypeError, ValueError):
-            raise InputError(f"{name} must be a number, got {value!r}") from None
+            raise InputError(f"{name} must be a number, got {plain(value)}") from None
     value = float(value)
     if math.isnan(value):
         raise InputError(f"{name} must be a number, got NaN")
@@ -60,14 +60,14 @@ def check_positive(value, name: str, allow_inf: bool = False) -> float:
     v = _number(value, name)
     if not v > 0 or (math.isinf(v) and not allow_inf):
         need = "> 0" if allow_inf else "finite and > 0"
-        raise InputError(f"{name} must be {need}, got {value!r}")
+        raise InputError(f"{name} must be {need}, got {plain(value)}")
     return v
 
 
 def check_nonnegative(value, name: str) -> float:
     v = _number(value, name)
     if not (v >= 0 and math.isfinite(v)):
-        raise InputError(f"{name} must be finite and >= 0, got {value!r}")
+        raise InputError(f"{name} must be finite and >= 0, got {plain(value)}")
     return v
 
 
@@ -78,7 +78,7 @@ def check_range(value, name: str, lo: float, hi: float, closed: bool | tuple = T
     ok = (v >= lo if lc else v > lo) and (v <= hi if hc else v < hi)
     if not ok:
         interval = f"{'[' if lc else '('}{lo:g}, {hi:g}{']' if hc else ')'}"
-        raise InputError(f"{name} must lie in {interval}, got {value!r}")
+        raise InputError(f"{name} must lie in {interval}, got {plain(value)}")
     return v
 
 

@@ -37,7 +37,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from diffdem.errors import InputError
+from diffdem.errors import InputError, plain
 from diffdem.mesh import _Frozen
 
 _OFFSETS = np.array([(dx, dy, dz) for dz in (-1, 0, 1) for dy in (-1, 0, 1) for dx in (-1, 0, 1)],
@@ -357,7 +357,7 @@ def allocate(position, radius, walls=(), t: float = 0.0, skin: float | None = No
     else:
         lo, hi = (np.asarray(d, dtype=float) for d in domain)
         if lo.shape != (3,) or hi.shape != (3,) or not np.all(hi > lo):
-            raise InputError(f"domain must be two 3-vectors lo < hi, got {domain!r}")
+            raise InputError(f"domain must be two 3-vectors lo < hi, got {plain(domain)}")
     shape = np.maximum(np.ceil((hi - lo) / cell).astype(int), 1)
     if np.prod(shape.astype(float)) > MAX_CELLS:
         raise InputError(f"the cell grid would need {int(np.prod(shape.astype(float)))} cells "

@@ -1,4 +1,4 @@
-"""Reading measured force records (DROP.md): CSV, ``.csv.gz`` and HDF5.
+"""Reading measured force records (formats in docs/records.md): CSV, ``.csv.gz`` and HDF5.
 
 A record is two float64 arrays, time (s, strictly increasing) and force (N). Everything a user can
 get wrong about a file is an :class:`InputError` naming the file, the column or dataset, and for
@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from diffdem.config import DataSpec
-from diffdem.errors import InputError
+from diffdem.errors import InputError, plain
 
 HDF5_SUFFIXES = (".h5", ".hdf5", ".hdf", ".he5")
 
@@ -137,7 +137,7 @@ def _read_hdf5(path: Path, time_ds: str, force_ds: str):
     for arr, name in zip(out, (time_ds, force_ds), strict=True):
         bad = np.flatnonzero(~np.isfinite(arr))
         if bad.size:
-            raise InputError(f"{path}: dataset '{name}', element {bad[0]}: {arr[bad[0]]!r} is "
+            raise InputError(f"{path}: dataset '{name}', element {bad[0]}: {plain(arr[bad[0]])} is "
                              "not a finite number")
     return out[0], out[1]
 
@@ -158,5 +158,40 @@ def _validated(path, time, force, names, row_of) -> Record:
     if bad.size:
         i = int(bad[0]) + 1
         raise InputError(f"{path}: column '{names[0]}' is not increasing at {row_of(i)} "
-                         f"({time[i - 1]!r} then {time[i]!r})")
+                         f"({plain(time[i - 1])} then {plain(time[i])})")
     return Record(time, force, str(path))
+
+
+def write_record(path: str | Path, time, force, *, time_format: str = ".9e",
+                 force_digits: int = 9) -> Path:
+    """Write a record that :func:`read_record` reads back: HDF5 for the HDF5 suffixes (datasets
+    ``time_s`` and ``force_N``), else CSV with a ``time_s,force_N`` header, gzipped when the
+    name ends in ``.gz`` (mtime 0, so the same record gives the same bytes). The file appears
+    only when complete: it is written beside the target and renamed."""
+    import gzip
+
+    path = Path(path)
+    time, force = np.asarray(time, float), np.asarray(force, float)
+    tmp = path.with_name(f".{path.name}.partial")
+    try:
+        if path.suffix.lower() in HDF5_SUFFIXES:
+            import h5py
+
+            with h5py.File(tmp, "w") as fh:
+                fh.create_dataset("time_s", data=time)
+                fh.create_dataset("force_N", data=force)
+        else:
+            body = "time_s,force_N\n" + "".join(
+                f"{t:{time_format}},{f:.{force_digits}g}\n" for t, f in zip(time, force,
+                                                                           strict=True))
+            if path.name.lower().endswith(".gz"):
+                with open(tmp, "wb") as raw, gzip.GzipFile(path.name, "wb", 9, raw,
+                                                           mtime=0) as fh:  # header: its name
+                    fh.write(body.encode())
+            else:
+                tmp.write_text(body)
+        tmp.replace(path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    return path

@@ -13,7 +13,7 @@ from typing import NamedTuple
 
 import jax.numpy as jnp
 
-from diffdem.errors import InputError
+from diffdem.errors import InputError, plain
 
 #: scaled duration of an undamped Hertz impact, u'' = -u^{3/2}, u(0) = 0, u'(0) = 1
 HERTZ_SCALED_DURATION = 3.2180654597
@@ -44,7 +44,7 @@ def check_time_step(dt: float, contact_time: float, *, refuse_below: int = 10,
     duration at the largest expected impact speed). Returns the steps per contact."""
     dt, contact_time = float(dt), float(contact_time)
     if not (dt > 0 and math.isfinite(dt)):
-        raise InputError(f"{what} must be finite and > 0, got {dt!r}")
+        raise InputError(f"{what} must be finite and > 0, got {plain(dt)}")
     steps = contact_time / dt
     if steps < refuse_below:
         raise InputError(

@@ -25,7 +25,7 @@ import jax
 import jax.numpy as jnp
 
 from diffdem.contact import hertz_stiffness, normal_force
-from diffdem.errors import InputError, SimulationError
+from diffdem.errors import InputError, SimulationError, plain
 from diffdem.materials import (
     check_positive,
     check_range,
@@ -87,9 +87,9 @@ class DropSetup:
             raise InputError(f"damping must be one of {DAMPING_RULES}, got {self.damping!r}")
         if not (isinstance(self.steps_per_contact, int) and self.steps_per_contact >= 20):
             raise InputError(f"steps_per_contact must be an integer >= 20, got "
-                             f"{self.steps_per_contact!r}")
+                             f"{plain(self.steps_per_contact)}")
         if not (isinstance(self.impacts, int) and self.impacts >= 1):
-            raise InputError(f"test.impacts must be an integer >= 1, got {self.impacts!r}")
+            raise InputError(f"test.impacts must be an integer >= 1, got {plain(self.impacts)}")
 
 
 class DropResult(NamedTuple):
