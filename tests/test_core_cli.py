@@ -80,3 +80,29 @@ def test_console_script_runs_without_traceback():
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr
     assert "impact" in proc.stdout and "Traceback" not in proc.stderr
+
+
+@pytest.mark.parametrize("name", ["force.csv", "force.csv.gz", "force.h5"])
+def test_drop_force_record_reads_back_in_every_format(tmp_path, capsys, name):
+    from diffdem.records import read_record
+
+    code, _, err = run_cli(capsys, "drop", "--impacts", "1", "--out", str(tmp_path / name))
+    assert code == 0, err
+    rec = read_record(tmp_path / name)
+    assert rec.sample_interval == pytest.approx(1e-6, rel=1e-9)
+    assert rec.force.max() == pytest.approx(19.6, abs=0.1)
+    assert sorted(p.name for p in tmp_path.iterdir()) == [name]  # no partial file left
+
+
+def test_bad_precision_variable_is_one_line_and_exit_2(tmp_path):
+    import os
+    import shutil
+
+    script = shutil.which("diffdem", path=os.path.dirname(sys.executable)) or shutil.which(
+        "diffdem")
+    if script is None:
+        pytest.skip("the diffdem console script is not installed")
+    env = {**os.environ, "DIFFDEM_PRECISION": "float16"}
+    proc = subprocess.run([script, "drop"], capture_output=True, text=True, timeout=120, env=env)
+    assert proc.returncode == 2
+    assert "DIFFDEM_PRECISION" in proc.stderr and len(proc.stderr.strip().splitlines()) == 1

@@ -10,7 +10,15 @@ import jax as _jax
 
 PRECISION = _os.environ.get("DIFFDEM_PRECISION", "float64")
 if PRECISION not in ("float64", "float32"):
-    raise ValueError(f"DIFFDEM_PRECISION must be 'float64' or 'float32', got {PRECISION!r}")
+    import sys as _sys
+
+    from diffdem.errors import InputError as _InputError
+
+    _message = f"DIFFDEM_PRECISION must be 'float64' or 'float32', got {PRECISION!r}"
+    if _os.path.basename(_sys.argv[0]) == "diffdem":  # the console script: one line, exit 2
+        _sys.stderr.write(f"diffdem: error: {_message}\n")
+        raise SystemExit(2)
+    raise _InputError(_message)
 _jax.config.update("jax_enable_x64", PRECISION == "float64")
 
 from diffdem.errors import InputError, SimulationError  # noqa: E402

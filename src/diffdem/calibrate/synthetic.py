@@ -3,7 +3,7 @@
 The fit must be shown to recover e on data that diffdem's own integrator did not make, or a bug
 shared by simulator and fit would cancel. This module therefore shares no code with
 ``diffdem.scenes.drop``, ``diffdem.contact`` or ``diffdem.restitution``: the pair properties,
-the Hertz-Tsuji force and the damping coefficient are written out again below from PHYSICS.md
+the Hertz-Tsuji force and the damping coefficient are written out again below from docs/model.md
 (eqs. 1-4, 8-10), each contact is integrated by DOP853 with event detection of the separation
 (rtol 1e-12), and free flight is the exact parabola. For the clamped variant the damping
 coefficient that gives the requested e is found by root-finding on solve_ivp collisions.
@@ -155,20 +155,8 @@ def make_record(s: SyntheticDrop, seed: int = 0):
     return time, force, truth
 
 
-def write_csv(path, time, force, gzip: bool | None = None, digits: int = 6):
+def write_csv(path, time, force, digits: int = 6):
     """Write a record as CSV (``.csv.gz`` compresses); time to 1 ns, force to ``digits``."""
-    import gzip as gz
+    from diffdem.records import write_record  # I/O only: nothing of the integrator
 
-    path = str(path)
-    body = "time_s,force_N\n" + "".join(
-        f"{t:.9f},{f:.{digits}g}\n" for t, f in zip(time, force, strict=True))
-    if gzip is None:
-        gzip = path.endswith(".gz")
-    if gzip:
-        # mtime 0: the same record gives the same bytes (the study's records are regenerated)
-        with open(path, "wb") as raw, gz.GzipFile(fileobj=raw, mode="wb", compresslevel=9,
-                                                  mtime=0) as fh:
-            fh.write(body.encode())
-    else:
-        with open(path, "w") as fh:
-            fh.write(body)
+    write_record(path, time, force, time_format=".9f", force_digits=digits)

@@ -11,11 +11,11 @@ import numpy as np
 
 from diffdem.errors import InputError
 
-HELP = "simulate a sphere-drop test (DROP.md); with no CONFIG, the paper's test"
+HELP = "simulate a sphere-drop test; with no CONFIG, the paper's test (docs/drop.md)"
 
 
 def add_arguments(p):
-    p.add_argument("config", nargs="?", help="experiment TOML (DROP.md plus a [contact] table)")
+    p.add_argument("config", nargs="?", help="experiment TOML (every key: docs/drop.md)")
     p.add_argument("--restitution", type=float, metavar="E",
                    help="normal restitution e_n to simulate (overrides contact.restitution)")
     p.add_argument("--no-tension", action="store_true",
@@ -41,6 +41,7 @@ def run(args) -> int:
 
     from diffdem.config import load_drop_config
     from diffdem.materials import check_restitution
+    from diffdem.records import write_record
     from diffdem.scenes.drop import check_result, sample_force, simulate_drop_jit
 
     cfg = load_drop_config(args.config)
@@ -68,10 +69,7 @@ def run(args) -> int:
         out_path = Path(args.out)
         try:
             out_path.parent.mkdir(parents=True, exist_ok=True)
-            tmp = out_path.with_name(out_path.name + ".partial")
-            np.savetxt(tmp, np.column_stack([times, force]), delimiter=",", fmt="%.9e",
-                       header="time_s,force_N", comments="")
-            tmp.replace(out_path)
+            write_record(out_path, times, force)
         except OSError as err:
             raise InputError(f"--out {args.out}: cannot write ({err})") from None
 
