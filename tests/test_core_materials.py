@@ -19,7 +19,7 @@ from diffdem.materials import (
 
 def test_paper_pair_values():
     e_eq = effective_modulus(77e9, 0.19, 210e9, 0.30)
-    assert float(e_eq) == pytest.approx(59.3e9, rel=2e-3)  # PHYSICS.md: E* = 59.3 GPa
+    assert float(e_eq) == pytest.approx(59.3e9, rel=2e-3)  # docs/model.md: E* = 59.3 GPa
     assert float(harmonic(3e-3, 3e-3)) == pytest.approx(1.5e-3)
 
 

@@ -1,4 +1,4 @@
-"""alpha(e): exact when tension is allowed; PHYSICS.md table and inverse map when clamped."""
+"""alpha(e): exact when tension is allowed; docs/model.md's table and inverse map if clamped."""
 
 import jax
 import numpy as np

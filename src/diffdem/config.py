@@ -121,7 +121,7 @@ def parse_drop_config(doc: dict, source: str = "<config>", base_dir: Path | None
 
 
 def load_drop_config(path: str | Path | None) -> DropConfig:
-    """Load a drop-test TOML; ``None`` gives the paper's test (DROP.md defaults)."""
+    """Load a drop-test TOML; ``None`` gives the paper's test (the defaults of docs/drop.md)."""
     if path is None:
         return parse_drop_config({}, "<defaults>")
     path = Path(path)

@@ -1,4 +1,4 @@
-"""The contact law of PHYSICS.md as small pure functions (one contact; vmap lifts them).
+"""The contact law of docs/model.md as small pure functions (one contact; vmap lifts them).
 
 Sign conventions: ``n`` is the unit normal pointing from the other body to this sphere, the
 overlap ``delta > 0`` in contact, ``v_rel`` is this sphere's contact-point velocity minus the

@@ -11,7 +11,7 @@ u'(0) = 1: the restitution depends on alpha alone, never on the impact speed.
   rtol 1e-12) on 401 values of alpha in [0, 40]; the nodes ship in ``data/clamped_restitution.csv``
   (regenerate: ``python -m diffdem.restitution``) and are interpolated by monotone cubics (PCHIP).
   The interpolation error of the inverse map is below 2e-6 in e over [0.01, 1] (checked in
-  tests/test_restitution.py against fresh solves at off-grid points).
+  tests/test_core_restitution.py against fresh solves at off-grid points).
 """
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ import numpy as np
 from diffdem.errors import InputError
 
 TENSION_VARIANTS = ("allow", "clamp")
-#: Largest alpha tabulated for the clamped variant; its restitution is ~0.0017.
+#: Largest alpha tabulated for the clamped variant; its restitution is ~7.7e-4.
 ALPHA_MAX = 40.0
 _N_NODES = 401
 

@@ -22,8 +22,9 @@ EXIT_NOT_CONVERGED = 4
 
 def add_arguments(p):
     p.add_argument("configs", nargs="*", metavar="CONFIG.toml",
-                   help="experiment TOMLs (DROP.md plus [fit]); several are fitted together "
-                        "(one vmapped, jitted fit). None: the packaged sample record")
+                   help="experiment TOMLs (every key, [fit] too: docs/drop.md); several are "
+                        "fitted together (one vmapped, jitted fit). None: the packaged sample "
+                        "record")
     p.add_argument("--data", metavar="FILE",
                    help="record to fit (CSV, .csv.gz or HDF5; overrides data.file; one CONFIG)")
     p.add_argument("--no-tension", action="store_true",

@@ -1,0 +1,34 @@
+"""The repository documents itself: no pointer to files a user does not have, and the docs
+name every key the config reader accepts."""
+
+import re
+from pathlib import Path
+
+from diffdem.cli import build_parser
+from diffdem.config import DROP_SCHEMA
+
+ROOT = Path(__file__).parents[1]
+OUTSIDE = re.compile(r"\.\./shared|PHYSICS\.md|DROP\.md|BOWL\.md|STYLE\.md")
+
+
+def test_nothing_points_outside_the_repository():
+    files = [ROOT / "README.md", *ROOT.glob("docs/*.md"), *ROOT.glob("src/diffdem/**/*.py"),
+             *ROOT.glob("src/diffdem/data/*.toml")]
+    offenders = [f"{p.relative_to(ROOT)}:{k}" for p in files
+                 for k, line in enumerate(p.read_text().splitlines(), 1) if OUTSIDE.search(line)]
+    assert not offenders, offenders
+    for action in build_parser()._subparsers._group_actions[0].choices.values():
+        assert not OUTSIDE.search(action.format_help())
+
+
+def test_readme_links_to_docs_resolve():
+    for target in re.findall(r"\]\((docs/[^)#]+)", (ROOT / "README.md").read_text()):
+        assert (ROOT / target).is_file(), target
+
+
+def test_drop_docs_name_every_config_key():
+    text = (ROOT / "docs" / "drop.md").read_text()
+    for table, keys in DROP_SCHEMA.items():
+        assert f"[{table}]" in text, table
+        for key in keys:
+            assert re.search(rf"`{key}`", text), f"docs/drop.md does not document {table}.{key}"
