@@ -203,3 +203,29 @@ def test_time_step_helper_refuses_and_warns():
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         assert check_time_step(1e-7, 2.16e-5) == pytest.approx(216)
+
+
+def test_restitution_converges_faster_than_first_order_with_full_step_damping():
+    """Chung & Ooi test 3 (alumina on a rigid plane at 3.9 m/s) at 50/100/200/400 steps per
+    contact. With the dashpots at the half-step velocity the error halves per doubling (first
+    order: measured 8.5x from 50 to 400 steps); at v + a dt/2 it falls faster (measured 26x,
+    order ~1.6; what is left is the t^(1/4) cusp of the Tsuji force at onset) and is 4x or
+    more smaller from 100 steps on."""
+    from diffdem.verification import literature as lit
+    from diffdem.verification.impacts import Case, plan_steps, run_impacts
+
+    es = np.array([0.1, 0.3, 0.5, 0.7, 0.9])
+    cases = [Case(lit.AL_OXIDE, lit.RIGID, (0.0025,), ((0, 0, -3.9),), ((0, 0, 0),), float(e),
+                  0.0) for e in es]
+
+    def worst(spc, how):
+        dt, n = plan_steps(cases, "wall", spc, margin=2.5)
+        res = run_impacts(cases, "wall", dt=dt, n_steps=n, tension="clamp", damping_velocity=how)
+        return float(np.max(np.abs(res.velocity[:, 0, 2] / 3.9 - es)))
+
+    full = {spc: worst(spc, "full-step") for spc in (50, 100, 200, 400)}
+    half = {spc: worst(spc, "half-step") for spc in (100, 400)}
+    assert full[50] / full[400] > 15  # first order would give 8
+    assert all(full[a] > full[b] for a, b in ((50, 100), (100, 200), (200, 400)))
+    assert full[100] * 4 < half[100] and full[400] * 4 < half[400]
+    assert full[400] < 1e-4

@@ -106,7 +106,10 @@ def test_gradients_through_a_ten_sphere_collision_match_finite_differences():
     def f(*a):  # the same compiled function gives the values (one compile, not two)
         return vg(*a)[0][0]
 
-    steps = (1e-6, 1e-6, 7.7e8 * 1e-6, 1e-9)
+    # the summary is piecewise smooth (contacts start and end): each step stays inside one
+    # piece. For e_cc a kink lies within 1e-4 of 0.86: central differences at h = 1e-4, 1e-5,
+    # 1e-6, 1e-7 differ from the gradient by -117 %, -2.8 %, -2.8e-4, -2.2e-6, so h = 1e-7.
+    steps = (1e-7, 1e-6, 7.7e8 * 1e-6, 1e-9)
     for k, h in enumerate(steps):
         up, dn = list(args), list(args)
         up[k] += h

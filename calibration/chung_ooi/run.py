@@ -38,15 +38,19 @@ from diffdem.verification.suite import SPIN_MU, SPIN_R, SPIN_VN, failed  # noqa:
 
 # --- side studies ------------------------------------------------------------------------------
 
-def restitution_convergence(steps=(100, 300, 900, 2700), e=0.1):
-    """Relative error of the returned e (Al oxide on the rigid plane) against steps/contact."""
+def restitution_convergence(steps=(50, 100, 200, 400, 900, 2700), e=0.1):
+    """Relative error of the returned e (Al oxide on the rigid plane) against steps/contact,
+    with the dashpots at the full-step velocity estimate (diffdem's default) and at the stored
+    half-step velocity (the leapfrog as Yade-like codes run it)."""
     c = Case(lit.AL_OXIDE, lit.RIGID, (0.0025,), ((0, 0, -3.9),), ((0, 0, 0),), e, 0.0)
     tc = hertz_reference(c, "wall").duration
     rows = []
     for n in steps:
         for tension in ("allow", "clamp"):
-            r = run_impacts([c], "wall", dt=tc / n, n_steps=int(2.5 * n) + 8, tension=tension)
-            rows.append((n, tension, float(r.velocity[0, 0, 2] / 3.9 / e - 1)))
+            for how in ("full-step", "half-step"):
+                r = run_impacts([c], "wall", dt=tc / n, n_steps=int(2.5 * n) + 8,
+                                tension=tension, damping_velocity=how)
+                rows.append((n, tension, how, float(r.velocity[0, 0, 2] / 3.9 / e - 1)))
     return rows
 
 
@@ -274,8 +278,11 @@ def write_summary(path, results, side, meta):
     n_fail = sum(len(failed(r)) for r in results.values())
     n_info = sum((not c["gate"]) for r in results.values() for c in r["checks"])
 
-    def conv_err(n, t):
-        return next(v for m, tt, v in conv if m == n and tt == t)
+    conv_steps = sorted({n for n, *_ in conv})
+
+    def conv_row(t, how):
+        return " / ".join(f"{v:+.1e}" for n in conv_steps for m, tt, hh, v in conv
+                          if m == n and tt == t and hh == how)
 
     kh_rows = []
     for key, label in (("tangential_restitution", "tangential restitution"),
@@ -326,8 +333,8 @@ Written by `calibration/chung_ooi/run.py` (do not edit by hand; rerun it).
 - machine: {meta['machine']}
 - software: Python {meta['python']}, jax {meta['jax']}, numpy {meta['numpy']}, diffdem
   {meta['diffdem']} ({meta['precision']}), git {meta['git']}
-- time step: {meta['steps']} steps per shortest Hertz contact of each test (test 3:
-  {3 * meta['steps']}); symplectic Euler (diffdem.integrate.step), one vmapped batch per test
+- time step: {meta['steps']} steps per shortest Hertz contact of each test; symplectic Euler
+  (diffdem.integrate.step, dashpots at v + a dt/2), one vmapped batch per test
 
 **{n_gated - n_fail} of {n_gated} gated checks pass**; {n_info} further comparisons are
 reported without a gate (they are explained below).
@@ -384,13 +391,17 @@ tangential oscillation is damped as strongly as the normal one (below).
 ## Where diffdem differs from the peers, and why
 
 - **Time step.** Peak force, overlap and duration are within {hertz_dev:.1e} of Hertz
-  at {meta['steps']} steps per contact (tests 1-3). The returned restitution converges at first
-  order because the Tsuji damping uses the leapfrog half-step velocity: for e = 0.1 (Al oxide)
-  the relative error is {conv_err(100, 'allow'):+.2e} / {conv_err(300, 'allow'):+.2e} /
-  {conv_err(900, 'allow'):+.2e} / {conv_err(2700, 'allow'):+.2e} at 100 / 300 / 900 / 2700
-  steps per contact (tension allowed; clamped: {conv_err(100, 'clamp'):+.2e} /
-  {conv_err(300, 'clamp'):+.2e} / {conv_err(900, 'clamp'):+.2e} / {conv_err(2700, 'clamp'):+.2e}),
-  hence test 3's finer step. Yade's scripts use 1 % of the Rayleigh step.
+  at {meta['steps']} steps per contact (tests 1-3). The dashpots see the velocity at the
+  positions' instant, v + a dt/2 from the last step's acceleration; seen at the leapfrog's
+  stored half-step velocity (as in Yade-like codes) the returned restitution converges at first
+  order. For e = 0.1 (Al oxide), relative error at {' / '.join(str(n) for n in conv_steps)}
+  steps per contact, tension allowed: {conv_row('allow', 'full-step')} (half-step velocity:
+  {conv_row('allow', 'half-step')}); clamped: {conv_row('clamp', 'full-step')} (half-step:
+  {conv_row('clamp', 'half-step')}). What is left converges faster than first order but not
+  at second: the Tsuji force rises as t^(1/4) at onset, a cusp a fixed step cannot resolve
+  (with tension allowed the end of the contact has the same cusp, and the error changes sign
+  with the phase of the last step).
+  Yade's scripts use 1 % of the Rayleigh step.
 - **Tension variant and sliding.** With tension allowed the end of a damped contact pulls, which
   lowers the normal impulse but not the Coulomb bound on friction (mu max(F_n, 0)); for the
   e = 0.5 aluminium alloy at 50-70 deg e_t then departs from the rigid-body result by

@@ -94,17 +94,20 @@ class TangentialResult(NamedTuple):
     sliding: jnp.ndarray  # (...,) bool, Coulomb cap active
 
 
-def tangential_force(ft_old, n, v_t, twist_rate, kt, ct, fn, mu, dt):
+def tangential_force(ft_old, n, v_t, twist_rate, kt, ct, fn, mu, dt, v_t_damp=None):
     """Incremental Mindlin force with Coulomb cap (eq. 7).
 
-    spring <- R(spring) - k_t v_t dt; total = spring - c_t v_t. Coulomb bounds the *total*:
+    spring <- R(spring) - k_t v_t dt; total = spring - c_t v_t. ``v_t`` is the velocity that
+    moved the contact over the last step (the spring is a displacement history); ``v_t_damp``,
+    if given, is the velocity at the force's own instant, which the viscous part sees (a
+    leapfrog step has the two half a step apart). Coulomb bounds the *total*:
     when |total| > mu F_n the contact slides, the total is scaled back to mu F_n (same
     direction) and the stored spring is scaled back to the cap if it exceeds it. So a sliding
     contact transmits exactly mu F_n (the rigid-body result needs that), and the viscous part
     can never push the force past Coulomb at contact onset where c_t v_t dominates.
     """
     spring = rotate_history(ft_old, n, twist_rate, dt) - (kt * dt)[..., None] * v_t
-    total = spring - ct[..., None] * v_t
+    total = spring - ct[..., None] * (v_t if v_t_damp is None else v_t_damp)
     cap = mu * jnp.maximum(fn, 0.0)
     mag_total, mag_spring = safe_norm(total), safe_norm(spring)
     sliding = mag_total > cap
@@ -136,15 +139,23 @@ class ContactResult(NamedTuple):
     spring: jnp.ndarray  # (..., 3) history to store (zero when not in contact)
 
 
-def contact_force(delta, n, v_rel, twist_rate, ft_old, props: PairProps, dt, tension="allow"):
-    """Full contact force on the sphere for a batch of contacts (broadcasting over leading axes)."""
+def contact_force(delta, n, v_rel, twist_rate, ft_old, props: PairProps, dt, tension="allow",
+                  v_damp=None):
+    """Full contact force on the sphere for a batch of contacts (broadcasting over leading axes).
+
+    ``v_rel`` moves the tangential spring; ``v_damp`` (default ``v_rel``) is the relative
+    contact-point velocity at the instant of ``delta``, which the normal and tangential dashpots
+    see. A leapfrog step passes its half-step velocity as ``v_rel`` and its estimate of the
+    full-step velocity as ``v_damp``: then restitution converges at second order in dt."""
     in_contact = delta > 0
-    vn = jnp.sum(v_rel * n, axis=-1)
-    v_t = v_rel - vn[..., None] * n
+    v_damp = v_rel if v_damp is None else v_damp
+    vn = jnp.sum(v_damp * n, axis=-1)
+    v_t = v_rel - jnp.sum(v_rel * n, axis=-1)[..., None] * n
+    v_t_damp = v_damp - vn[..., None] * n
     kn = hertz_stiffness(props.e_eq, props.r_eq)
     fn, cn = normal_force(delta, -vn, kn, props.m_eq, props.alpha, tension)
     kt = tangential_stiffness(props.kt_modulus, props.r_eq, delta)
-    tan = tangential_force(ft_old, n, v_t, twist_rate, kt, cn, fn, props.mu, dt)
+    tan = tangential_force(ft_old, n, v_t, twist_rate, kt, cn, fn, props.mu, dt, v_t_damp)
     spring = jnp.where(in_contact[..., None], tan.spring, 0.0)
     ft = jnp.where(in_contact[..., None], tan.force, 0.0)
     return ContactResult(fn[..., None] * n + ft, fn, ft, spring)

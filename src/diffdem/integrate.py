@@ -1,9 +1,10 @@
 """State, a pure time step, and rollouts by ``jax.lax.scan``.
 
-Three pytrees keep apart what changes, what is differentiated and what is fixed:
+Three pytrees and one static record keep apart what changes, what is differentiated and what
+is fixed:
 
-* :class:`State` — time, positions, velocities, spins and the contact history (tangential
-  springs of every candidate pair and of every sphere-wall pair);
+* :class:`State` — time, positions, velocities, spins, the accelerations of the last step and
+  the contact history (tangential springs of every candidate pair and of every sphere-wall pair);
 * :class:`Params` — traced, differentiable: radii, material moduli/densities, per-material-pair
   restitution and friction, gravity, wall geometry. Changing them never recompiles;
 * :class:`Layout` — integer bookkeeping (material index of each body, candidate pairs): traced
@@ -11,7 +12,14 @@ Three pytrees keep apart what changes, what is differentiated and what is fixed:
 * :class:`Model` — static, hashable options: time step, tension variant, shear rule.
 
 The scheme is symplectic Euler (kick then drift, i.e. leapfrog with velocities at half steps, as
-in Yade): bounded energy error for conservative contacts. Candidate pairs here are all pairs
+in Yade): bounded energy error for conservative contacts. The dashpots, though, need the velocity
+at the instant of the positions, half a step after the stored one: seen at the half step, Tsuji
+damping makes restitution first order in dt (-2.5 % at 100 steps per contact, e = 0.1). So the
+state keeps the last step's accelerations and the dashpots see v + a dt/2 (``Model.damping_velocity
+= "full-step"``, the default): the O(dt) term is gone, and what is left converges at ~dt^1.5,
+limited by the t^(1/4) cusp of the Tsuji force at contact onset (measured in
+tests/test_core_integrate.py). The tangential spring, a displacement history, still moves with
+the half-step velocity that moved the positions. Candidate pairs here are all pairs
 (``all_pairs``): enough for small systems; the cell/Verlet lists of the many-particle engine
 replace ``Layout.pair_i/pair_j`` without changing the step.
 """
@@ -58,14 +66,23 @@ class Layout:
     wall_pairs: tuple = ()
 
 
+DAMPING_VELOCITIES = ("full-step", "half-step")
+
+
 @dataclass(frozen=True)
 class Model:
     dt: float
     tension: str = "allow"
     shear_rule: str = "mean"
+    #: the velocity the dashpots see: "full-step" (v + a dt/2, second order in restitution) or
+    #: "half-step" (the leapfrog velocity as stored, first order; what Yade-like codes do)
+    damping_velocity: str = "full-step"
 
     def __post_init__(self):
         check_tension(self.tension)
+        if self.damping_velocity not in DAMPING_VELOCITIES:
+            raise ValueError(f"damping_velocity must be one of {DAMPING_VELOCITIES}, got "
+                             f"{self.damping_velocity!r}")
 
 
 @jax.tree_util.register_dataclass
@@ -79,6 +96,8 @@ class State:
     wall_spring: jnp.ndarray  # (N, W, 3)
     step: jnp.ndarray = field(default_factory=lambda: jnp.asarray(0))
     mesh_spring: tuple = ()  # per wall: None, or (F, 3) history of its listed mesh contacts
+    acceleration: jnp.ndarray | None = None  # (N, 3) of the last step (gravity included)
+    angular_acceleration: jnp.ndarray | None = None  # (N, 3) of the last step
 
 
 class Forces(NamedTuple):
@@ -124,6 +143,8 @@ def initial_state(position, velocity=None, spin=None, n_pairs=0, n_walls=0) -> S
         spin=zeros if spin is None else jnp.asarray(spin, dtype=float),
         pair_spring=jnp.zeros((n_pairs, 3)),
         wall_spring=jnp.zeros((n, n_walls, 3)),
+        acceleration=jnp.zeros_like(x),
+        angular_acceleration=jnp.zeros_like(x),
     )
 
 
@@ -159,12 +180,24 @@ def _hand_over(hist, touching, particle, n):
     return jnp.where(take[:, None], lost_spring[particle], hist)
 
 
+def _damping_velocity(state: State, model: Model):
+    """Velocities and spins at the instant of the positions, v + a dt/2 with the last step's
+    accelerations (O(dt^2)), or the stored half-step ones (``damping_velocity="half-step"``, or
+    a state built without accelerations)."""
+    if model.damping_velocity == "half-step" or state.acceleration is None:
+        return state.velocity, state.spin
+    half = 0.5 * model.dt
+    return (state.velocity + half * state.acceleration,
+            state.spin + half * state.angular_acceleration)
+
+
 def compute_forces(state: State, params: Params, layout: Layout, model: Model) -> Forces:
     x, v, w = state.position, state.velocity, state.spin
     r = params.radius
     mass = particle_mass(params, layout)
     mat = layout.particle_material
     e_tab, kt_tab, a_tab = _material_pair_tables(params, model)
+    vd, wd = _damping_velocity(state, model)
     force = jnp.zeros_like(x)
     torque = jnp.zeros_like(x)
 
@@ -179,12 +212,13 @@ def compute_forces(state: State, params: Params, layout: Layout, model: Model) -
         li = (r[i] - 0.5 * delta)[:, None]
         lj = (r[j] - 0.5 * delta)[:, None]
         v_rel = (v[i] + jnp.cross(w[i], -li * n)) - (v[j] + jnp.cross(w[j], lj * n))
+        v_damp = (vd[i] + jnp.cross(wd[i], -li * n)) - (vd[j] + jnp.cross(wd[j], lj * n))
         twist = 0.5 * jnp.sum((w[i] + w[j]) * n, axis=-1)
         a, b = mat[i], mat[j]
         props = PairProps(e_tab[a, b], harmonic(r[i], r[j]), harmonic(mass[i], mass[j]),
                           kt_tab[a, b], a_tab[a, b], params.friction[a, b])
         res = contact_force(delta, n, v_rel, twist, state.pair_spring, props, model.dt,
-                            model.tension)
+                            model.tension, v_damp)
         force = force.at[i].add(res.force).at[j].add(-res.force)
         torque = (torque.at[i].add(jnp.cross(-li * n, res.tangential))
                   .at[j].add(jnp.cross(lj * n, -res.tangential)))
@@ -212,14 +246,17 @@ def compute_forces(state: State, params: Params, layout: Layout, model: Model) -
             hist = state.wall_spring[:, k]
         xs, vs, ws, rs, ms = (x, v, w, r, mass) if p is None else (x[p], v[p], w[p], r[p],
                                                                  mass[p])
+        vds, wds = (vd, wd) if p is None else (vd[p], wd[p])
         mt = mat if p is None else mat[p]
         n = wc.normal
         lever = (rs - 0.5 * wc.delta)[:, None]
         v_rel = vs + jnp.cross(ws, -lever * n) - wc.point_velocity
+        v_damp = vds + jnp.cross(wds, -lever * n) - wc.point_velocity
         twist = 0.5 * jnp.sum(ws * n, axis=-1)
         props = PairProps(e_tab[mt, wm], harmonic(rs, wc.wall_radius), ms, kt_tab[mt, wm],
                           a_tab[mt, wm], params.friction[mt, wm])
-        res = contact_force(wc.delta, n, v_rel, twist, hist, props, model.dt, model.tension)
+        res = contact_force(wc.delta, n, v_rel, twist, hist, props, model.dt, model.tension,
+                            v_damp)
         t_sphere = jnp.cross(-lever * n, res.tangential)
         if p is None:
             force = force + res.force
@@ -250,10 +287,12 @@ def step(state: State, params: Params, layout: Layout, model: Model) -> tuple[St
     mass = particle_mass(params, layout)
     inertia = 0.4 * mass * params.radius**2
     dt = model.dt
-    v = state.velocity + (f.force / mass[:, None] + params.gravity) * dt
-    w = state.spin + f.torque / inertia[:, None] * dt
+    acc = f.force / mass[:, None] + params.gravity
+    ang = f.torque / inertia[:, None]
+    v = state.velocity + acc * dt
+    w = state.spin + ang * dt
     new = State(state.time + dt, state.position + v * dt, v, w, f.pair_spring, f.wall_spring,
-                state.step + 1, f.mesh_spring)
+                state.step + 1, f.mesh_spring, acc, ang)
     return new, f
 
 

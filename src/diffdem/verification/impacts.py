@@ -150,14 +150,15 @@ def _stack(trees):
 
 
 def run_impacts(cases, kind: str, *, dt: float, n_steps: int, tension: str = "clamp",
-                record: bool = False) -> ImpactResult:
+                record: bool = False, damping_velocity: str = "full-step") -> ImpactResult:
     """Run a batch of impacts with one compiled function and check each one separated.
 
     ``dt`` and ``n_steps`` are shared (choose dt from the shortest contact and n_steps from the
     longest). Spheres start 2.5 steps of normal travel apart, so every contact begins within
     three steps and the onset falls at a different phase of the step for every case.
     """
-    model = Model(dt=float(dt), tension=tension, shear_rule="series")
+    model = Model(dt=float(dt), tension=tension, shear_rule="series",
+                  damping_velocity=damping_velocity)
     built = [_params_and_state(c, kind, 2.5 * normal_speed(c, kind) * dt) for c in cases]
     params = _stack([p for p, _ in built])
     states = _stack([s for _, s in built])

@@ -140,16 +140,10 @@ def test2(steps_per_contact: int = 300) -> dict:
 TEST3_RESTITUTION = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0)
 
 
-#: Tsuji damping uses the half-step (leapfrog) velocity, so the returned e converges at first
-#: order in dt (error ~ alpha / steps); test 3 resolves its contacts this many times finer.
-TEST3_STEP_FACTOR = 3
-
-
 def test3(steps_per_contact: int = 300) -> dict:
     """Normal impact on a rigid plane with the restitution varied (aluminium oxide, cast iron;
     r = 2.5 mm; 3.9 m/s), in both tension variants."""
     mats = (lit.AL_OXIDE, lit.CAST_IRON)
-    steps_per_contact = TEST3_STEP_FACTOR * steps_per_contact
     rows, checks = [], []
     for tension in ("allow", "clamp"):
         cases = [Case(m, lit.RIGID, (0.0025,), ((0, 0, -3.9),), ((0, 0, 0),), e, 0.0)
