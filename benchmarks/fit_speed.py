@@ -2,7 +2,7 @@
 
     python benchmarks/fit_speed.py [--records 64] [--steps 4000]
 
-Records: independent synthetic drops (diffdem.calibrate.synthetic, e = 0.68, the paper's ball
+Records: independent synthetic drops (diffdem.calibrate.drop.synthetic, e = 0.68, the paper's ball
 and height, 250 kHz, 0.3 N noise, a different seed, offset and start in [0.2, 0.95] each),
 windows padded to one length so every call uses one compiled shape. Compile times are reported
 apart from run times (the single-fit run time is the median of three warm calls). The batched
@@ -37,9 +37,9 @@ def main(argv=None):
     if args.records < 2:
         ap.error("--records must be at least 2")
 
-    from diffdem.calibrate.drop_fit import plan_record
-    from diffdem.calibrate.fit import fit_many, fit_one, stack
-    from diffdem.calibrate.synthetic import SyntheticDrop, make_record
+    from diffdem.calibrate.drop.plan import plan_record
+    from diffdem.calibrate.drop.fit import fit_many, fit_one, stack
+    from diffdem.calibrate.drop.synthetic import SyntheticDrop, make_record
     from diffdem.config import parse_drop_config
     from diffdem.provenance import provenance
     from diffdem.records import Record

@@ -12,10 +12,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from diffdem.calibrate.drop_fit import expected_first_impact, plan_record, run_plans, summary
-from diffdem.calibrate.fit import FitOptions, fit_many, sample_residuals, stack
-from diffdem.calibrate.preprocess import prepare, robust_level
-from diffdem.calibrate.synthetic import SyntheticDrop, make_record, write_csv
+from diffdem.calibrate.drop.fit import FitOptions, fit_many, sample_residuals, stack
+from diffdem.calibrate.drop.plan import expected_first_impact, plan_record, run_plans, summary
+from diffdem.calibrate.drop.preprocess import prepare, robust_level
+from diffdem.calibrate.drop.synthetic import SyntheticDrop, make_record, write_csv
 from diffdem.cli import main
 from diffdem.config import parse_drop_config
 from diffdem.errors import InputError

@@ -1,6 +1,6 @@
 """Write the sample record shipped with diffdem (src/diffdem/data/sample_drop_record.csv.gz).
 
-The record is made by diffdem.calibrate.synthetic (scipy solve_ivp of the Hertz-Tsuji contact,
+The record is made by diffdem.calibrate.drop.synthetic (scipy solve_ivp of the Hertz-Tsuji contact,
 independent of diffdem's integrator): the paper's drop (ceramic ball r = 3 mm, h = 10 mm onto
 bearing steel), e_n = 0.68 with tension allowed, 4 impacts, sampled at 250 kHz with a random
 phase, 20 ms recorded before the release, sensor offset 0.42 N, white noise sigma 0.15 N, seed
@@ -9,7 +9,7 @@ phase, 20 ms recorded before the release, sensor offset 0.42 N, white noise sigm
 
 from pathlib import Path
 
-from diffdem.calibrate.synthetic import SyntheticDrop, make_record, write_csv
+from diffdem.calibrate.drop.synthetic import SyntheticDrop, make_record, write_csv
 
 SAMPLE = SyntheticDrop(restitution=0.68, radius=3.0e-3, drop_height=0.010, tension="allow",
                        impacts=4, sample_rate=250e3, noise=0.15, offset=0.42, pre_release=0.020,

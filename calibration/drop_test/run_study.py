@@ -5,7 +5,7 @@ Regenerate everything with one command (from the repository root):
     python calibration/drop_test/run_study.py            # full grid + coverage trials
     python calibration/drop_test/run_study.py --quick    # a smaller run (smoke test), to quick/
 
-Records come from diffdem.calibrate.synthetic (scipy solve_ivp of the Hertz-Tsuji contact, not
+Records come from diffdem.calibrate.drop.synthetic (scipy solve_ivp of the Hertz-Tsuji contact, not
 diffdem's integrator), with a random sampling phase, 5 ms before the release, a sensor offset and
 white noise. Two sensor settings (the issue's floors): 1 MHz with 0.1 N noise (|error| <= 0.005)
 and 250 kHz with 0.3 N noise (|error| <= 0.01). Fits go through diffdem's own path
@@ -50,8 +50,8 @@ def impacts_for(e: float, sensor: str) -> int:
 
 def build(specs, sensor: str):
     """Plans for the specs (list of dicts with e, radius, height, seed, start, tension)."""
-    from diffdem.calibrate.drop_fit import plan_record
-    from diffdem.calibrate.synthetic import SyntheticDrop, make_record
+    from diffdem.calibrate.drop.plan import plan_record
+    from diffdem.calibrate.drop.synthetic import SyntheticDrop, make_record
     from diffdem.config import parse_drop_config
     from diffdem.records import Record
     from diffdem.scenes.drop import DropSetup
@@ -80,7 +80,7 @@ def build(specs, sensor: str):
 
 
 def fit_group(specs, sensor):
-    from diffdem.calibrate.drop_fit import run_plans, summary
+    from diffdem.calibrate.drop.plan import run_plans, summary
 
     plans, syns = build(specs, sensor)
     outs, wall = run_plans(plans, batch=True)
@@ -159,7 +159,7 @@ def main(argv=None):
     # the records: a few kept as files, all reproducible from their specs
     rec_dir = OUT / "records"
     rec_dir.mkdir(exist_ok=True)
-    from diffdem.calibrate.synthetic import write_csv
+    from diffdem.calibrate.drop.synthetic import write_csv
 
     for sp, (_syn, t, f) in kept:
         write_csv(rec_dir / f"grid_e{sp['e']:.2f}_250kHz_seed{sp['seed']}.csv.gz", t, f,
@@ -171,7 +171,7 @@ def main(argv=None):
         for r in rows:
             w.writerow([r["kind"], r["sensor"], r["seed"], r["e"], r["radius"], r["height"],
                         r["height"] * r["height_bias"], r["start"], r["tension"],
-                        "diffdem.calibrate.synthetic.SyntheticDrop(sample_rate, noise per sensor;"
+                        "diffdem.calibrate.drop.synthetic.SyntheticDrop(sample_rate, noise per sensor;"
                         " offset uniform(-0.5,0.5) from seed+7919)"])
 
     keys = ["kind", "sensor", "e", "radius", "height", "height_bias", "seed", "start", "e_fit",
@@ -184,7 +184,7 @@ def main(argv=None):
 
     summary = {"command": "python " + " ".join([str(Path(sys.argv[0]))] + sys.argv[1:]),
                "machine": machine(), "wall_s": time.time() - t_start, "fit_wall_s": walls,
-               "synthetic_defaults": asdict(__import__("diffdem.calibrate.synthetic",
+               "synthetic_defaults": asdict(__import__("diffdem.calibrate.drop.synthetic",
                                                        fromlist=["SyntheticDrop"]).SyntheticDrop()),
                "sensors": {}}
     for sensor, (_rate, _noise, floor) in SENSORS.items():

@@ -1,7 +1,7 @@
-"""Calibration of contact parameters from measurements (the drop test first).
+"""Calibration of contact parameters from measurements.
 
-``preprocess`` turns a raw record into windows and features, ``lm`` is the Levenberg-Marquardt
-optax transformation, ``fit`` holds the differentiable losses and the two-stage fit,
-``drop_fit`` ties them to configs and reports, ``synthetic`` makes independent (scipy) test
-records, ``plots`` draws the fit report.
+Generic layer: ``lm`` (Levenberg-Marquardt as an optax transformation), ``least_squares``
+(bounded named parameters, covariance, Birge scaling, the verdict, one generic fit),
+``experiment`` (the interface an experiment implements, and joint fits). Experiments:
+``drop`` (the sphere-drop test).
 """

@@ -62,7 +62,7 @@ def _atomic_write(path: Path, write) -> None:
 
 def write_outputs(folder: Path, plan, out, report: dict) -> None:
     """fit.json, fitted_force.csv (window samples: measured vs fitted) and fit.png."""
-    from diffdem.calibrate.plots import plot_fit
+    from diffdem.calibrate.drop.plots import plot_fit
 
     folder.mkdir(parents=True, exist_ok=True)
     prep = plan.prep
@@ -123,7 +123,7 @@ def _print_report(r: dict) -> None:
 def run(args) -> int:
     from dataclasses import replace
 
-    from diffdem.calibrate.drop_fit import SAMPLE_CONFIG, plan, run_plans, summary
+    from diffdem.calibrate.drop.plan import SAMPLE_CONFIG, plan, run_plans, summary
     from diffdem.config import load_drop_config
 
     configs = list(args.configs) or [None]

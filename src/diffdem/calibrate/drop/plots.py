@@ -11,7 +11,7 @@ def plot_fit(plan, out, report: dict, path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from diffdem.calibrate.drop_fit import sample_force_curve
+    from diffdem.calibrate.drop.plan import sample_force_curve
 
     prep = plan.prep
     K = prep.times.shape[0]

@@ -36,16 +36,24 @@ least the change of the restitution each grid realises.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, replace
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from diffdem.calibrate import lm
-from diffdem.calibrate.preprocess import Prepared, pad_to
+from diffdem.calibrate.drop.preprocess import Prepared, pad_to
+from diffdem.calibrate.least_squares import (
+    DECREMENT_TOL,
+    Around,
+    Interval,
+    Log,
+    Shifted,
+    covariance,
+    newton_gain,
+    standard_deviations,
+)
 from diffdem.restitution import min_restitution
 from diffdem.scenes.drop import DropParams, DropSetup, sample_force, simulate_drop
 
@@ -56,9 +64,8 @@ E_SCALE = 0.1  # log-modulus per unit of its variable
 #: release heights the sample stage starts from, in units of the height tolerance around the
 #: feature optimum (see :func:`_valley_starts`)
 START_HEIGHTS = (0.0, -0.5, 0.5, -0.9, 0.9)
-#: converged when a Gauss-Newton step would still gain less than this (chi^2 / 2 units, scaled
-#: by chi^2_red when above 1): the optimum then lies within ~0.3 sigma in every direction
-DECREMENT_TOL = 0.05
+__all__ = ["DECREMENT_TOL", "THETA", "FitData", "FitOptions", "FitOutput", "fit_data",
+           "fit_many", "fit_one", "options_for", "stack", "std_of", "unstack"]
 
 
 @dataclass(frozen=True)
@@ -153,20 +160,28 @@ def _pulse_features(res):
     return cen, impulse
 
 
+def bounds(d: FitData, t1_0, lo) -> dict:
+    """The named parameters theta (in the order of THETA) and the maps that bound them."""
+    return {"e_n": Interval(lo, 1.0),
+            "drop_height": Around(d.params.drop_height, d.height_tolerance),
+            "first_impact_time": Shifted(t1_0, T_SCALE),
+            "offset": Shifted(d.baseline, d.sigma),
+            "modulus_factor": Log(E_SCALE)}  # fixed at 1 (z = 0) unless d.fit_modulus
+
+
 # ---------------------------------------------------------------- stage 1: features
 def _e_of(z, lo):
-    return lo + (1.0 - lo) * jax.nn.sigmoid(z)
+    return Interval(lo, 1.0).value(z)
 
 
 def _z_of_e(e, lo):
-    x = (e - lo) / (1.0 - lo)
-    return jnp.log(x) - jnp.log1p(-x)
+    return Interval(lo, 1.0).z(e)
 
 
 def feature_residuals(z, d: FitData, opts: FitOptions):
     """Residuals (in their sigmas) of the inter-impact times and impulses; z = (z_e, z_h)."""
     e = _e_of(z[0], _e_min(opts))
-    h = d.params.drop_height + d.height_tolerance * jnp.tanh(z[1])
+    h = Around(d.params.drop_height, d.height_tolerance).value(z[1])
     res = simulate_drop(_sim_params(d, e, h, 1.0), opts.setup(opts.feature_steps))
     cen, impulse = _pulse_features(res)
     c = res.impact_time + cen
@@ -214,13 +229,7 @@ def anchor_residuals(theta, res, d: FitData):
 
 
 def _theta_of_z(z, d: FitData, t1_0, lo):
-    return jnp.stack([
-        _e_of(z[0], lo),
-        d.params.drop_height + d.height_tolerance * jnp.tanh(z[1]),
-        t1_0 + T_SCALE * z[2],
-        d.baseline + d.sigma * z[3],
-        jnp.exp(E_SCALE * z[4] * d.fit_modulus),
-    ])
+    return jnp.stack([b.value(z[k]) for k, b in enumerate(bounds(d, t1_0, lo).values())])
 
 
 def _valley_starts(z1, d: FitData, lo):
@@ -252,14 +261,6 @@ def _free(d: FitData):
     return jnp.stack([1.0, (d.height_tolerance > 0).astype(float), 1.0, 1.0, d.fit_modulus])
 
 
-def _gn_matrix(jac, free):
-    """J^T J restricted to the free parameters (identity on the fixed ones)."""
-    h = jac.T @ jac
-    h = h * free[:, None] * free[None, :] + jnp.diag(1.0 - free)
-    # a hair of Levenberg damping keeps the Cholesky factor finite if a direction is flat
-    return h + 1e-12 * jnp.trace(h) / h.shape[0] * jnp.eye(h.shape[0])
-
-
 def fit_core(d: FitData, opts: FitOptions) -> FitOutput:
     """Fit one record. Pure and jittable with ``opts`` static; vmap over ``d`` batches."""
     lo = _e_min(opts)
@@ -288,9 +289,6 @@ def fit_core(d: FitData, opts: FitOptions) -> FitOutput:
         r, (res, _) = sample_residuals(theta, d, setup)
         return jnp.concatenate([r, anchor_residuals(theta, res, d)])
 
-    def s_loss(z):
-        return 0.5 * jnp.sum(r_of_z(z) ** 2)
-
     # stage 2: samples, from several starts along the valley of the feature optimum; the best
     z0 = _valley_starts(z1, d, lo)
     zs, loss2s = jax.vmap(lambda z: lm.minimize(r_of_z, z, opts.sample_iterations, free))(z0)
@@ -298,19 +296,13 @@ def fit_core(d: FitData, opts: FitOptions) -> FitOutput:
     z, loss2 = zs[best], loss2s[best]
     losses = [loss1, loss2]
 
-    # convergence: the loss a Gauss-Newton step from the optimum would still gain. (The Newton
-    # decrement g^T H^-1 g / 2 predicts it for a smooth loss; the interpolated contact grids make
-    # the loss piecewise smooth at the 1e-10 level, so the gain is measured, not predicted.)
-    r_z, jac_z = lm.residual_and_jacobian(r_of_z, z)
-    g = (jac_z.T @ r_z) * free  # the gradient, without a reverse pass through the scan
-    h_z = _gn_matrix(jac_z * free[None, :], free)
-    loss_z = 0.5 * jnp.sum(r_z**2)
-    gain = loss_z - s_loss(z - jnp.linalg.solve(h_z, g) * free)
-    decrement = jnp.maximum(gain, 0.0)
+    # convergence: the loss a Gauss-Newton step from the optimum would still gain (measured:
+    # the interpolated contact grids make the loss piecewise smooth at the 1e-10 level)
+    decrement = newton_gain(r_of_z, z, free)
 
     # uncertainty and the discretisation correction, on a grid twice as fine
     theta_c = _theta_of_z(z, d, t1_0, lo)
-    scale = jnp.stack([1.0, jnp.maximum(d.height_tolerance, 1e-9), T_SCALE, d.sigma, E_SCALE])
+    scale = jnp.stack([jnp.asarray(b.scale(), float) for b in bounds(d, t1_0, lo).values()])
     fine = opts.setup(2 * opts.steps)
 
     def r_fine(delta):
@@ -326,9 +318,7 @@ def fit_core(d: FitData, opts: FitOptions) -> FitOutput:
     theta = theta_c + scale * delta
     theta = theta.at[1].set(jnp.clip(theta[1], h_lo, h_hi))
     shift = theta - theta_c  # the correction applied; its size also serves as an error estimate
-    jac = jax.jacfwd(r_fine)((theta - theta_c) / scale) * free[None, :]
-    h_inv = jnp.linalg.inv(_gn_matrix(jac, free)) * free[:, None] * free[None, :]
-    cov = h_inv * scale[:, None] * scale[None, :]
+    cov = covariance(jax.jacfwd(r_fine)((theta - theta_c) / scale), free, scale)
 
     r_final, (res, fitted) = sample_residuals(theta, d, fine)
     # the shift above sees only what the fit can tell apart; the restitution each grid actually
@@ -379,15 +369,8 @@ def unstack(out, i: int):
 # ---------------------------------------------------------------- host-side summary
 def std_of(out: FitOutput) -> dict[str, float]:
     """1-sigma of each fitted parameter: noise (Birge-scaled) and numerical parts combined."""
-    chi2_red = float(out.chi2) / max(float(out.dof), 1.0)
-    birge = max(1.0, math.sqrt(chi2_red))
-    cov = np.asarray(out.cov)
-    stat = np.sqrt(np.maximum(np.diag(cov), 0.0)) * birge
-    num = np.abs(np.asarray(out.numerical_shift))
-    total = np.sqrt(stat**2 + num**2)
-    free = np.asarray(out.free) > 0
-    return {"stat": np.where(free, stat, 0.0), "numerical": np.where(free, num, 0.0),
-            "total": np.where(free, total, 0.0), "birge": birge, "chi2_red": chi2_red}
+    return standard_deviations(out.cov, out.chi2, out.dof, out.free,
+                               out.numerical_shift)._asdict()
 
 
 def options_for(impacts: int, tension: str, max_iterations: int | None = None,

@@ -15,8 +15,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from diffdem.calibrate.fit import (
-    DECREMENT_TOL,
+from diffdem.calibrate.drop.fit import (
     THETA,
     FitData,
     FitOptions,
@@ -29,7 +28,8 @@ from diffdem.calibrate.fit import (
     std_of,
     unstack,
 )
-from diffdem.calibrate.preprocess import Prepared, prepare
+from diffdem.calibrate.drop.preprocess import Prepared, prepare
+from diffdem.calibrate.least_squares import verdict_reasons
 from diffdem.config import DropConfig
 from diffdem.errors import InputError
 from diffdem.materials import check_nonnegative, check_range
@@ -183,9 +183,21 @@ def summary(p: Plan, out: FitOutput) -> dict:
     prep = p.prep
     sd = std_of(out)
     theta = np.asarray(out.theta, float)
-    misfit = sd["chi2_red"] > p.max_chi2_red
-    converged = bool(out.converged) and not misfit
     e = float(theta[0])
+    lo = min_restitution(p.opts.tension)
+    # the same conditions as fit_core's device-side flag, plus the chi^2 gate, each with a reason
+    why = verdict_reasons(
+        finite=bool(np.all(np.isfinite(theta)) and np.all(np.isfinite(np.asarray(out.cov)))),
+        decrement=float(out.decrement), chi2_red=sd["chi2_red"], max_chi2_red=p.max_chi2_red,
+        limit_name="fit.max_chi2_red",
+        misfit_hint=f"the best of {len(out.start_losses)} starts does not describe the record (a "
+                    "false optimum, or an effect the model lacks: sensor dynamics, plate "
+                    "ringing); raise fit.max_chi2_red to accept it with its inflated sigma",
+        extra={"a simulated impact does not line up with the measured one":
+               not np.asarray(out.matched).all(),
+               "a simulated contact did not end": not np.asarray(out.separated).all(),
+               "e_n ran to the edge of (0, 1)": not (lo + 1e-6 < e < 1 - 1e-6)})
+    converged = not why
     free = np.asarray(out.free) > 0
     sim_samples = np.asarray(out.sim_samples)
     impacts = []
@@ -222,25 +234,7 @@ def summary(p: Plan, out: FitOutput) -> dict:
         warnings.append(f"reduced chi^2 = {sd['chi2_red']:.3g}: the model does not describe the "
                         "record to its noise level; e_n_std is inflated by sqrt(chi^2_red)")
     if not converged:
-        why = []
-        if misfit:
-            why.append(f"reduced chi^2 = {sd['chi2_red']:.3g} > fit.max_chi2_red = "
-                       f"{p.max_chi2_red:g}: the best of {len(out.start_losses)} starts does not "
-                       "describe the record (a false optimum, or an effect the model lacks: "
-                       "sensor dynamics, plate ringing); raise fit.max_chi2_red to accept it "
-                       "with its inflated sigma")
-        if not out.matched.all():
-            why.append("a simulated impact does not line up with the measured one")
-        if not np.asarray(out.separated).all():
-            why.append("a simulated contact did not end")
-        if not bool(out.converged) and float(out.decrement) >= DECREMENT_TOL * max(
-                1.0, sd["chi2_red"]):
-            why.append(f"the loss was still decreasing (Newton decrement "
-                       f"{float(out.decrement):.3g})")
-        if not (min_restitution(p.opts.tension) + 1e-6 < e < 1 - 1e-6):
-            why.append("e_n ran to the edge of (0, 1)")
-        warnings.append("NOT CONVERGED: " + ("; ".join(why) or "non-finite result")
-                        + ": no e_n is reported")
+        warnings.append("NOT CONVERGED: " + "; ".join(why) + ": no e_n is reported")
     return {
         "config": p.config.source,
         "data": p.record.source,
