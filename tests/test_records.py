@@ -6,9 +6,8 @@ import h5py
 import numpy as np
 import pytest
 
-from diffdem.config import DataSpec
 from diffdem.errors import InputError
-from diffdem.records import read_record
+from diffdem.records import DataSpec, read_record
 
 T = np.arange(40) * 1e-6
 F = np.sin(T * 1e5)

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from diffdem.errors import InputError
+from diffdem.records import DataSpec
 from diffdem.restitution import TENSION_VARIANTS
 from diffdem.scenes.drop import DropParams, DropSetup
 
@@ -34,17 +35,6 @@ DROP_SCHEMA: dict[str, dict[str, tuple[str, str | None]]] = {
             "start": (_NUM, None), "max_iterations": (_INT, None),
             "steps_per_contact": (_INT, None), "max_chi2_red": (_NUM, None)},
 }
-
-
-@dataclass(frozen=True)
-class DataSpec:
-    """Where a measured record lives and how its columns/datasets are named."""
-
-    file: Path | None = None
-    time_column: str = "time_s"
-    force_column: str = "force_N"
-    time_dataset: str = "time_s"
-    force_dataset: str = "force_N"
 
 
 @dataclass(frozen=True)

@@ -16,10 +16,21 @@ from pathlib import Path
 
 import numpy as np
 
-from diffdem.config import DataSpec
 from diffdem.errors import InputError, plain
 
 HDF5_SUFFIXES = (".h5", ".hdf5", ".hdf", ".he5")
+
+
+@dataclass(frozen=True)
+class DataSpec:
+    """Where a measured record lives and how its columns/datasets are named (the [data] table
+    of a config)."""
+
+    file: Path | None = None
+    time_column: str = "time_s"
+    force_column: str = "force_N"
+    time_dataset: str = "time_s"
+    force_dataset: str = "force_N"
 
 
 @dataclass(frozen=True)

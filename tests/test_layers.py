@@ -1,0 +1,58 @@
+"""The house imports downward only: each module of diffdem imports modules of its own layer or
+of lower ones, never of a higher one (so a lower piece can be read, tested and reused alone)."""
+
+import ast
+from pathlib import Path
+
+SRC = Path(__file__).parents[1] / "src"
+
+#: layers from the bottom; a module belongs to the first prefix that matches its name
+LAYERS = [
+    ("diffdem.errors", "diffdem.provenance", "diffdem.calibrate.lm"),
+    ("diffdem.materials", "diffdem.restitution", "diffdem.scales", "diffdem.contact",
+     "diffdem.records", "diffdem.calibrate.least_squares", "diffdem.calibrate.experiment"),
+    ("diffdem.walls", "diffdem.scenes"),
+    ("diffdem.mesh",),
+    ("diffdem.neighbors", "diffdem.integrate"),
+    ("diffdem.engine", "diffdem.verification", "diffdem.config"),
+    ("diffdem.calibrate",),
+    ("diffdem.commands", "diffdem.cli"),
+]
+
+
+def _layer(module: str) -> int:
+    best = None
+    for k, prefixes in enumerate(LAYERS):
+        for p in prefixes:
+            if (module == p or module.startswith(p + ".")) and (best is None
+                                                               or len(p) > best[1]):
+                best = (k, len(p))
+    return -1 if best is None else best[0]  # the package itself: below everything
+
+
+def _imports(path: Path):
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("diffdem"):
+            for a in node.names:  # ``from diffdem.calibrate import lm`` imports the submodule
+                sub = SRC.joinpath(*f"{node.module}.{a.name}".split("."))
+                is_module = sub.with_suffix(".py").is_file() or sub.is_dir()
+                yield (f"{node.module}.{a.name}" if is_module else node.module), node.lineno
+        elif isinstance(node, ast.Import):
+            for a in node.names:
+                if a.name.startswith("diffdem"):
+                    yield a.name, node.lineno
+
+
+def test_every_module_imports_downward_only():
+    upward = []
+    for path in sorted(SRC.rglob("*.py")):
+        module = ".".join(path.relative_to(SRC).with_suffix("").parts).removesuffix(".__init__")
+        if module == "diffdem":
+            continue
+        assert _layer(module) >= 0, f"{module} is in no layer of tests/test_layers.py"
+        for target, line in _imports(path):
+            if target == "diffdem":
+                continue
+            if _layer(target) > _layer(module):
+                upward.append(f"{module}:{line} imports {target}")
+    assert not upward, upward
