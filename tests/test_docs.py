@@ -1,11 +1,10 @@
-"""The repository documents itself: no pointer to files a user does not have, and the docs
-name every key the config reader accepts."""
+"""The repository documents itself: no pointer to files a user does not have (the key tables
+of the docs are checked against the config declarations in test_schema.py)."""
 
 import re
 from pathlib import Path
 
 from diffdem.cli import build_parser
-from diffdem.config import DROP_SCHEMA
 
 ROOT = Path(__file__).parents[1]
 OUTSIDE = re.compile(r"\.\./shared|PHYSICS\.md|DROP\.md|BOWL\.md|STYLE\.md")
@@ -24,11 +23,3 @@ def test_nothing_points_outside_the_repository():
 def test_readme_links_to_docs_resolve():
     for target in re.findall(r"\]\((docs/[^)#]+)", (ROOT / "README.md").read_text()):
         assert (ROOT / target).is_file(), target
-
-
-def test_drop_docs_name_every_config_key():
-    text = (ROOT / "docs" / "drop.md").read_text()
-    for table, keys in DROP_SCHEMA.items():
-        assert f"[{table}]" in text, table
-        for key in keys:
-            assert re.search(rf"`{key}`", text), f"docs/drop.md does not document {table}.{key}"

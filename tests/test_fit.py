@@ -195,11 +195,11 @@ def _write_case(tmp_path, name="drop.toml", extra=""):
 
 
 @pytest.mark.parametrize("extra, message", [
-    ("start = 1.5\n", "fit.start must lie in"),
+    ("start = 1.5\n", "fit.start must be > 0 and < 1, got 1.5"),
     ("fit_modulus = 'maybe'\n", "fit.fit_modulus must be"),
     ("height_tolerance = 0.02\n", "must be below the drop height"),
-    ("max_chi2_red = 0.5\n", "fit.max_chi2_red must be a number >= 1"),
-    ("[ball]\nradius = -1.0\n", "ball.radius must be finite and > 0"),
+    ("max_chi2_red = 0.5\n", "fit.max_chi2_red must be >= 1, got 0.5"),
+    ("[ball]\nradius = -1.0\n", "ball.radius must be > 0, got -1.0"),
 ])
 def test_cli_bad_config_exit_2_nothing_written(tmp_path, capsys, extra, message):
     cfg = _write_case(tmp_path, extra=extra)

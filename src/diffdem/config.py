@@ -1,40 +1,48 @@
 """Reading experiment descriptions (TOML) into validated parameters.
 
-The schema is explicit: every table and key a config may hold is listed here with its type
-and default, so an unknown key, a wrong type or an out-of-range value is an InputError that
-names the file and the key.
+Every table and key a config may hold is declared by its owner (:data:`DROP_TABLES` by the drop
+scene, :data:`DATA_TABLE` by the record reader, :data:`FIT_TABLE` here for the drop fit's
+settings) with its type, unit, default and bounds; :func:`diffdem.schema.validate` checks a
+document against them, so an unknown key, a wrong type or an out-of-range value is an
+InputError that names the file and the key, and the docs' key tables are written from the
+same declarations.
 """
 
 from __future__ import annotations
 
-import math
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
 from diffdem.errors import InputError
-from diffdem.records import DataSpec
-from diffdem.restitution import TENSION_VARIANTS
-from diffdem.scenes.drop import DropParams, DropSetup
+from diffdem.records import DATA_TABLE, DataSpec
+from diffdem.scenes.drop import DROP_FIELDS, DROP_TABLES, DropParams, DropSetup
+from diffdem.schema import INTEGER, NUMBER, STRING, Key, validate
 
-_NUM, _INT, _STR = "number", "integer", "string"
-
-#: table -> key -> (type, DropParams field or None)
-DROP_SCHEMA: dict[str, dict[str, tuple[str, str | None]]] = {
-    "ball": {"radius": (_NUM, "radius"), "density": (_NUM, "density"),
-             "youngs_modulus": (_NUM, "youngs_modulus"), "poisson_ratio": (_NUM, "poisson_ratio")},
-    "plate": {"youngs_modulus": (_NUM, "plate_youngs_modulus"),
-              "poisson_ratio": (_NUM, "plate_poisson_ratio")},
-    "test": {"drop_height": (_NUM, "drop_height"), "gravity": (_NUM, "gravity"),
-             "impacts": (_INT, None)},
-    "contact": {"restitution": (_NUM, "restitution"), "friction": (_NUM, "friction"),
-                "tension": (_STR, None)},
-    "data": {"file": (_STR, None), "time_column": (_STR, None), "force_column": (_STR, None),
-             "time_dataset": (_STR, None), "force_dataset": (_STR, None)},
-    "fit": {"height_tolerance": (_NUM, None), "fit_modulus": (_STR, None),
-            "start": (_NUM, None), "max_iterations": (_INT, None),
-            "steps_per_contact": (_INT, None), "max_chi2_red": (_NUM, None)},
+#: the drop fit's settings ([fit]); cross-key limits (start inside the variant's range, the
+#: height tolerance below the drop height) are checked when a fit is planned
+FIT_TABLE = {
+    "start": Key(NUMBER, 0.6, "–", "initial e_n of the optimiser, above the variant's minimum "
+                 "restitution. `--start` overrides it", lo=0.0, hi=1.0, open=(True, True)),
+    "height_tolerance": Key(NUMBER, None, "m", "the release height is fitted within "
+                            "`drop_height ± height_tolerance`, which must stay below "
+                            "`drop_height`. `0` keeps it fixed at `drop_height`", lo=0.0,
+                            default_text="20 % of `test.drop_height`"),
+    "fit_modulus": Key(STRING, "auto", "–", "also fit a common factor on both Young's moduli "
+                       "(i.e. on E_eq). `\"auto\"` fits it when the longest expected contact "
+                       "spans at least 10 samples of the record; otherwise it is kept at 1",
+                       choices=("auto", "yes", "no")),
+    "max_iterations": Key(INTEGER, None, "–", "Levenberg-Marquardt iteration budget. Half (at "
+                          "least 10) goes to the feature stage; the rest (at least 10) goes to "
+                          "the sample stage, per start", lo=30, default_text="`60`"),
+    "steps_per_contact": Key(INTEGER, None, "–", "contact-grid steps of the sample stage. The "
+                             "feature stage always uses 1000; the error-correction step uses "
+                             "twice this value", lo=200, hi=100_000, default_text="`4000`"),
+    "max_chi2_red": Key(NUMBER, 4.0, "–", "largest reduced χ² accepted. Above it the fit "
+                        "reports no e_n and the command exits 4", lo=1.0),
 }
+#: every table of a drop-test config
+TABLES = {**DROP_TABLES, "data": DATA_TABLE, "fit": FIT_TABLE}
 
 
 @dataclass(frozen=True)
@@ -46,68 +54,24 @@ class DropConfig:
     source: str  # the file it came from, or "<defaults>"
 
 
-def _typed(value, kind: str, where: str):
-    if kind == _NUM:
-        if isinstance(value, bool) or not isinstance(value, int | float):
-            raise InputError(f"{where} must be a number, got {value!r}")
-        if not math.isfinite(value):
-            raise InputError(f"{where} must be finite, got {value!r}")
-        return float(value)
-    if kind == _INT:
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise InputError(f"{where} must be an integer, got {value!r}")
-        return value
-    if not isinstance(value, str):
-        raise InputError(f"{where} must be a string, got {value!r}")
-    return value
-
-
 def parse_drop_config(doc: dict, source: str = "<config>", base_dir: Path | None = None,
                       ) -> DropConfig:
-    """Validate a parsed TOML document against DROP_SCHEMA."""
-    fields: dict[str, float] = {}
-    impacts, tension = 3, "allow"
-    data: dict[str, object] = {}
-    fit: dict[str, object] = {}
-    for table, body in doc.items():
-        if table not in DROP_SCHEMA:
-            raise InputError(f"{source}: unknown table [{table}] (known: "
-                             f"{', '.join(DROP_SCHEMA)})")
-        if not isinstance(body, dict):
-            raise InputError(f"{source}: '{table}' must be a table [{table}]")
-        for key, value in body.items():
-            where = f"{source}: {table}.{key}"
-            if key not in DROP_SCHEMA[table]:
-                raise InputError(f"{where} is not a known key (known in [{table}]: "
-                                 f"{', '.join(DROP_SCHEMA[table])})")
-            kind, target = DROP_SCHEMA[table][key]
-            value = _typed(value, kind, where)
-            if target is not None:
-                fields[target] = value
-            elif table == "test":
-                impacts = value
-            elif table == "contact":
-                if value not in TENSION_VARIANTS:
-                    raise InputError(f"{where} must be one of {TENSION_VARIANTS}, got {value!r}")
-                tension = value
-            elif table == "data":
-                data[key] = value
-            else:
-                fit[key] = value
-    if impacts < 1:
-        raise InputError(f"{source}: test.impacts must be >= 1, got {impacts}")
-    params = DropParams(**fields)
+    """Validate a parsed TOML document against :data:`TABLES`."""
+    values = validate(doc, TABLES, source)
+    params = DropParams(**{f: values[t][k] for (t, k), f in DROP_FIELDS.items()})
+    tension = values["contact"]["tension"]
     try:
         params.checked(tension)
     except InputError as err:
         raise InputError(f"{source}: {err}") from None
+    data = dict(values["data"])
     if "file" in data:
         path = Path(str(data["file"]))
         if not path.is_absolute() and base_dir is not None:
             path = base_dir / path
         data["file"] = path
-    return DropConfig(params, DropSetup(impacts=impacts, tension=tension), DataSpec(**data), fit,
-                      source)
+    return DropConfig(params, DropSetup(impacts=values["test"]["impacts"], tension=tension),
+                      DataSpec(**data), values["fit"], source)
 
 
 def load_drop_config(path: str | Path | None) -> DropConfig:

@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from diffdem.errors import InputError, plain
+from diffdem.schema import STRING, Key
 
 HDF5_SUFFIXES = (".h5", ".hdf5", ".hdf", ".he5")
 
@@ -31,6 +32,20 @@ class DataSpec:
     force_column: str = "force_N"
     time_dataset: str = "time_s"
     force_dataset: str = "force_N"
+
+
+#: the [data] table of a config (where a record lives and how its columns are named)
+DATA_TABLE = {
+    "file": Key(STRING, None, "–", "the record: CSV, `.csv.gz` or HDF5 (`.h5`, `.hdf5`, `.hdf`, "
+                "`.he5`). A relative path is relative to the folder of the TOML file. "
+                "`fit-restitution --data FILE` overrides it; that path is relative to the current "
+                "directory"),
+    "time_column": Key(STRING, "time_s", "–", "CSV column of the time stamps (s)"),
+    "force_column": Key(STRING, "force_N", "–", "CSV column of the force (N, compression "
+                        "positive)"),
+    "time_dataset": Key(STRING, "time_s", "–", "HDF5 dataset of the time stamps (s)"),
+    "force_dataset": Key(STRING, "force_N", "–", "HDF5 dataset of the force (N)"),
+}
 
 
 @dataclass(frozen=True)

@@ -33,7 +33,14 @@ from diffdem.materials import (
     effective_modulus,
     sphere_mass,
 )
-from diffdem.restitution import DAMPING_RULES, check_tension, damping_alpha, min_restitution
+from diffdem.restitution import (
+    DAMPING_RULES,
+    TENSION_VARIANTS,
+    check_tension,
+    damping_alpha,
+    min_restitution,
+)
+from diffdem.schema import INTEGER, NUMBER, STRING, Key
 
 
 @jax.tree_util.register_dataclass
@@ -70,6 +77,55 @@ class DropParams:
 
     def replace(self, **kw) -> DropParams:
         return DropParams(**{**self.__dict__, **kw})
+
+
+#: the TOML tables of a drop test (keys, units, defaults, bounds: the same source as the docs)
+DROP_TABLES = {
+    "ball": {
+        "radius": Key(NUMBER, 3.0e-3, "m", "ball radius", lo=0.0, open=(True, False)),
+        "density": Key(NUMBER, 2656.0, "kg/m³", "ball density (mass = ρ · 4/3 π r³)", lo=0.0,
+                       open=(True, False)),
+        "youngs_modulus": Key(NUMBER, 77e9, "Pa", "ball Young's modulus", lo=0.0,
+                              open=(True, False)),
+        "poisson_ratio": Key(NUMBER, 0.19, "–", "ball Poisson ratio", lo=-1.0, hi=0.5,
+                             open=(True, True)),
+    },
+    "plate": {
+        "youngs_modulus": Key(NUMBER, 210e9, "Pa", "plate Young's modulus (finite in a TOML; "
+                              "`inf`, a rigid plate, only from Python)", lo=0.0,
+                              open=(True, False)),
+        "poisson_ratio": Key(NUMBER, 0.30, "–", "plate Poisson ratio", lo=-1.0, hi=0.5,
+                             open=(True, True)),
+    },
+    "test": {
+        "drop_height": Key(NUMBER, 0.010, "m", "gap between ball and plate at release (ball at "
+                           "rest)", lo=0.0, open=(True, False)),
+        "gravity": Key(NUMBER, 9.81, "m/s²", "gravitational acceleration", lo=0.0,
+                       open=(True, False)),
+        "impacts": Key(INTEGER, 3, "–", "number of impacts simulated (`drop`) or fitted "
+                       "(`fit-restitution`); the record must contain at least this many", lo=1),
+    },
+    "contact": {
+        "restitution": Key(NUMBER, 0.68, "–", "normal restitution e_n that `drop` simulates, at "
+                           "least the variant's minimum (1e-6 for `\"allow\"`, about 7.7e-4 for "
+                           "`\"clamp\"`). `fit-restitution` validates it but does not use it (it "
+                           "starts from `fit.start`)", lo=0.0, hi=1.0, open=(True, False)),
+        "friction": Key(NUMBER, 0.28, "–", "Coulomb coefficient μ (a vertical drop does not use "
+                        "it; kept so configs round-trip)", lo=0.0),
+        "tension": Key(STRING, "allow", "–", "normal-force variant. `\"allow\"`: the paper's law, "
+                       "slightly tensile at the end of a contact. `\"clamp\"`: the total is "
+                       "clamped at zero. Both give exactly e_n. `--no-tension` on the command "
+                       "line selects `\"clamp\"`", choices=TENSION_VARIANTS),
+    },
+}
+#: (table, key) -> the DropParams field it sets
+DROP_FIELDS = {("ball", "radius"): "radius", ("ball", "density"): "density",
+               ("ball", "youngs_modulus"): "youngs_modulus",
+               ("ball", "poisson_ratio"): "poisson_ratio",
+               ("plate", "youngs_modulus"): "plate_youngs_modulus",
+               ("plate", "poisson_ratio"): "plate_poisson_ratio",
+               ("contact", "restitution"): "restitution", ("contact", "friction"): "friction",
+               ("test", "drop_height"): "drop_height", ("test", "gravity"): "gravity"}
 
 
 @dataclass(frozen=True)

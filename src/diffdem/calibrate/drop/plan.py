@@ -30,19 +30,19 @@ from diffdem.calibrate.drop.fit import (
 )
 from diffdem.calibrate.drop.preprocess import Prepared, prepare
 from diffdem.calibrate.least_squares import verdict_reasons
-from diffdem.config import DropConfig
+from diffdem.config import FIT_TABLE, DropConfig
 from diffdem.errors import InputError
 from diffdem.materials import check_nonnegative, check_range
 from diffdem.records import Record, read_record
 from diffdem.restitution import min_restitution
 from diffdem.scenes.drop import DropParams, DropSetup, simulate_drop_jit
 
-DEFAULT_START = 0.6
+DEFAULT_START = FIT_TABLE["start"].default
 #: a fit whose reduced chi^2 exceeds this reports no e_n (fit.max_chi2_red overrides)
-DEFAULT_MAX_CHI2_RED = 4.0
+DEFAULT_MAX_CHI2_RED = FIT_TABLE["max_chi2_red"].default
 #: fit the modulus factor under fit_modulus = "auto" when a contact spans this many samples
 MODULUS_SAMPLES = 10.0
-SAMPLE_CONFIG = Path(__file__).resolve().parent.parent / "data" / "sample_drop.toml"
+SAMPLE_CONFIG = Path(__file__).resolve().parents[2] / "data" / "sample_drop.toml"
 
 TENSION_TEXT = {
     "allow": "tension allowed (the paper's model: the damped force may turn slightly tensile at "
@@ -100,20 +100,11 @@ def plan(cfg: DropConfig, data: str | Path | None = None, tension: str | None = 
     lo = min_restitution(setup.tension)
     start = fit.get("start", DEFAULT_START) if start is None else start
     start = check_range(start, f"{cfg.source}: fit.start", lo, 1.0, closed=False)
+    # types and single-key bounds were checked when the config was read (config.FIT_TABLE)
     iters = fit.get("max_iterations")
-    if iters is not None and iters < 30:
-        raise InputError(f"{cfg.source}: fit.max_iterations must be >= 30, got {iters}")
     steps = fit.get("steps_per_contact")
-    if steps is not None and not 200 <= steps <= 100_000:
-        raise InputError(f"{cfg.source}: fit.steps_per_contact must lie in [200, 100000], "
-                         f"got {steps}")
     mode = fit.get("fit_modulus", "auto")
-    if mode not in ("auto", "yes", "no"):
-        raise InputError(f"{cfg.source}: fit.fit_modulus must be 'auto', 'yes' or 'no', "
-                         f"got {mode!r}")
     max_chi2 = fit.get("max_chi2_red", DEFAULT_MAX_CHI2_RED)
-    if not (math.isfinite(max_chi2) and max_chi2 >= 1.0):
-        raise InputError(f"{cfg.source}: fit.max_chi2_red must be a number >= 1, got {max_chi2}")
     p = plan_record(cfg, read_record(path, cfg.data), setup, start, tol, iters, steps, mode)
     return replace(p, max_chi2_red=float(max_chi2))
 
