@@ -1,4 +1,4 @@
-"""Rewrite the key tables of docs/drop.md from the declared config tables (diffdem.config).
+"""Rewrite the key tables of docs/drop.md and docs/bowl.md from the declared config tables.
 
 Usage: python docs/write_tables.py   (tests/test_schema.py fails while the two differ)
 """
@@ -6,8 +6,10 @@ Usage: python docs/write_tables.py   (tests/test_schema.py fails while the two d
 from pathlib import Path
 
 from diffdem.config import TABLES
+from diffdem.scenes.bowl import BOWL_TABLES
 from diffdem.schema import replace_tables
 
-path = Path(__file__).with_name("drop.md")
-path.write_text(replace_tables(path.read_text(), TABLES))
-print(f"wrote the key tables of {path}")
+for name, tables in (("drop.md", TABLES), ("bowl.md", BOWL_TABLES)):
+    path = Path(__file__).with_name(name)
+    path.write_text(replace_tables(path.read_text(), tables))
+    print(f"wrote the key tables of {path}")

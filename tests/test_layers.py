@@ -10,11 +10,12 @@ SRC = Path(__file__).parents[1] / "src"
 LAYERS = [
     ("diffdem.errors", "diffdem.provenance", "diffdem.schema", "diffdem.calibrate.lm"),
     ("diffdem.materials", "diffdem.restitution", "diffdem.scales", "diffdem.contact",
+     "diffdem.statistics",
      "diffdem.records", "diffdem.calibrate.least_squares", "diffdem.calibrate.experiment"),
-    ("diffdem.walls", "diffdem.scenes"),
+    ("diffdem.walls",),
     ("diffdem.mesh",),
     ("diffdem.neighbors", "diffdem.integrate"),
-    ("diffdem.engine", "diffdem.verification", "diffdem.config"),
+    ("diffdem.engine", "diffdem.verification", "diffdem.scenes", "diffdem.config"),
     ("diffdem.calibrate",),
     ("diffdem.commands", "diffdem.cli"),
 ]

@@ -8,6 +8,7 @@ import pytest
 
 from diffdem.config import TABLES, parse_drop_config
 from diffdem.errors import InputError
+from diffdem.scenes.bowl import BOWL_TABLES
 from diffdem.scenes.drop import DropParams, DropSetup
 from diffdem.schema import replace_tables
 
@@ -46,7 +47,8 @@ def test_every_declared_key_is_in_the_docs_with_its_default_and_unit():
             assert key.unit in row.group(0), (table, name, key.unit)
 
 
-def test_docs_key_tables_are_written_from_the_declarations():
-    text = (ROOT / "docs" / "drop.md").read_text()
-    assert text.count("<!-- keys: ") == len(TABLES)
-    assert replace_tables(text, TABLES) == text, "run: python docs/write_tables.py"
+@pytest.mark.parametrize("name, tables", [("drop.md", TABLES), ("bowl.md", BOWL_TABLES)])
+def test_docs_key_tables_are_written_from_the_declarations(name, tables):
+    text = (ROOT / "docs" / name).read_text()
+    assert text.count("<!-- keys: ") == len(tables)
+    assert replace_tables(text, tables) == text, "run: python docs/write_tables.py"

@@ -17,6 +17,7 @@ COMMANDS = {
     "drop": "drop",
     "fit-restitution": "fit_restitution",
     "verify": "verify",
+    "bowl": "bowl",
 }
 
 

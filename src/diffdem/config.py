@@ -16,6 +16,7 @@ from pathlib import Path
 
 from diffdem.errors import InputError
 from diffdem.records import DATA_TABLE, DataSpec
+from diffdem.scenes.bowl import BOWL_TABLES, BowlConfig
 from diffdem.scenes.drop import DROP_FIELDS, DROP_TABLES, DropParams, DropSetup
 from diffdem.schema import INTEGER, NUMBER, STRING, Key, validate
 
@@ -74,18 +75,38 @@ def parse_drop_config(doc: dict, source: str = "<config>", base_dir: Path | None
                       DataSpec(**data), values["fit"], source)
 
 
-def load_drop_config(path: str | Path | None) -> DropConfig:
-    """Load a drop-test TOML; ``None`` gives the paper's test (the defaults of docs/drop.md)."""
-    if path is None:
-        return parse_drop_config({}, "<defaults>")
+def read_toml(path: str | Path) -> dict:
+    """A TOML file as a dict; InputError (naming the file) if it is missing or malformed."""
     path = Path(path)
     if not path.is_file():
         raise InputError(f"{path}: no such config file")
     try:
         with path.open("rb") as fh:
-            doc = tomllib.load(fh)
+            return tomllib.load(fh)
     except tomllib.TOMLDecodeError as err:
         raise InputError(f"{path}: not valid TOML ({err})") from None
     except (OSError, UnicodeDecodeError) as err:
         raise InputError(f"{path}: cannot read ({err})") from None
-    return parse_drop_config(doc, str(path), path.parent)
+
+
+def load_bowl_config(path: str | Path | None, overrides: dict | None = None) -> BowlConfig:
+    """Load a bowl TOML (``None``: the paper's scene); ``overrides`` = {(table, key): value}
+    (command-line options) are validated like the file's own values."""
+    doc = {} if path is None else read_toml(path)
+    source = "<defaults>" if path is None else str(path)
+    for (table, key), value in (overrides or {}).items():
+        doc.setdefault(table, {})[key] = value
+    values = validate(doc, BOWL_TABLES, source)
+    packing = values["media"].get("packing")
+    if packing is not None:
+        packing = Path(packing)
+        if not packing.is_absolute() and path is not None:
+            packing = Path(path).parent / packing
+    return BowlConfig(values, packing, source)
+
+
+def load_drop_config(path: str | Path | None) -> DropConfig:
+    """Load a drop-test TOML; ``None`` gives the paper's test (the defaults of docs/drop.md)."""
+    if path is None:
+        return parse_drop_config({}, "<defaults>")
+    return parse_drop_config(read_toml(path), str(path), Path(path).parent)

@@ -108,4 +108,5 @@ def replace_tables(text: str, tables: Tables) -> str:
     def fill(m):
         return f"{m.group(1)}\n{markdown_table(tables[m.group(2)])}\n{m.group(3)}"
 
-    return re.sub(r"(<!-- keys: (\w+) -->)\n.*?\n(<!-- /keys -->)", fill, text, flags=re.S)
+    return re.sub(r"(<!-- keys: (\w+) -->)\n(?:.*?\n)??(<!-- /keys -->)", fill, text,
+                  flags=re.S)

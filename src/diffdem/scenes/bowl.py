@@ -1,0 +1,292 @@
+"""The small-scale drag-finishing bowl: ceramic media in a steel bowl, a steel rod dragged
+through them, the force on the rod in the workpiece frame.
+
+Geometry (z up, SI; every number a key of :data:`BOWL_TABLES`): a vertical cylindrical bowl
+with a flat floor at z = 0, open at the top; a vertical solid rod with a flat bottom cap whose
+axis stands at distance ``rod.axis_distance`` from the bowl's axis, at (d, 0) at the start of
+the drag. The media (1422 spheres of mean radius 3.27 mm in the packaged packing) start at rest
+and settle under gravity for ``run.settle_time`` with the rod at rest; then the rod turns about
+the bowl's axis at omega = v / d (counter-clockwise seen from above) at full speed.
+
+Reported (:func:`workpiece_forces`): the total force of the media on the rod, in the frame of
+the rod at angle theta = omega (t - settle): F_n = F . (-sin theta, cos theta, 0) along the
+rod's velocity (negative: the media resist), F_t = F . (cos theta, sin theta, 0) (radial,
+outward positive) and F_z.
+
+A stiffness scale s multiplies both Young's moduli (s = 1 is the physical model); the default
+time step is a fraction of r_min sqrt(rho / (s E)) of the ceramic, the rule Yade's
+``PWaveTimeStep`` uses, so that the peers can run the same dt.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+
+import jax.numpy as jnp
+import numpy as np
+
+from diffdem.contact import hertz_stiffness
+from diffdem.errors import InputError, plain
+from diffdem.materials import effective_modulus, sphere_mass
+from diffdem.restitution import TENSION_VARIANTS
+from diffdem.scales import check_time_step, hertz_impact
+from diffdem.schema import INTEGER, NUMBER, STRING, Key
+from diffdem.walls import Cylinder, Moving, Plane, Rotation, SolidCylinder
+
+_POS = dict(lo=0.0, open=(True, False))
+
+#: the TOML tables of the bowl scene (keys, units, defaults, bounds: the same source as the docs)
+BOWL_TABLES = {
+    "bowl": {
+        "radius": Key(NUMBER, 0.050, "m", "inner radius of the bowl's cylindrical wall", **_POS),
+        "height": Key(NUMBER, 0.100, "m", "height of the wall above the floor (z = 0); open "
+                      "top", **_POS),
+    },
+    "rod": {
+        "radius": Key(NUMBER, 0.005, "m", "rod (workpiece) radius", **_POS),
+        "bottom": Key(NUMBER, 0.015, "m", "height of the rod's flat bottom cap above the floor",
+                      **_POS),
+        "top": Key(NUMBER, 0.115, "m", "height of the rod's top", **_POS),
+        "axis_distance": Key(NUMBER, 0.025, "m", "distance of the rod's axis from the bowl's "
+                             "axis", **_POS),
+        "speed": Key(NUMBER, 0.5, "m/s", "speed of the rod's axis during the drag", **_POS),
+    },
+    "media": {
+        "packing": Key(STRING, None, "–", "CSV of the initial packing, columns x_m, y_m, z_m, "
+                       "radius_m (relative to the TOML file)",
+                       default_text="the packaged 1422-ball packing"),
+        "count": Key(INTEGER, None, "–", "use only the first N spheres of the packing (the "
+                     "lowest first: a smaller bed)", lo=1, default_text="all"),
+    },
+    "ceramic": {
+        "youngs_modulus": Key(NUMBER, 77e9, "Pa", "media Young's modulus", **_POS),
+        "poisson_ratio": Key(NUMBER, 0.19, "–", "media Poisson ratio", lo=-1.0, hi=0.5,
+                             open=(True, True)),
+        "density": Key(NUMBER, 2656.0, "kg/m³", "media density", **_POS),
+    },
+    "steel": {
+        "youngs_modulus": Key(NUMBER, 210e9, "Pa", "bowl and rod Young's modulus", **_POS),
+        "poisson_ratio": Key(NUMBER, 0.30, "–", "bowl and rod Poisson ratio", lo=-1.0, hi=0.5,
+                             open=(True, True)),
+    },
+    "contact": {
+        "restitution_cc": Key(NUMBER, 0.86, "–", "restitution ceramic-ceramic", lo=0.0, hi=1.0,
+                              open=(True, False)),
+        "restitution_cs": Key(NUMBER, 0.68, "–", "restitution ceramic-steel (the drop fit)",
+                              lo=0.0, hi=1.0, open=(True, False)),
+        "friction_cc": Key(NUMBER, 0.34, "–", "Coulomb friction ceramic-ceramic", lo=0.0),
+        "friction_cs": Key(NUMBER, 0.28, "–", "Coulomb friction ceramic-steel", lo=0.0),
+        "tension": Key(STRING, "allow", "–", "normal-force variant (both give the requested "
+                       "restitution exactly)", choices=TENSION_VARIANTS),
+    },
+    "run": {
+        "stiffness_scale": Key(NUMBER, 0.01, "–", "factor on both Young's moduli (1: physical; "
+                               "0.01 allows a ~6x larger time step)", lo=0.0, hi=1.0,
+                               open=(True, False)),
+        "dt": Key(NUMBER, None, "s", "time step", lo=0.0, open=(True, False),
+                  default_text="`dt_fraction` r_min √(ρ/(s E)) of the ceramic"),
+        "dt_fraction": Key(NUMBER, 0.25, "–", "the default time step as a fraction of "
+                           "r_min √(ρ/(s E)) (Yade's PWaveTimeStep)", lo=0.0, hi=1.0,
+                           open=(True, False)),
+        "settle_time": Key(NUMBER, 0.25, "s", "settling under gravity with the rod at rest",
+                           lo=0.0),
+        "revolutions": Key(NUMBER, 1.25, "–", "revolutions of the rod after settling", **_POS),
+        "window_start": Key(NUMBER, 0.25, "rev", "averaging window: start, in revolutions "
+                            "after the rod starts", lo=0.0),
+        "window_end": Key(NUMBER, 1.25, "rev", "averaging window: end (at most `revolutions`)",
+                          **_POS),
+        "record_interval": Key(NUMBER, 1e-4, "s", "force records: each is the mean over this "
+                               "interval", **_POS),
+        "lowpass_hz": Key(NUMBER, 100.0, "Hz", "cutoff of the low-pass filter (4th-order "
+                          "Butterworth, zero phase) for the sensor-like standard deviation",
+                          **_POS),
+        "gravity": Key(NUMBER, 9.81, "m/s²", "gravitational acceleration (along -z)", lo=0.0),
+    },
+}
+
+PACKING_COLUMNS = ("x_m", "y_m", "z_m", "radius_m")
+ROD_WALL = 2  # walls: floor, bowl wall, rod
+
+
+@dataclass(frozen=True)
+class BowlConfig:
+    values: dict  # table -> key -> value (validated, defaults filled)
+    packing: Path | None  # None: the packaged packing
+    source: str
+
+    def __getitem__(self, table: str) -> dict:
+        return self.values[table]
+
+
+def packaged_packing() -> Path:
+    return Path(str(resources.files("diffdem") / "data" / "bowl_initial_packing.csv"))
+
+
+def read_packing(path: Path, count: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Positions (N, 3) and radii (N,) from a packing CSV; InputError naming the file, line or
+    column for anything malformed."""
+    try:
+        with open(path, newline="") as fh:
+            header = fh.readline().strip().split(",")
+            missing = [c for c in PACKING_COLUMNS if c not in header]
+            if missing:
+                raise InputError(f"{path}: missing column(s) {', '.join(missing)} (the header "
+                                 f"has: {', '.join(header)})")
+            cols = [header.index(c) for c in PACKING_COLUMNS]
+            rows = []
+            for line_no, line in enumerate(fh, start=2):
+                if not line.strip():
+                    continue
+                cells = line.strip().split(",")
+                try:
+                    rows.append([float(cells[c]) for c in cols])
+                except (ValueError, IndexError):
+                    raise InputError(f"{path}: line {line_no}: not four numbers in the columns "
+                                     f"{', '.join(PACKING_COLUMNS)}") from None
+                if not all(math.isfinite(v) for v in rows[-1]):
+                    raise InputError(f"{path}: line {line_no}: a non-finite value "
+                                     f"({', '.join(plain(v) for v in rows[-1])})")
+    except OSError as err:
+        raise InputError(f"{path}: cannot read the packing ({err.strerror})") from None
+    if not rows:
+        raise InputError(f"{path}: the packing has no spheres")
+    data = np.asarray(rows)
+    if np.any(data[:, 3] <= 0):
+        k = int(np.argmax(data[:, 3] <= 0))
+        raise InputError(f"{path}: sphere {k} has radius {plain(data[k, 3])} (must be > 0)")
+    if count is not None:
+        if count > len(data):
+            raise InputError(f"media.count = {count} exceeds the {len(data)} spheres of {path}")
+        data = data[np.argsort(data[:, 2], kind="stable")[:count]]
+    return data[:, :3], data[:, 3]
+
+
+def check_geometry(cfg: BowlConfig, x: np.ndarray, r: np.ndarray):
+    """The rod must fit in the bowl and every sphere start inside the bowl, clear of its walls
+    and of the rod (InputError naming the sphere otherwise)."""
+    bowl, rod = cfg["bowl"], cfg["rod"]
+    src = cfg.source
+    if rod["axis_distance"] + rod["radius"] >= bowl["radius"]:
+        raise InputError(f"{src}: the rod does not fit in the bowl: rod.axis_distance + "
+                         f"rod.radius = {plain(rod['axis_distance'] + rod['radius'])} m >= "
+                         f"bowl.radius = {plain(bowl['radius'])} m")
+    if rod["top"] <= rod["bottom"]:
+        raise InputError(f"{src}: rod.top ({plain(rod['top'])} m) must exceed rod.bottom "
+                         f"({plain(rod['bottom'])} m)")
+    w = cfg["run"]
+    if w["window_end"] > w["revolutions"] or w["window_start"] >= w["window_end"]:
+        raise InputError(f"{src}: the window [{plain(w['window_start'])}, "
+                         f"{plain(w['window_end'])}] rev must lie inside the "
+                         f"{plain(w['revolutions'])} revolutions run")
+    rho = np.hypot(x[:, 0], x[:, 1])
+    checks = [
+        (rho + r > bowl["radius"], "reaches through the bowl's wall"),
+        (x[:, 2] - r < 0.0, "reaches through the floor"),
+        (x[:, 2] - r > bowl["height"], "starts above the bowl's rim"),
+        ((np.hypot(x[:, 0] - rod["axis_distance"], x[:, 1]) < rod["radius"] + r)
+         & (x[:, 2] + r > rod["bottom"]), "overlaps the rod"),
+    ]
+    for bad, what in checks:
+        if bad.any():
+            k = int(np.argmax(bad))
+            raise InputError(f"{src}: sphere {k} at ({', '.join(plain(round(v, 6)) for v in x[k])})"
+                             f" m, radius {plain(r[k])} m, {what}")
+
+
+def moduli(cfg: BowlConfig) -> tuple[float, float]:
+    s = cfg["run"]["stiffness_scale"]
+    return cfg["ceramic"]["youngs_modulus"] * s, cfg["steel"]["youngs_modulus"] * s
+
+
+def default_dt(cfg: BowlConfig, r_min: float) -> float:
+    e_c, _ = moduli(cfg)
+    return cfg["run"]["dt_fraction"] * r_min * math.sqrt(cfg["ceramic"]["density"] / e_c)
+
+
+def shortest_contact(cfg: BowlConfig, r_min: float, speed: float) -> float:
+    """Undamped Hertz duration of a ceramic sphere of radius r_min hitting steel at ``speed``
+    (the stiffest, shortest contact of the scene)."""
+    e_c, e_s = moduli(cfg)
+    c = cfg["ceramic"]
+    e_eq = float(effective_modulus(e_c, c["poisson_ratio"], e_s, cfg["steel"]["poisson_ratio"]))
+    m = float(sphere_mass(r_min, c["density"]))
+    return hertz_impact(m, float(hertz_stiffness(e_eq, r_min)), speed).duration
+
+
+def time_step(cfg: BowlConfig, r: np.ndarray) -> tuple[float, float]:
+    """(dt, steps per shortest contact): the configured or default dt, refused (InputError)
+    when it resolves the stiffest contact at twice the rod speed with fewer than 10 steps."""
+    r_min = float(np.min(r))
+    dt = cfg["run"].get("dt") or default_dt(cfg, r_min)
+    speed = max(2.0 * cfg["rod"]["speed"], 0.5)
+    steps = check_time_step(dt, shortest_contact(cfg, r_min, speed), what="run.dt")
+    return dt, steps
+
+
+def build(cfg: BowlConfig, x: np.ndarray, r: np.ndarray):
+    """(Params pieces, walls, wall materials, omega) of the scene: material 0 ceramic, 1 steel."""
+    from diffdem.integrate import Params
+
+    c, s, k = cfg["ceramic"], cfg["steel"], cfg["contact"]
+    bowl, rod = cfg["bowl"], cfg["rod"]
+    e_c, e_s = moduli(cfg)
+    omega = rod["speed"] / rod["axis_distance"]
+    walls = (
+        Plane.make(),
+        Cylinder.make(bowl["radius"], lower=0.0, upper=bowl["height"], inside=True),
+        Moving(SolidCylinder.make(rod["radius"], rod["bottom"], rod["top"],
+                                  center=(rod["axis_distance"], 0.0, 0.0)),
+               Rotation.make(omega=omega, start_time=cfg["run"]["settle_time"])),
+    )
+    e = jnp.array([[k["restitution_cc"], k["restitution_cs"]],
+                   [k["restitution_cs"], k["restitution_cs"]]])
+    mu = jnp.array([[k["friction_cc"], k["friction_cs"]], [k["friction_cs"], k["friction_cs"]]])
+    params = Params(radius=jnp.asarray(r), youngs_modulus=jnp.array([e_c, e_s]),
+                    poisson_ratio=jnp.array([c["poisson_ratio"], s["poisson_ratio"]]),
+                    density=jnp.array([c["density"], math.inf]), restitution=e, friction=mu,
+                    gravity=jnp.array([0.0, 0.0, -cfg["run"]["gravity"]]), walls=walls)
+    return params, (1, 1, 1), omega
+
+
+def domain(cfg: BowlConfig, r: np.ndarray):
+    """Corners of the cell grid: the bowl plus a margin (spheres thrown out stay correct)."""
+    R, h = cfg["bowl"]["radius"], max(cfg["bowl"]["height"], cfg["rod"]["top"])
+    m = 2.0 * float(np.max(r))
+    return (-R - m, -R - m, -m), (R + m, R + m, h + m)
+
+
+def workpiece_forces(time, force, omega: float, start: float):
+    """(F_n, F_t, F_z) from lab-frame forces (T, 3) on the rod at ``time`` (T,)."""
+    theta = omega * np.maximum(np.asarray(time) - start, 0.0)
+    f = np.asarray(force)
+    fn = -np.sin(theta) * f[:, 0] + np.cos(theta) * f[:, 1]
+    ft = np.cos(theta) * f[:, 0] + np.sin(theta) * f[:, 1]
+    return fn, ft, f[:, 2]
+
+
+def census(cfg: BowlConfig, x: np.ndarray, r: np.ndarray) -> dict:
+    """Where the spheres are: in the bowl, out of it (thrown over the rim, or through its wall:
+    :func:`escaped_through_wall` tells those apart chunk by chunk), or under the floor
+    (tunnelled: a failure of the time step or the stiffness); and the settled bed height, the
+    95th percentile of the tops of the spheres in the bowl."""
+    R = cfg["bowl"]["radius"]
+    outside = np.hypot(x[:, 0], x[:, 1]) > R
+    below = x[:, 2] < -r
+    inside = ~outside & ~below
+    tops = (x[:, 2] + r)[inside]
+    return {"in_bowl": int(inside.sum()), "out_of_bowl": int((outside & ~below).sum()),
+            "under_floor": int(below.sum()),
+            "bed_height_m": float(np.percentile(tops, 95)) if tops.size else 0.0}
+
+
+def escaped_through_wall(cfg: BowlConfig, x_before: np.ndarray, x_after: np.ndarray):
+    """Spheres that went from inside the bowl to outside it between two states while staying
+    below the rim (they cannot have gone over it): tunnelled through the wall."""
+    R, h = cfg["bowl"]["radius"], cfg["bowl"]["height"]
+    was_in = np.hypot(x_before[:, 0], x_before[:, 1]) <= R
+    now_out = np.hypot(x_after[:, 0], x_after[:, 1]) > R
+    low = (x_before[:, 2] < h) & (x_after[:, 2] < h)
+    return np.flatnonzero(was_in & now_out & low)

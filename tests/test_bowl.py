@@ -1,0 +1,116 @@
+"""The drag-finishing bowl, small: settles to rest under its own weight, the rod is resisted,
+a killed run resumes to the same result, and bad input is one line with exit code 2."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from diffdem.cli import main
+from diffdem.commands.bowl import analyse, run_scene
+from diffdem.config import load_bowl_config
+from diffdem.scenes import bowl
+
+SMALL = {("media", "count"): 150, ("rod", "bottom"): 0.004, ("run", "settle_time"): 0.02,
+         ("run", "revolutions"): 0.08, ("run", "window_start"): 0.02,
+         ("run", "window_end"): 0.08}
+
+
+@pytest.fixture(scope="module")
+def small():
+    cfg = load_bowl_config(None, SMALL)
+    res = run_scene(cfg)
+    return cfg, res, analyse(cfg, res)
+
+
+def test_momentum_balance_of_the_media_closes_and_the_rod_is_resisted(small):
+    """The media's momentum changes only by the walls' forces and gravity (pair forces cancel):
+    P(t2) - P(t1) = -sum(wall forces) dt - M g dt. The leapfrog satisfies it exactly, so it
+    checks the recorded wall forces (every contact counted once, with the right sign)."""
+    cfg, res, out = small
+    rec, dt = res["records"], res["dt"] * res["record_every"]
+    mass = 4 / 3 * math.pi * res["r"] ** 3 * cfg["ceramic"]["density"]
+    momentum = np.einsum("i,tij->tj", mass, rec.velocity)
+    impulse = -np.cumsum(rec.wall_force_mean.sum(axis=1), axis=0) * dt
+    impulse[:, 2] -= mass.sum() * 9.81 * dt * np.arange(1, len(rec.time) + 1)
+    scale = mass.sum() * 9.81 * rec.time[-1]
+    np.testing.assert_allclose(momentum - momentum[0], impulse - impulse[0], rtol=0,
+                               atol=1e-9 * scale)
+    # dragging: the media push against the rod's motion
+    assert out["F_n_mean_N"] < 0 and out["F_n_sem_N"] < abs(out["F_n_mean_N"])
+    assert out["F_n_std_lowpass_N"] < out["F_n_std_N"]
+    assert out["in_bowl"] == 150 and out["under_floor"] == 0 and out["through_wall"] == 0
+    assert 0.005 < out["bed_height_m"] < 0.03
+
+
+def test_workpiece_frame_follows_the_rod():
+    omega, t = 20.0, np.array([0.0, 0.25, 0.25 + math.pi / 40])  # rod at 0 and 90 degrees
+    f = np.array([[0.0, -1.0, 0.5], [0.0, -1.0, 0.5], [1.0, 0.0, 0.0]])
+    fn, ft, fz = bowl.workpiece_forces(t, f, omega, start=0.25)
+    # at theta = 0 the rod moves along +y; at 90 degrees along -x, radial is +y
+    np.testing.assert_allclose(fn, [-1.0, -1.0, -1.0], atol=1e-12)
+    np.testing.assert_allclose(ft, [0.0, 0.0, 0.0], atol=1e-12)
+    np.testing.assert_allclose(fz, [0.5, 0.5, 0.0])
+
+
+def test_a_killed_run_resumes_to_the_uninterrupted_result(small, tmp_path):
+    cfg, res, _ = small
+    resume = tmp_path / "run.h5.resume"
+    with pytest.raises(KeyboardInterrupt):
+        run_scene(cfg, resume_file=resume, stop_after=2)
+    assert resume.is_file()
+    again = run_scene(cfg, resume_file=resume)
+    for field in ("time", "wall_force_mean", "position"):
+        np.testing.assert_array_equal(getattr(again["records"], field),
+                                      getattr(res["records"], field))
+
+
+def test_command_writes_json_and_hdf5(tmp_path, capsys):
+    import h5py
+
+    cfg = tmp_path / "small.toml"
+    cfg.write_text("[media]\ncount = 150\n[rod]\nbottom = 0.004\n[run]\nsettle_time = 0.02\n"
+                   "revolutions = 0.08\nwindow_start = 0.02\nwindow_end = 0.08\n")
+    out = tmp_path / "out" / "run.h5"
+    assert main(["bowl", str(cfg), "--json", "--quiet", "--out", str(out)]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    for key in ("F_n_mean_N", "F_n_sem_N", "F_n_std_N", "F_t_mean_N", "F_z_mean_N",
+                "bed_height_m", "steps", "dt_s", "wall_time_s", "particle_steps_per_s"):
+        assert key in doc
+    with h5py.File(out) as fh:
+        assert fh["force/F_n_N"].shape == fh["force/time_s"].shape
+        assert fh["parameters"].attrs["run.stiffness_scale"] == 0.01
+        assert json.loads(fh.attrs["summary_json"])["F_n_mean_N"] == doc["F_n_mean_N"]
+    assert out.with_suffix(".png").is_file() and not (out.parent / "run.h5.resume").exists()
+
+
+def _packing(tmp_path, rows, header="x_m,y_m,z_m,radius_m"):
+    p = tmp_path / "pack.csv"
+    p.write_text(header + "\n" + "\n".join(rows) + "\n")
+    return p
+
+
+@pytest.mark.parametrize("toml, packing, argv, needle", [
+    ("", None, ["--stiffness-scale", "0"], "run.stiffness_scale must be > 0 and <= 1, got 0"),
+    ("", None, ["--dt", "1e-4"], "run.dt"),
+    ("[rod]\naxis_distance = 0.047\n", None, [], "the rod does not fit in the bowl"),
+    ("[bowl]\ncolour = 1\n", None, [], "bowl.colour is not a known key"),
+    ("", ["0,0,0.01"], [], "missing column(s) radius_m"),
+    ("", ["0,0,nan,0.003"], [], "line 2: a non-finite value"),
+    ("", ["0.049,0,0.01,0.003"], [], "sphere 0 at (0.049, 0.0, 0.01) m, radius 0.003 m, "
+                                     "reaches through the bowl's wall"),
+    ("", ["-0.02,0,0.001,0.003"], [], "reaches through the floor"),
+])
+def test_bad_input_is_one_line_and_exit_2(tmp_path, capsys, toml, packing, argv, needle):
+    cfg = tmp_path / "bad.toml"
+    if packing is not None:
+        header = "x_m,y_m,z_m" if "missing" in needle else "x_m,y_m,z_m,radius_m"
+        _packing(tmp_path, packing, header)
+        toml += '[media]\npacking = "pack.csv"\n'
+    cfg.write_text(toml)
+    out = tmp_path / "o" / "run.h5"
+    assert main(["bowl", str(cfg), "--quiet", "--out", str(out), *argv]) == 2
+    err = capsys.readouterr().err
+    assert needle in err and len(err.strip().splitlines()) == 1, err
+    assert not out.exists()
