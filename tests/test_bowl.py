@@ -20,7 +20,7 @@ SMALL = {("media", "count"): 150, ("rod", "bottom"): 0.004, ("run", "settle_time
 @pytest.fixture(scope="module")
 def small():
     cfg = load_bowl_config(None, SMALL)
-    res = run_scene(cfg)
+    res = run_scene(cfg, particles=True)
     return cfg, res, analyse(cfg, res)
 
 
@@ -58,9 +58,9 @@ def test_a_killed_run_resumes_to_the_uninterrupted_result(small, tmp_path):
     cfg, res, _ = small
     resume = tmp_path / "run.h5.resume"
     with pytest.raises(KeyboardInterrupt):
-        run_scene(cfg, resume_file=resume, stop_after=2)
+        run_scene(cfg, resume_file=resume, stop_after=2, particles=True)
     assert resume.is_file()
-    again = run_scene(cfg, resume_file=resume)
+    again = run_scene(cfg, resume_file=resume, particles=True)
     for field in ("time", "wall_force_mean", "position"):
         np.testing.assert_array_equal(getattr(again["records"], field),
                                       getattr(res["records"], field))

@@ -74,10 +74,12 @@ def engine_step(state: State, nbrs: nb.Neighbors, params: Params, layout: Layout
 
 def rollout(state: State, nbrs: nb.Neighbors, params: Params, layout: Layout, model: Model,
             spec: nb.NeighborSpec, n_records: int, record_every: int = 1,
-            checkpoint: bool = True):
+            checkpoint: bool = True, particles: bool = True):
     """``n_records * record_every`` steps in one scan (differentiable; jit with static model,
     spec, n_records, record_every). Check ``did_overflow(nbrs)`` on the result before trusting
-    it. With ``checkpoint`` each record segment is rematerialised in reverse mode."""
+    it. With ``checkpoint`` each record segment is rematerialised in reverse mode. With
+    ``particles=False`` the records keep the walls' forces only (positions, velocities and
+    spins are (0, 3) per record): a long run then stores kilobytes, not gigabytes."""
 
     def segment(carry, _):
         def body(c, _):
@@ -86,8 +88,10 @@ def rollout(state: State, nbrs: nb.Neighbors, params: Params, layout: Layout, mo
             return (s, n), (f.wall_force, f.wall_torque)
 
         (s, n), (wf, wt) = jax.lax.scan(body, carry, None, length=record_every)
-        rec = Record(s.time, s.position, s.velocity, s.spin, wf[-1], jnp.mean(wf, 0), wt[-1],
-                     jnp.mean(wt, 0), n.builds)
+        x, v, w = ((s.position, s.velocity, s.spin) if particles
+                   else (jnp.zeros((0, 3)),) * 3)
+        rec = Record(s.time, x, v, w, wf[-1], jnp.mean(wf, 0), wt[-1], jnp.mean(wt, 0),
+                     n.builds)
         return (s, n), rec
 
     seg = jax.checkpoint(segment) if checkpoint else segment
@@ -96,7 +100,7 @@ def rollout(state: State, nbrs: nb.Neighbors, params: Params, layout: Layout, mo
 
 
 _chunk = jax.jit(rollout, static_argnames=("model", "spec", "n_records", "record_every",
-                                           "checkpoint"))
+                                           "checkpoint", "particles"))
 
 
 def check_initial(state: State, params: Params, nbrs: nb.Neighbors,
@@ -167,7 +171,8 @@ class Progress(NamedTuple):
 def simulate(sim: Simulation, params: Params, n_records: int, record_every: int = 1,
              chunk_records: int | None = None, progress=None, on_chunk=None,
              grow_factor: float = 1.5, max_redo: int = 8, max_pair_capacity: int | None = None,
-             state: State | None = None, nbrs: nb.Neighbors | None = None):
+             state: State | None = None, nbrs: nb.Neighbors | None = None,
+             particles: bool = True):
     """Run ``n_records * record_every`` steps in chunks of ``chunk_records`` records.
 
     After each chunk: overflow -> grow capacities and redo the chunk from its start (at most
@@ -193,7 +198,7 @@ def simulate(sim: Simulation, params: Params, n_records: int, record_every: int 
             redone += 1
         for attempt in range(max_redo + 1):
             s1, n1, rec = _chunk(state, nbrs, params, sim.layout, sim.model, spec, m,
-                                 record_every, False)
+                                 record_every, False, particles)
             if not nb.did_overflow(n1):
                 break
             if attempt == max_redo:

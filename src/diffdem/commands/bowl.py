@@ -69,10 +69,12 @@ def _save(path: Path, payload: dict):
     tmp.replace(path)
 
 
-def run_scene(cfg, *, progress=None, resume_file: Path | None = None, stop_after=None):
+def run_scene(cfg, *, progress=None, resume_file: Path | None = None, stop_after=None,
+              particles: bool = False):
     """Settle and drag; returns a dict of the records (numpy), the final state and the run's
     facts. ``resume_file``: saved after every chunk and continued from when it matches this
-    run; ``stop_after`` (chunks, for tests) interrupts the run as a kill would."""
+    run; ``stop_after`` (chunks, for tests) interrupts the run as a kill would; ``particles``
+    also records every sphere's position, velocity and spin at every record."""
     import jax
 
     from diffdem import engine
@@ -108,7 +110,7 @@ def run_scene(cfg, *, progress=None, resume_file: Path | None = None, stop_after
         m = min(chunk, n_records - done)
         before = np.asarray((state if state is not None else sim.state).position)
         state, nbrs, rec, sim = engine.simulate(sim, params, m, record_every, state=state,
-                                                nbrs=nbrs)
+                                                nbrs=nbrs, particles=particles)
         after = np.asarray(state.position)
         tunnelled |= set(bowl.escaped_through_wall(cfg, before, after).tolist())
         parts.append(rec)
