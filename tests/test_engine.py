@@ -46,7 +46,7 @@ def test_chunking_and_restart_do_not_change_the_result():
 
     s2, n2, r2, _ = engine.simulate(sim, params, 12, 50, chunk_records=4, on_chunk=save)
     assert int(n1.builds) > 3
-    np.testing.assert_array_equal(s2.position, s1.position)
+    np.testing.assert_array_equal(np.asarray(s2.position), np.asarray(s1.position))
     # (a chunk that overflowed may have been regrown to another capacity: compare by pair)
     def springs(s, n):
         i, j = np.asarray(n.pair_i), np.asarray(n.pair_j)
@@ -58,7 +58,7 @@ def test_chunking_and_restart_do_not_change_the_result():
     # restart from the state saved after the first chunk (4 records)
     s3, _, r3, _ = engine.simulate(saved["sim"], params, 8, 50, chunk_records=4,
                                    state=saved["state"], nbrs=saved["nbrs"])
-    np.testing.assert_array_equal(s3.position, s1.position)
+    np.testing.assert_array_equal(np.asarray(s3.position), np.asarray(s1.position))
     np.testing.assert_array_equal(r3.wall_torque, r1.wall_torque[4:])
 
 
