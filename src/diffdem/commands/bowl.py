@@ -155,17 +155,17 @@ def analyse(cfg, res) -> dict:
         raise InputError(f"the averaging window holds {int(win.sum())} force records; lengthen "
                          "run.revolutions or shorten run.record_interval")
     rate = 1.0 / (res["dt"] * res["record_every"])
-    out = {}
+    out, sems = {}, {}
     for name, series in (("F_n", fn), ("F_t", ft), ("F_z", fz)):
         w = series[win]
-        sem = block_sem(w)
+        sem = sems[name] = block_sem(w)
         cut = min(run["lowpass_hz"], 0.45 * rate)
         out.update({f"{name}_mean_N": float(w.mean()), f"{name}_std_N": float(w.std(ddof=1)),
                     f"{name}_std_lowpass_N": float(lowpass(series, rate, cut)[win].std(ddof=1)),
                     f"{name}_sem_N": sem.sem, f"{name}_sem_converged": sem.converged})
     out["sem_blocks"] = {"method": "block averaging (Flyvbjerg-Petersen): blocks doubled from "
                          "one record while at least 8 remain; the largest estimate",
-                         "block_length_records": block_sem(fn[win]).block_length}
+                         "block_length_records": sems["F_n"].block_length}
     out["window_s"] = [lo, hi]
     out["lowpass_hz"] = min(run["lowpass_hz"], 0.45 * rate)
     census = bowl.census(cfg, np.asarray(res["state"].position), res["r"])
