@@ -114,3 +114,41 @@ def test_bad_input_is_one_line_and_exit_2(tmp_path, capsys, toml, packing, argv,
     err = capsys.readouterr().err
     assert needle in err and len(err.strip().splitlines()) == 1, err
     assert not out.exists()
+
+
+def _one_step_wall_forces(model_name, x, r):
+    from diffdem import engine
+    from diffdem.integrate import Model
+
+    cfg = load_bowl_config(None, {("walls", "model"): model_name})
+    params, wall_material, _, rod_wall = bowl.build(cfg, x, r)
+    sim = engine.setup(x, params, np.zeros(len(x), int), list(wall_material),
+                       Model(dt=1e-7), domain=bowl.domain(cfg, r), overlap_tolerance=0.05)
+    _, _, rec, _ = engine.simulate(sim, params, 1, 1)
+    return rec.wall_force[0], rod_wall
+
+
+def test_facet_walls_give_the_analytic_forces_on_flat_faces():
+    """A sphere pressed into the floor and one into the rod's bottom cap: both surfaces are flat
+    in either wall model, so the forces agree to round-off (the facets' assembly, listing and
+    feature rules add nothing, lose nothing)."""
+    r = np.array([3.2e-3, 3.2e-3])
+    x = np.array([[-0.02, 0.01, 3.2e-3 - 2e-5],  # 20 um into the floor
+                  [0.0252, 0.0003, 0.015 - 3.2e-3 + 1e-5]])  # 10 um into the rod's bottom cap
+    analytic, rod_a = _one_step_wall_forces("analytic", x, r)
+    facets, rod_f = _one_step_wall_forces("facets", x, r)
+    assert rod_a == rod_f == 2
+    np.testing.assert_allclose(facets[0], analytic[0], rtol=1e-9, atol=1e-12)  # floor
+    np.testing.assert_allclose(facets[rod_f], analytic[rod_a], rtol=1e-9, atol=1e-12)  # rod
+    assert analytic[0][2] < -1.0 and analytic[rod_a][2] > 0.1  # pushed down / up
+
+
+@pytest.mark.slow  # ~3 min: facet contacts are ~20x slower than analytic ones (not yet profiled)
+def test_facet_bowl_matches_the_analytic_bowl_within_the_statistics(small):
+    cfg, _, out = small
+    facets = load_bowl_config(None, {**SMALL, ("walls", "model"): "facets"})
+    res = run_scene(facets)
+    got = analyse(facets, res)
+    assert got["in_bowl"] == 150 and got["under_floor"] == 0 and got["through_wall"] == 0
+    assert abs(got["F_n_mean_N"] - out["F_n_mean_N"]) < 3 * np.hypot(got["F_n_sem_N"],
+                                                                     out["F_n_sem_N"])

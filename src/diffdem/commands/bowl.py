@@ -20,7 +20,8 @@ HELP = ("simulate the drag-finishing bowl and report the force on the rod; with 
 #: command-line option -> (table, key) of the config it overrides
 OVERRIDES = {"stiffness_scale": ("run", "stiffness_scale"), "revolutions": ("run", "revolutions"),
              "settle_time": ("run", "settle_time"), "dt": ("run", "dt"),
-             "rod_speed": ("rod", "speed"), "particles": ("media", "count")}
+             "rod_speed": ("rod", "speed"), "particles": ("media", "count"),
+             "walls": ("walls", "model")}
 #: simulated seconds per chunk: progress, overflow check and a resumable save after each
 CHUNK_SECONDS = 0.005
 
@@ -33,6 +34,8 @@ def add_arguments(p):
     p.add_argument("--settle-time", type=float, metavar="T", help="settling time (s)")
     p.add_argument("--dt", type=float, metavar="DT", help="time step (s)")
     p.add_argument("--rod-speed", type=float, metavar="V", help="speed of the rod's axis (m/s)")
+    p.add_argument("--walls", choices=("analytic", "facets"),
+                   help="bowl and rod as analytic surfaces or as triangle facets (walls.model)")
     p.add_argument("--particles", type=int, metavar="N",
                    help="use the lowest N spheres of the packing (media.count)")
     p.add_argument("--out", metavar="FILE.h5", help="write the force series, parameters, "
@@ -84,7 +87,7 @@ def run_scene(cfg, *, progress=None, resume_file: Path | None = None, stop_after
     x, r = bowl.read_packing(cfg.packing or bowl.packaged_packing(), cfg["media"].get("count"))
     bowl.check_geometry(cfg, x, r)
     dt, steps_per_contact = bowl.time_step(cfg, r)
-    params, wall_material, omega = bowl.build(cfg, x, r)
+    params, wall_material, omega, rod_wall = bowl.build(cfg, x, r)
     run = cfg["run"]
     t_end = run["settle_time"] + run["revolutions"] * 2 * math.pi / omega
     record_every = max(1, round(run["record_interval"] / dt))
@@ -134,7 +137,7 @@ def run_scene(cfg, *, progress=None, resume_file: Path | None = None, stop_after
     return {"records": recs, "state": state, "x": x, "r": r, "dt": dt, "omega": omega,
             "steps": n_records * record_every, "record_every": record_every,
             "steps_per_contact": steps_per_contact, "tunnelled": sorted(tunnelled),
-            "wall_material": wall_material}
+            "wall_material": wall_material, "rod_wall": rod_wall}
 
 
 def analyse(cfg, res) -> dict:
@@ -145,7 +148,7 @@ def analyse(cfg, res) -> dict:
 
     rec, run = res["records"], cfg["run"]
     t = rec.time - 0.5 * res["dt"] * res["record_every"]  # mid-interval of each mean
-    fn, ft, fz = bowl.workpiece_forces(t, rec.wall_force_mean[:, bowl.ROD_WALL], res["omega"],
+    fn, ft, fz = bowl.workpiece_forces(t, rec.wall_force_mean[:, res["rod_wall"]], res["omega"],
                                        run["settle_time"])
     period = 2 * math.pi / res["omega"]
     lo = run["settle_time"] + run["window_start"] * period
@@ -185,7 +188,7 @@ def _write_h5(path: Path, cfg, res, summary: dict, series: dict):
         g = fh.create_group("force")
         for k, v in series.items():
             g.create_dataset(k, data=np.asarray(v))
-        g.create_dataset("lab_N", data=res["records"].wall_force_mean[:, 2])
+        g.create_dataset("lab_N", data=res["records"].wall_force_mean[:, res["rod_wall"]])
         p = fh.create_group("parameters")
         for table, keys in cfg.values.items():
             for k, v in keys.items():
@@ -248,7 +251,8 @@ def run(args) -> int:
     summary = analyse(cfg, res)
     series = summary.pop("series")
     n = len(res["r"])
-    summary.update({"config": cfg.source, "particles": n, "steps": res["steps"],
+    summary.update({"config": cfg.source, "walls": cfg["walls"]["model"], "particles": n,
+                    "steps": res["steps"],
                     "dt_s": res["dt"], "steps_per_contact": res["steps_per_contact"],
                     "stiffness_scale": cfg["run"]["stiffness_scale"],
                     "rod_speed_m_s": cfg["rod"]["speed"], "wall_time_s": wall,

@@ -105,10 +105,17 @@ BOWL_TABLES = {
                           **_POS),
         "gravity": Key(NUMBER, 9.81, "m/s²", "gravitational acceleration (along -z)", lo=0.0),
     },
+    "walls": {
+        "model": Key(STRING, "analytic", "–", "`\"analytic\"`: floor plane, concave cylinder, "
+                     "solid rod with a rounded rim; `\"facets\"`: the same surfaces as "
+                     "triangles (flat facets: R_eq = r on every face)",
+                     choices=("analytic", "facets")),
+        "segments": Key(INTEGER, 96, "–", "facets around a circle; the flats lie inside it by at "
+                        "most R (1 - cos(π/segments))", lo=8),
+    },
 }
 
 PACKING_COLUMNS = ("x_m", "y_m", "z_m", "radius_m")
-ROD_WALL = 2  # walls: floor, bowl wall, rod
 
 
 @dataclass(frozen=True)
@@ -226,21 +233,41 @@ def time_step(cfg: BowlConfig, r: np.ndarray) -> tuple[float, float]:
     return dt, steps
 
 
+def walls_of(cfg: BowlConfig, r_min: float):
+    """(walls, index of the rod): analytic floor, bowl wall and rod, or the bowl (floor and
+    wall, one mesh) and the rod as facets, in rings about one sphere radius ``r_min`` high."""
+    from diffdem.mesh import cylinder_mesh, rectangle
+
+    bowl, rod = cfg["bowl"], cfg["rod"]
+    turn = Rotation.make(omega=rod["speed"] / rod["axis_distance"],
+                         start_time=cfg["run"]["settle_time"])
+    centre = (rod["axis_distance"], 0.0, 0.0)
+    if cfg["walls"]["model"] == "facets":
+        n = cfg["walls"]["segments"]
+        rings = max(1, round(bowl["height"] / r_min))
+        rod_rings = max(1, round((rod["top"] - rod["bottom"]) / r_min))
+        # the floor as a square grid of sphere-sized cells (a fan from the centre would make
+        # triangles as long as the radius, each binned into a whole row of cells)
+        R = bowl["radius"]
+        cells = max(1, round(2 * R / r_min))
+        return (rectangle((-R, -R), (R, R), cells, cells),
+                cylinder_mesh(R, 0.0, bowl["height"], n, rings, inside=True),
+                Moving(cylinder_mesh(rod["radius"], rod["bottom"], rod["top"], n, rod_rings,
+                                     inside=False, cap_lower=True, center=centre), turn)), 2
+    return (Plane.make(),
+            Cylinder.make(bowl["radius"], lower=0.0, upper=bowl["height"], inside=True),
+            Moving(SolidCylinder.make(rod["radius"], rod["bottom"], rod["top"], center=centre),
+                   turn)), 2
+
+
 def build(cfg: BowlConfig, x: np.ndarray, r: np.ndarray):
-    """(Params pieces, walls, wall materials, omega) of the scene: material 0 ceramic, 1 steel."""
+    """(Params, wall materials, omega, index of the rod wall): material 0 ceramic, 1 steel."""
     from diffdem.integrate import Params
 
     c, s, k = cfg["ceramic"], cfg["steel"], cfg["contact"]
-    bowl, rod = cfg["bowl"], cfg["rod"]
     e_c, e_s = moduli(cfg)
-    omega = rod["speed"] / rod["axis_distance"]
-    walls = (
-        Plane.make(),
-        Cylinder.make(bowl["radius"], lower=0.0, upper=bowl["height"], inside=True),
-        Moving(SolidCylinder.make(rod["radius"], rod["bottom"], rod["top"],
-                                  center=(rod["axis_distance"], 0.0, 0.0)),
-               Rotation.make(omega=omega, start_time=cfg["run"]["settle_time"])),
-    )
+    omega = cfg["rod"]["speed"] / cfg["rod"]["axis_distance"]
+    walls, rod_wall = walls_of(cfg, float(np.min(r)))
     e = jnp.array([[k["restitution_cc"], k["restitution_cs"]],
                    [k["restitution_cs"], k["restitution_cs"]]])
     mu = jnp.array([[k["friction_cc"], k["friction_cs"]], [k["friction_cs"], k["friction_cs"]]])
@@ -248,7 +275,7 @@ def build(cfg: BowlConfig, x: np.ndarray, r: np.ndarray):
                     poisson_ratio=jnp.array([c["poisson_ratio"], s["poisson_ratio"]]),
                     density=jnp.array([c["density"], math.inf]), restitution=e, friction=mu,
                     gravity=jnp.array([0.0, 0.0, -cfg["run"]["gravity"]]), walls=walls)
-    return params, (1, 1, 1), omega
+    return params, (1,) * len(walls), omega, rod_wall
 
 
 def domain(cfg: BowlConfig, r: np.ndarray):
