@@ -1,0 +1,95 @@
+"""The bowl validation runs: the paper's scene (and other rod speeds) through diffdem's own path.
+
+Usage:
+    python calibration/bowl/run.py                 # the paper's scene (stiffness x0.01, 0.5 m/s)
+    python calibration/bowl/run.py --speeds 0.25 0.5 1.0 --revolutions 1.25
+
+Each case runs `diffdem bowl`'s library path (diffdem.commands.bowl.run_scene / analyse) with a
+resume file in runs/, so a killed study continues where it stopped; results.json and
+summary.md (written here, never by hand) hold every case with the machine, versions and
+command, and F_n_<case>.png its force trace. What the measurement and the peers give is
+compared in summary.md only as far as this script measured it: the peers' runs belong to
+benchmarks/peers/ (not built yet).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+MEASURED = (-2.59, 0.66)  # N, mean and std of the measured normal force (Uhlmann et al. 2015)
+PAPER_DEM = (-1.99, 0.63)  # N, the paper's Yade model
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--speeds", type=float, nargs="+", default=[0.5], help="rod speeds (m/s)")
+    ap.add_argument("--stiffness-scale", type=float, default=0.01)
+    ap.add_argument("--revolutions", type=float, default=1.25)
+    args = ap.parse_args(argv)
+
+    from diffdem.commands.bowl import _plot, analyse, run_scene
+    from diffdem.config import load_bowl_config
+    from diffdem.provenance import provenance
+
+    runs = HERE / "runs"
+    runs.mkdir(exist_ok=True)
+    out_path = HERE / "results.json"
+    results = json.loads(out_path.read_text()) if out_path.is_file() else {"cases": {}}
+    for v in args.speeds:
+        name = f"s{args.stiffness_scale:g}_v{v:g}_rev{args.revolutions:g}"
+        cfg = load_bowl_config(None, {("run", "stiffness_scale"): args.stiffness_scale,
+                                      ("rod", "speed"): v,
+                                      ("run", "revolutions"): args.revolutions,
+                                      ("run", "window_end"): args.revolutions})
+        t0 = time.perf_counter()
+        res = run_scene(cfg, resume_file=runs / f"{name}.resume")
+        wall = time.perf_counter() - t0
+        summary = analyse(cfg, res)
+        series = summary.pop("series")
+        n = len(res["r"])
+        summary.update({"particles": n, "steps": res["steps"], "dt_s": res["dt"],
+                        "rod_speed_m_s": v, "stiffness_scale": args.stiffness_scale,
+                        "wall_time_s": wall, "particle_steps_per_s": n * res["steps"] / wall,
+                        "note": "wall time of this invocation (a resumed case counts only "
+                                "its last part)"})
+        _plot(HERE / f"F_n_{name}.png", series, summary)
+        (runs / f"{name}.resume").unlink(missing_ok=True)
+        results["cases"][name] = summary
+        results["provenance"] = provenance(argv if argv is not None else sys.argv)
+        out_path.write_text(json.dumps(results, indent=2))
+        print(f"{name}: F_n = {summary['F_n_mean_N']:.3f} +/- {summary['F_n_sem_N']:.3f} N "
+              f"({wall:.0f} s)", flush=True)
+    write_summary(results)
+
+
+def write_summary(results: dict):
+    prov = results["provenance"]
+    lines = ["# Bowl validation runs (written by calibration/bowl/run.py; do not edit)", "",
+             f"- command: `{prov['command']}`", f"- date (UTC): {prov['utc']}",
+             f"- machine: {prov['machine']['platform']}, {prov['machine']['cpu']}, "
+             f"{prov['machine']['cpu_count']} CPUs, jax {prov['versions']['jax']}", "",
+             f"Measured (Uhlmann et al. 2015): F_n = {MEASURED[0]} N ± {MEASURED[1]} N (std); "
+             f"the paper's Yade model: {PAPER_DEM[0]} N ± {PAPER_DEM[1]} N.", "",
+             "| case | F_n mean [N] | SE (block) | SE levelled off | std raw / low-pass [N] | "
+             "F_t [N] | F_z [N] | bed [mm] | lost spheres | particle-steps/s |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    for name, c in results["cases"].items():
+        lost = c["out_of_bowl"] + c["under_floor"] + c["through_wall"]
+        lines.append(
+            f"| {name} | {c['F_n_mean_N']:.3f} | {c['F_n_sem_N']:.3f} | "
+            f"{'yes' if c['F_n_sem_converged'] else 'no'} | {c['F_n_std_N']:.2f} / "
+            f"{c['F_n_std_lowpass_N']:.2f} | {c['F_t_mean_N']:.3f} | {c['F_z_mean_N']:.3f} | "
+            f"{1e3 * c['bed_height_m']:.1f} | {lost} | {c['particle_steps_per_s']:.3g} |")
+    lines += ["", "The standard error is by block averaging (diffdem.statistics.block_sem); "
+              "where it had not levelled off the window is short against the force's "
+              "correlation time and the error is a lower bound."]
+    (HERE / "summary.md").write_text("\n".join(lines) + "\n")
+
+
+if __name__ == "__main__":
+    main()
