@@ -52,3 +52,9 @@ def test_docs_key_tables_are_written_from_the_declarations(name, tables):
     text = (ROOT / "docs" / name).read_text()
     assert text.count("<!-- keys: ") == len(tables)
     assert replace_tables(text, tables) == text, "run: python docs/write_tables.py"
+
+
+def test_an_unknown_key_names_the_page_that_lists_the_keys():
+    with pytest.raises(InputError, match=r"ball.colour is not a known key .*: docs/drop.md"):
+        parse_drop_config({"ball": {"colour": 1}}, "x.toml")
+

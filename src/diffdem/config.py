@@ -58,7 +58,7 @@ class DropConfig:
 def parse_drop_config(doc: dict, source: str = "<config>", base_dir: Path | None = None,
                       ) -> DropConfig:
     """Validate a parsed TOML document against :data:`TABLES`."""
-    values = validate(doc, TABLES, source)
+    values = validate(doc, TABLES, source, docs="docs/drop.md")
     params = DropParams(**{f: values[t][k] for (t, k), f in DROP_FIELDS.items()})
     tension = values["contact"]["tension"]
     try:
@@ -96,7 +96,7 @@ def load_bowl_config(path: str | Path | None, overrides: dict | None = None) -> 
     source = "<defaults>" if path is None else str(path)
     for (table, key), value in (overrides or {}).items():
         doc.setdefault(table, {})[key] = value
-    values = validate(doc, BOWL_TABLES, source)
+    values = validate(doc, BOWL_TABLES, source, docs="docs/bowl.md")
     packing = values["media"].get("packing")
     if packing is not None:
         packing = Path(packing)

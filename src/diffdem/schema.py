@@ -65,19 +65,21 @@ def check(value, key: Key, where: str):
     return value
 
 
-def validate(doc: Mapping, tables: Tables, source: str) -> dict[str, dict]:
+def validate(doc: Mapping, tables: Tables, source: str, docs: str = "") -> dict[str, dict]:
     """Check a parsed TOML document against ``tables``; every table in the result, with the
     given values and the defaults of the keys not given (optional keys without a default are
-    left out)."""
+    left out). ``docs`` names the page that documents the keys (said with unknown ones)."""
+    see = f"; every key: {docs}" if docs else ""
     for table, body in doc.items():
         if table not in tables:
-            raise InputError(f"{source}: unknown table [{table}] (known: {', '.join(tables)})")
+            raise InputError(f"{source}: unknown table [{table}] (known: {', '.join(tables)}"
+                             f"{see})")
         if not isinstance(body, dict):
             raise InputError(f"{source}: '{table}' must be a table [{table}]")
         for k in body:
             if k not in tables[table]:
                 raise InputError(f"{source}: {table}.{k} is not a known key (known in "
-                                 f"[{table}]: {', '.join(tables[table])})")
+                                 f"[{table}]: {', '.join(tables[table])}{see})")
     out = {}
     for table, keys in tables.items():
         body = doc.get(table, {})
