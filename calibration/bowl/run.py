@@ -59,8 +59,9 @@ def main(argv=None):
                                 "its last part)"})
         _plot(HERE / f"F_n_{name}.png", series, summary)
         (runs / f"{name}.resume").unlink(missing_ok=True)
+        summary["provenance"] = provenance(argv if argv is not None else sys.argv)
         results["cases"][name] = summary
-        results["provenance"] = provenance(argv if argv is not None else sys.argv)
+        results["provenance"] = summary["provenance"]  # of the last invocation
         out_path.write_text(json.dumps(results, indent=2))
         print(f"{name}: F_n = {summary['F_n_mean_N']:.3f} +/- {summary['F_n_sem_N']:.3f} N "
               f"({wall:.0f} s)", flush=True)
@@ -68,11 +69,13 @@ def main(argv=None):
 
 
 def write_summary(results: dict):
-    prov = results["provenance"]
-    lines = ["# Bowl validation runs (written by calibration/bowl/run.py; do not edit)", "",
-             f"- command: `{prov['command']}`", f"- date (UTC): {prov['utc']}",
-             f"- machine: {prov['machine']['platform']}, {prov['machine']['cpu']}, "
-             f"{prov['machine']['cpu_count']} CPUs, jax {prov['versions']['jax']}", "",
+    lines = ["# Bowl validation runs (written by calibration/bowl/run.py; do not edit)", ""]
+    for name, c in results["cases"].items():
+        prov = c.get("provenance", results["provenance"])
+        lines.append(f"- {name}: `{prov['command']}`, {prov['utc']}, "
+                     f"{prov['machine']['platform']}, {prov['machine']['cpu']}, "
+                     f"{prov['machine']['cpu_count']} CPUs, jax {prov['versions']['jax']}")
+    lines += ["",
              f"Measured (Uhlmann et al. 2015): F_n = {MEASURED[0]} N ± {MEASURED[1]} N (std); "
              f"the paper's Yade model: {PAPER_DEM[0]} N ± {PAPER_DEM[1]} N.", "",
              "| case | F_n mean [N] | SE (block) | SE levelled off | std raw / low-pass [N] | "
@@ -87,7 +90,19 @@ def write_summary(results: dict):
             f"{1e3 * c['bed_height_m']:.1f} | {lost} | {c['particle_steps_per_s']:.3g} |")
     lines += ["", "The standard error is by block averaging (diffdem.statistics.block_sem); "
               "where it had not levelled off the window is short against the force's "
-              "correlation time and the error is a lower bound."]
+              "correlation time and the error is a lower bound.", ""]
+    for name, c in results["cases"].items():  # what makes a case's mean untrustworthy
+        lost = c["out_of_bowl"] + c["under_floor"] + c["through_wall"]
+        flags = []
+        if lost:
+            flags.append(f"{lost} sphere(s) left the bowl ({c['out_of_bowl']} over the rim, "
+                         f"{c['under_floor']} under the floor, {c['through_wall']} through the "
+                         "wall)")
+        if c["F_n_std_N"] > 5 * c["F_n_std_lowpass_N"]:
+            flags.append(f"the raw std is {c['F_n_std_N'] / c['F_n_std_lowpass_N']:.0f}x the "
+                         "low-pass one: the mean is carried by rare force spikes")
+        if flags:
+            lines.append(f"- **{name} is not a trustworthy mean**: " + "; ".join(flags) + ".")
     (HERE / "summary.md").write_text("\n".join(lines) + "\n")
 
 

@@ -171,8 +171,8 @@ def main(argv=None):
         for r in rows:
             w.writerow([r["kind"], r["sensor"], r["seed"], r["e"], r["radius"], r["height"],
                         r["height"] * r["height_bias"], r["start"], r["tension"],
-                        "diffdem.calibrate.drop.synthetic.SyntheticDrop(sample_rate, noise per sensor;"
-                        " offset uniform(-0.5,0.5) from seed+7919)"])
+                        "diffdem.calibrate.drop.synthetic.SyntheticDrop(sample_rate, noise per "
+                        "sensor; offset uniform(-0.5,0.5) from seed+7919)"])
 
     keys = ["kind", "sensor", "e", "radius", "height", "height_bias", "seed", "start", "e_fit",
             "error", "std", "std_stat", "std_num", "converged", "chi2_red", "modulus_fitted",

@@ -164,6 +164,7 @@ def analyse(cfg, res) -> dict:
         sem = sems[name] = block_sem(w)
         cut = min(run["lowpass_hz"], 0.45 * rate)
         out.update({f"{name}_mean_N": float(w.mean()), f"{name}_std_N": float(w.std(ddof=1)),
+                    f"{name}_max_abs_N": float(np.max(np.abs(w))),
                     f"{name}_std_lowpass_N": float(lowpass(series, rate, cut)[win].std(ddof=1)),
                     f"{name}_sem_N": sem.sem, f"{name}_sem_converged": sem.converged})
     out["sem_blocks"] = {"method": "block averaging (Flyvbjerg-Petersen): blocks doubled from "
