@@ -37,8 +37,8 @@ def main(argv=None):
     if args.records < 2:
         ap.error("--records must be at least 2")
 
-    from diffdem.calibrate.drop.plan import plan_record
     from diffdem.calibrate.drop.fit import fit_many, fit_one, stack
+    from diffdem.calibrate.drop.plan import plan_record
     from diffdem.calibrate.drop.synthetic import SyntheticDrop, make_record
     from diffdem.config import parse_drop_config
     from diffdem.provenance import provenance
