@@ -21,8 +21,6 @@ import time
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
-MEASURED = (-2.59, 0.66)  # N, mean and std of the measured normal force (Uhlmann et al. 2015)
-PAPER_DEM = (-1.99, 0.63)  # N, the paper's Yade model
 
 
 def main(argv=None):
@@ -32,7 +30,7 @@ def main(argv=None):
     ap.add_argument("--revolutions", type=float, default=1.25)
     args = ap.parse_args(argv)
 
-    from diffdem.commands.bowl import _plot, analyse, run_scene
+    from diffdem.commands.bowl import analyse, plot_force, run_scene
     from diffdem.config import load_bowl_config
     from diffdem.provenance import provenance
 
@@ -57,7 +55,7 @@ def main(argv=None):
                         "wall_time_s": wall, "particle_steps_per_s": n * res["steps"] / wall,
                         "note": "wall time of this invocation (a resumed case counts only "
                                 "its last part)"})
-        _plot(HERE / f"F_n_{name}.png", series, summary)
+        plot_force(HERE / f"F_n_{name}.png", series, summary)
         (runs / f"{name}.resume").unlink(missing_ok=True)
         summary["provenance"] = provenance(argv if argv is not None else sys.argv)
         results["cases"][name] = summary
@@ -69,6 +67,8 @@ def main(argv=None):
 
 
 def write_summary(results: dict):
+    from diffdem.scenes.bowl import MEASURED_F_N, PAPER_DEM_F_N
+
     lines = ["# Bowl validation runs (written by calibration/bowl/run.py; do not edit)", ""]
     for name, c in results["cases"].items():
         prov = c.get("provenance", results["provenance"])
@@ -76,8 +76,8 @@ def write_summary(results: dict):
                      f"{prov['machine']['platform']}, {prov['machine']['cpu']}, "
                      f"{prov['machine']['cpu_count']} CPUs, jax {prov['versions']['jax']}")
     lines += ["",
-             f"Measured (Uhlmann et al. 2015): F_n = {MEASURED[0]} N ± {MEASURED[1]} N (std); "
-             f"the paper's Yade model: {PAPER_DEM[0]} N ± {PAPER_DEM[1]} N.", "",
+             f"Measured (Uhlmann et al. 2015): F_n = {MEASURED_F_N[0]} N ± {MEASURED_F_N[1]} N "
+             f"(std); the paper's Yade model: {PAPER_DEM_F_N[0]} N ± {PAPER_DEM_F_N[1]} N.", "",
              "| case | F_n mean [N] | SE (block) | SE levelled off | std raw / low-pass [N] | "
              "F_t [N] | F_z [N] | bed [mm] | lost spheres | particle-steps/s |",
              "|---|---|---|---|---|---|---|---|---|---|"]

@@ -204,8 +204,12 @@ def _write_h5(path: Path, cfg, res, summary: dict, series: dict):
     tmp.replace(path)
 
 
-def _plot(path: Path, series: dict, summary: dict):
+def plot_force(path: Path, series: dict, summary: dict):
+    """PNG of F_n(t) with the window, the mean and its error, the measured band and the paper's
+    DEM value."""
     import matplotlib
+
+    from diffdem.scenes.bowl import MEASURED_F_N, PAPER_DEM_F_N
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -217,9 +221,10 @@ def _plot(path: Path, series: dict, summary: dict):
     ax.axvspan(lo, hi, color="C0", alpha=0.06, label="averaging window")
     ax.axhline(summary["F_n_mean_N"], color="C0",
                label=f"diffdem mean {summary['F_n_mean_N']:.2f} ± {summary['F_n_sem_N']:.2f} N")
-    ax.axhspan(-2.59 - 0.66, -2.59 + 0.66, color="C3", alpha=0.12,
-               label="measured -2.59 ± 0.66 N (Uhlmann et al. 2015)")
-    ax.axhline(-1.99, color="C2", ls="--", label="paper's Yade model -1.99 N")
+    (m, sd), dem = MEASURED_F_N, PAPER_DEM_F_N[0]
+    ax.axhspan(m - sd, m + sd, color="C3", alpha=0.12,
+               label=f"measured {m} ± {sd} N (Uhlmann et al. 2015)")
+    ax.axhline(dem, color="C2", ls="--", label=f"paper's Yade model {dem} N")
     ax.set_xlabel("time (s)")
     ax.set_ylabel("F_n on the rod (N)")
     ax.legend(fontsize=7, loc="lower left")
@@ -230,6 +235,7 @@ def _plot(path: Path, series: dict, summary: dict):
 
 def run(args) -> int:
     from diffdem.config import load_bowl_config
+    from diffdem.scenes import bowl
 
     overrides = {}
     for opt, target in OVERRIDES.items():  # checked by the config reader, which names the key
@@ -271,7 +277,7 @@ def run(args) -> int:
     summary["warnings"] = warnings
     if out is not None:
         _write_h5(out, cfg, res, summary, series)
-        _plot(out.with_suffix(".png"), series, summary)
+        plot_force(out.with_suffix(".png"), series, summary)
         resume.unlink(missing_ok=True)
         summary["outputs"] = [str(out), str(out.with_suffix(".png"))]
     if args.json:
@@ -284,8 +290,9 @@ def run(args) -> int:
     print(f"  F_n = {summary['F_n_mean_N']:.3f} N (standard error {summary['F_n_sem_N']:.3f}; "
           f"std {summary['F_n_std_N']:.2f} raw, {summary['F_n_std_lowpass_N']:.2f} after a "
           f"{summary['lowpass_hz']:g} Hz low-pass)")
+    m, sd = bowl.MEASURED_F_N
     print(f"  F_t = {summary['F_t_mean_N']:.3f} N, F_z = {summary['F_z_mean_N']:.3f} N; "
-          f"measured F_n: -2.59 +/- 0.66 N")
+          f"measured F_n: {m} +/- {sd} N")
     print(f"  bed height {1e3 * summary['bed_height_m']:.1f} mm; {summary['in_bowl']} spheres "
           f"in the bowl; {wall:.0f} s, {summary['particle_steps_per_s']:.3g} particle-steps/s")
     for w in warnings:

@@ -116,6 +116,10 @@ BOWL_TABLES = {
 }
 
 PACKING_COLUMNS = ("x_m", "y_m", "z_m", "radius_m")
+#: N, mean and standard deviation of the measured normal force on the rod (Uhlmann et al. 2015)
+MEASURED_F_N = (-2.59, 0.66)
+#: N, the same from the paper's own Yade model
+PAPER_DEM_F_N = (-1.99, 0.63)
 
 
 @dataclass(frozen=True)
