@@ -146,7 +146,8 @@ def contact_force(delta, n, v_rel, twist_rate, ft_old, props: PairProps, dt, ten
     ``v_rel`` moves the tangential spring; ``v_damp`` (default ``v_rel``) is the relative
     contact-point velocity at the instant of ``delta``, which the normal and tangential dashpots
     see. A leapfrog step passes its half-step velocity as ``v_rel`` and its estimate of the
-    full-step velocity as ``v_damp``: then restitution converges at second order in dt."""
+    full-step velocity as ``v_damp``: the first-order error of restitution is then gone (what
+    is left converges at ~dt^1.5, limited by the t^(1/4) onset cusp)."""
     in_contact = delta > 0
     v_damp = v_rel if v_damp is None else v_damp
     vn = jnp.sum(v_damp * n, axis=-1)

@@ -74,7 +74,7 @@ class Model:
     dt: float
     tension: str = "allow"
     shear_rule: str = "mean"
-    #: the velocity the dashpots see: "full-step" (v + a dt/2, second order in restitution) or
+    #: the velocity the dashpots see: "full-step" (v + a dt/2: restitution error ~dt^1.5) or
     #: "half-step" (the leapfrog velocity as stored, first order; what Yade-like codes do)
     damping_velocity: str = "full-step"
 
