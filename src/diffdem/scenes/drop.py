@@ -79,55 +79,6 @@ class DropParams:
         return DropParams(**{**self.__dict__, **kw})
 
 
-#: the TOML tables of a drop test (keys, units, defaults, bounds: the same source as the docs)
-DROP_TABLES = {
-    "ball": {
-        "radius": Key(NUMBER, 3.0e-3, "m", "ball radius", lo=0.0, open=(True, False)),
-        "density": Key(NUMBER, 2656.0, "kg/m³", "ball density (mass = ρ · 4/3 π r³)", lo=0.0,
-                       open=(True, False)),
-        "youngs_modulus": Key(NUMBER, 77e9, "Pa", "ball Young's modulus", lo=0.0,
-                              open=(True, False)),
-        "poisson_ratio": Key(NUMBER, 0.19, "–", "ball Poisson ratio", lo=-1.0, hi=0.5,
-                             open=(True, True)),
-    },
-    "plate": {
-        "youngs_modulus": Key(NUMBER, 210e9, "Pa", "plate Young's modulus (finite in a TOML; "
-                              "`inf`, a rigid plate, only from Python)", lo=0.0,
-                              open=(True, False)),
-        "poisson_ratio": Key(NUMBER, 0.30, "–", "plate Poisson ratio", lo=-1.0, hi=0.5,
-                             open=(True, True)),
-    },
-    "test": {
-        "drop_height": Key(NUMBER, 0.010, "m", "gap between ball and plate at release (ball at "
-                           "rest)", lo=0.0, open=(True, False)),
-        "gravity": Key(NUMBER, 9.81, "m/s²", "gravitational acceleration", lo=0.0,
-                       open=(True, False)),
-        "impacts": Key(INTEGER, 3, "–", "number of impacts simulated (`drop`) or fitted "
-                       "(`fit-restitution`); the record must contain at least this many", lo=1),
-    },
-    "contact": {
-        "restitution": Key(NUMBER, 0.68, "–", "normal restitution e_n that `drop` simulates, at "
-                           "least the variant's minimum (1e-6 for `\"allow\"`, about 7.7e-4 for "
-                           "`\"clamp\"`). `fit-restitution` validates it but does not use it (it "
-                           "starts from `fit.start`)", lo=0.0, hi=1.0, open=(True, False)),
-        "friction": Key(NUMBER, 0.28, "–", "Coulomb coefficient μ (a vertical drop does not use "
-                        "it; kept so configs round-trip)", lo=0.0),
-        "tension": Key(STRING, "allow", "–", "normal-force variant. `\"allow\"`: the paper's law, "
-                       "slightly tensile at the end of a contact. `\"clamp\"`: the total is "
-                       "clamped at zero. Both give exactly e_n. `--no-tension` on the command "
-                       "line selects `\"clamp\"`", choices=TENSION_VARIANTS),
-    },
-}
-#: (table, key) -> the DropParams field it sets
-DROP_FIELDS = {("ball", "radius"): "radius", ("ball", "density"): "density",
-               ("ball", "youngs_modulus"): "youngs_modulus",
-               ("ball", "poisson_ratio"): "poisson_ratio",
-               ("plate", "youngs_modulus"): "plate_youngs_modulus",
-               ("plate", "poisson_ratio"): "plate_poisson_ratio",
-               ("contact", "restitution"): "restitution", ("contact", "friction"): "friction",
-               ("test", "drop_height"): "drop_height", ("test", "gravity"): "gravity"}
-
-
 @dataclass(frozen=True)
 class DropSetup:
     """Static options: how many impacts, the tension variant and the contact resolution."""
@@ -146,6 +97,59 @@ class DropSetup:
                              f"{plain(self.steps_per_contact)}")
         if not (isinstance(self.impacts, int) and self.impacts >= 1):
             raise InputError(f"test.impacts must be an integer >= 1, got {plain(self.impacts)}")
+
+
+_D, _S = DropParams(), DropSetup()  # the defaults are the dataclasses', written once
+#: the TOML tables of a drop test (keys, units, defaults, bounds: the same source as the docs)
+_POSITIVE = dict(lo=0.0, open=(True, False))
+_RATIO = dict(lo=-1.0, hi=0.5, open=(True, True))
+DROP_TABLES = {
+    "ball": {
+        "radius": Key(NUMBER, _D.radius, "m", "ball radius", **_POSITIVE),
+        "density": Key(NUMBER, _D.density, "kg/m³", "ball density (mass = ρ · 4/3 π r³)",
+                       **_POSITIVE),
+        "youngs_modulus": Key(NUMBER, _D.youngs_modulus, "Pa", "ball Young's modulus",
+                              **_POSITIVE),
+        "poisson_ratio": Key(NUMBER, _D.poisson_ratio, "–", "ball Poisson ratio", **_RATIO),
+    },
+    "plate": {
+        "youngs_modulus": Key(NUMBER, _D.plate_youngs_modulus, "Pa",
+                              "plate Young's modulus (finite in a TOML; `inf`, a rigid plate, "
+                              "only from Python)", **_POSITIVE),
+        "poisson_ratio": Key(NUMBER, _D.plate_poisson_ratio, "–", "plate Poisson ratio",
+                             **_RATIO),
+    },
+    "test": {
+        "drop_height": Key(NUMBER, _D.drop_height, "m",
+                           "gap between ball and plate at release (ball at rest)", **_POSITIVE),
+        "gravity": Key(NUMBER, _D.gravity, "m/s²", "gravitational acceleration", **_POSITIVE),
+        "impacts": Key(INTEGER, _S.impacts, "–", "number of impacts simulated (`drop`) or fitted "
+                       "(`fit-restitution`); the record must contain at least this many", lo=1),
+    },
+    "contact": {
+        "restitution": Key(NUMBER, _D.restitution, "–",
+                           "normal restitution e_n that `drop` simulates, at least the variant's "
+                           "minimum (1e-6 for `\"allow\"`, about 7.7e-4 for `\"clamp\"`). "
+                           "`fit-restitution` validates it but does not use it (it starts from "
+                           "`fit.start`)", lo=0.0, hi=1.0, open=(True, False)),
+        "friction": Key(NUMBER, _D.friction, "–", "Coulomb coefficient μ (a vertical drop does "
+                        "not use it; kept so configs round-trip)", lo=0.0),
+        "tension": Key(STRING, _S.tension, "–",
+                       "normal-force variant. `\"allow\"`: the paper's law, slightly tensile at "
+                       "the end of a contact. `\"clamp\"`: the total is clamped at zero. Both "
+                       "give exactly e_n. `--no-tension` on the command line selects "
+                       "`\"clamp\"`", choices=TENSION_VARIANTS),
+    },
+}
+#: (table, key) -> the DropParams field it sets
+DROP_FIELDS = {("ball", "radius"): "radius", ("ball", "density"): "density",
+               ("ball", "youngs_modulus"): "youngs_modulus",
+               ("ball", "poisson_ratio"): "poisson_ratio",
+               ("plate", "youngs_modulus"): "plate_youngs_modulus",
+               ("plate", "poisson_ratio"): "plate_poisson_ratio",
+               ("contact", "restitution"): "restitution", ("contact", "friction"): "friction",
+               ("test", "drop_height"): "drop_height", ("test", "gravity"): "gravity"}
+
 
 
 class DropResult(NamedTuple):
