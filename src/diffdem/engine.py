@@ -33,6 +33,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from diffdem import compilation
 from diffdem import neighbors as nb
 from diffdem.errors import InputError, SimulationError
 from diffdem.integrate import Layout, Model, Params, State, initial_state, make_layout, step
@@ -99,8 +100,8 @@ def rollout(state: State, nbrs: nb.Neighbors, params: Params, layout: Layout, mo
     return state, nbrs, recs
 
 
-_chunk = jax.jit(rollout, static_argnames=("model", "spec", "n_records", "record_every",
-                                           "checkpoint", "particles"))
+_chunk = compilation.jit(rollout, static_argnames=("model", "spec", "n_records", "record_every",
+                                                   "checkpoint", "particles"))
 
 
 def check_initial(state: State, params: Params, nbrs: nb.Neighbors,

@@ -37,6 +37,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from diffdem import compilation
 from diffdem.errors import InputError, plain
 from diffdem.mesh import _Frozen
 
@@ -389,7 +390,7 @@ def allocate(position, radius, walls=(), t: float = 0.0, skin: float | None = No
     return spec, _jit_build(spec, jnp.asarray(x), jnp.asarray(r), tuple(walls), t)
 
 
-_jit_build = jax.jit(build, static_argnums=0)
+_jit_build = compilation.jit(build, static_argnums=0)
 
 
 def _sized(spec: NeighborSpec, nbrs: Neighbors, factor: float) -> NeighborSpec:

@@ -1,0 +1,70 @@
+"""XLA compiler options for the jitted functions whose speed was measured to depend on them.
+
+On CPU, recent XLA hands element-wise and reduction fusions to YNNPACK. For the many-particle
+engine's step (gathers, (P, 3) arrays reduced over their 3-wide minor axis, scatters) those
+fusions ran ~1.8x slower than XLA's own loop emitter (measured on the 1422-sphere bowl,
+benchmarks/results/bowl_speed.json); for the drop scene's fit they are faster. So the option is
+set per jitted function, not globally: :func:`jit` is ``jax.jit`` with
+:data:`ENGINE_OPTIONS` added when the default backend is a CPU and this jaxlib accepts them
+(an older one that does not compiles without them; on a GPU none are added).
+
+``DIFFDEM_XLA_DEFAULTS=1`` in the environment turns the options off (to measure their effect).
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+
+import jax
+
+#: XLA debug options for the particle engine on CPU: no YNNPACK fusions
+ENGINE_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": ""}
+
+
+@functools.cache
+def _accepted(options: tuple) -> bool:
+    """Whether this backend is a CPU and this jaxlib compiles with ``options`` (probed once)."""
+    if os.environ.get("DIFFDEM_XLA_DEFAULTS") == "1" or jax.default_backend() != "cpu":
+        return False
+    try:
+        jax.jit(lambda x: x + 1, compiler_options=dict(options)).lower(1.0).compile()
+    except Exception:  # an option this XLA does not know: compile without it
+        return False
+    return True
+
+
+def engine_options() -> dict:
+    """The options :func:`jit` adds here (empty where they do not apply)."""
+    key = tuple(sorted(ENGINE_OPTIONS.items()))
+    return dict(key) if _accepted(key) else {}
+
+
+def jit(fun, **jit_kwargs):
+    """``jax.jit(fun, **jit_kwargs)`` with :func:`engine_options`, decided at the first use
+    (so importing diffdem does not initialise a JAX backend)."""
+    return _LazyJit(fun, jit_kwargs)
+
+
+class _LazyJit:
+    """A jitted function made at its first use; ``lower`` and the cache size as jax.jit's."""
+
+    def __init__(self, fun, jit_kwargs):
+        functools.update_wrapper(self, fun)
+        self._fun, self._kwargs, self._jitted = fun, jit_kwargs, None
+
+    @property
+    def jitted(self):
+        if self._jitted is None:
+            self._jitted = jax.jit(self._fun, compiler_options=engine_options() or None,
+                                   **self._kwargs)
+        return self._jitted
+
+    def __call__(self, *args, **kwargs):
+        return self.jitted(*args, **kwargs)
+
+    def lower(self, *args, **kwargs):
+        return self.jitted.lower(*args, **kwargs)
+
+    def _cache_size(self) -> int:
+        return self.jitted._cache_size()
