@@ -11,7 +11,7 @@ import pytest
 from diffdem import engine
 from diffdem import neighbors as nb
 from diffdem.integrate import Model, Params
-from diffdem.walls import Cylinder, Plane
+from diffdem.walls import Cylinder, Moving, Plane, SolidCylinder, Translation
 
 R = 3e-3
 
@@ -132,3 +132,26 @@ def test_overflowing_start_lists_are_rebuilt_not_trusted():
                                       4, 50, chunk_records=4)
     assert not nb.did_overflow(n2) and grown.spec.pair_capacity >= int(nbrs.max_pairs)
     np.testing.assert_allclose(np.asarray(s.position), np.asarray(ref.position), rtol=0, atol=1e-15)
+
+
+def test_listed_analytic_walls_give_the_forces_of_walls_that_see_every_sphere():
+    """The engine lists the spheres within the skin of each analytic wall (a moving rod too,
+    whose list goes stale in its own frame): the same trajectory and wall forces as evaluating
+    every wall against every sphere, with rebuilds and a rod pushed into the cluster."""
+    rod = Moving(SolidCylinder.make(0.003, 0.0, 0.02, center=(0.0121, 0.0, 0.0)),
+                 Translation.make((-2.0, 0.0, 0.0)))
+    x, v, params = _scene(10, seed=2, walls=(Plane.make(), Cylinder.make(0.02, inside=True),
+                                             rod))
+    runs = []
+    for listed in (False, True):
+        sim = engine.setup(x, params, np.zeros(len(x), int), [1, 1, 1], Model(dt=2e-6),
+                           velocity=v, skin=2e-5, list_walls=listed)
+        assert (sim.spec.facet_capacity == (0, 0, 0)) != listed
+        runs.append(engine.simulate(sim, params, 8, 50, chunk_records=8))
+    (s0, n0, r0, _), (s1, n1, r1, _) = runs
+    assert int(n1.builds) > 5 and np.abs(r1.wall_force_mean[:, 2]).max() > 1e-3  # rod hit
+    assert all(w is not None for w in n1.wall_pairs) and not nb.did_overflow(n1)
+    np.testing.assert_allclose(np.asarray(s1.position), np.asarray(s0.position), rtol=0,
+                               atol=1e-14)
+    np.testing.assert_allclose(r1.wall_force_mean, r0.wall_force_mean, rtol=1e-9,
+                               atol=1e-9 * np.abs(r0.wall_force_mean).max())

@@ -61,7 +61,8 @@ class Layout:
     wall_material: jnp.ndarray  # (W,) int
     pair_i: jnp.ndarray  # (P,) int, candidate pairs i < j
     pair_j: jnp.ndarray  # (P,) int; padding entries have pair_i == pair_j (ignored)
-    # per wall: None (analytic: every particle) or (particle (F,), triangle (F,)) for a mesh;
+    # per wall: None (analytic: every particle) or its contact list (particle (F,), triangle
+    # (F,)): a mesh's sphere-triangle pairs, an analytic wall's nearby spheres (triangle 0);
     # padding entries have triangle < 0
     wall_pairs: tuple = ()
 
@@ -95,7 +96,7 @@ class State:
     pair_spring: jnp.ndarray  # (P, 3) tangential spring of each candidate pair, force on i
     wall_spring: jnp.ndarray  # (N, W, 3)
     step: jnp.ndarray = field(default_factory=lambda: jnp.asarray(0))
-    mesh_spring: tuple = ()  # per wall: None, or (F, 3) history of its listed mesh contacts
+    mesh_spring: tuple = ()  # per wall: None, or (F, 3) history of its listed wall contacts
     acceleration: jnp.ndarray | None = None  # (N, 3) of the last step (gravity included)
     angular_acceleration: jnp.ndarray | None = None  # (N, 3) of the last step
 
@@ -200,6 +201,9 @@ def compute_forces(state: State, params: Params, layout: Layout, model: Model) -
     vd, wd = _damping_velocity(state, model)
     force = jnp.zeros_like(x)
     torque = jnp.zeros_like(x)
+    # (particle, (F, 6) force and torque rows) of every listed contact, added by one scatter at
+    # the end: 1.4x faster than one scatter per array and end (measured, 7930 pairs)
+    rows = []
 
     # sphere-sphere
     i, j = layout.pair_i, layout.pair_j
@@ -219,27 +223,34 @@ def compute_forces(state: State, params: Params, layout: Layout, model: Model) -
                           kt_tab[a, b], a_tab[a, b], params.friction[a, b])
         res = contact_force(delta, n, v_rel, twist, state.pair_spring, props, model.dt,
                             model.tension, v_damp)
-        force = force.at[i].add(res.force).at[j].add(-res.force)
-        torque = (torque.at[i].add(jnp.cross(-li * n, res.tangential))
-                  .at[j].add(jnp.cross(lj * n, -res.tangential)))
+        rows.append((i, jnp.concatenate([res.force, jnp.cross(-li * n, res.tangential)], 1)))
+        rows.append((j, jnp.concatenate([-res.force, jnp.cross(lj * n, -res.tangential)], 1)))
         pair_spring, pair_normal = res.spring, res.normal
 
-    # sphere-wall: analytic walls see every particle, meshes their listed (particle, triangle)
+    # sphere-wall: a wall with a contact list (every mesh; analytic walls under the engine's
+    # lists) sees its listed (particle, triangle) pairs, an analytic one without every particle
     wall_forces, wall_torques, wall_springs, mesh_springs = [], [], [], []
     wall_pairs = layout.wall_pairs or (None,) * len(params.walls)
     mesh_state = state.mesh_spring or (None,) * len(params.walls)
     for k, wall in enumerate(params.walls):
         wm = layout.wall_material[k]
-        if getattr(wall, "is_mesh", False):
-            if wall_pairs[k] is None:
-                raise ValueError(f"wall {k} is a mesh: its contacts need Layout.wall_pairs "
-                                 "(see diffdem.neighbors)")
+        is_mesh = getattr(wall, "is_mesh", False)
+        if is_mesh and wall_pairs[k] is None:
+            raise ValueError(f"wall {k} is a mesh: its contacts need Layout.wall_pairs "
+                             "(see diffdem.neighbors)")
+        if wall_pairs[k] is not None:
             p, tri = wall_pairs[k]
             ok = tri >= 0
-            wc = wall.contact_listed(x[p], r[p], tri, state.time)
-            wc = wc._replace(delta=merge_similar_contacts(
-                jnp.where(ok, wc.delta, -1.0), wc.normal, p, x.shape[0], wall.mesh.merge_angle))
-            hist = _hand_over(mesh_state[k], wc.delta > 0, p, x.shape[0])
+            if is_mesh:
+                wc = wall.contact_listed(x[p], r[p], tri, state.time)
+                wc = wc._replace(delta=merge_similar_contacts(
+                    jnp.where(ok, wc.delta, -1.0), wc.normal, p, x.shape[0],
+                    wall.mesh.merge_angle))
+                hist = _hand_over(mesh_state[k], wc.delta > 0, p, x.shape[0])
+            else:
+                wc = wall.contact(x[p], r[p], state.time)
+                wc = wc._replace(delta=jnp.where(ok, wc.delta, -1.0))
+                hist = mesh_state[k]
         else:
             p = None
             wc = wall.contact(x, r, state.time)
@@ -264,13 +275,16 @@ def compute_forces(state: State, params: Params, layout: Layout, model: Model) -
             wall_springs.append(res.spring)
             mesh_springs.append(None)
         else:
-            force = force.at[p].add(res.force)
-            torque = torque.at[p].add(t_sphere)
+            rows.append((p, jnp.concatenate([res.force, t_sphere], 1)))
             wall_springs.append(jnp.zeros_like(x))
             mesh_springs.append(res.spring)
         contact_point = xs - lever * n
         wall_forces.append(-jnp.sum(res.force, axis=0))
         wall_torques.append(-jnp.sum(jnp.cross(contact_point, res.force), axis=0))
+    if rows:
+        both = jnp.zeros((x.shape[0], 6), x.dtype).at[jnp.concatenate([k for k, _ in rows])].add(
+            jnp.concatenate([v for _, v in rows]))
+        force, torque = force + both[:, :3], torque + both[:, 3:]
     n_walls = len(params.walls)
     wall_force = jnp.stack(wall_forces) if n_walls else jnp.zeros((0, 3))
     wall_torque = jnp.stack(wall_torques) if n_walls else jnp.zeros((0, 3))

@@ -5,12 +5,14 @@ overflow flag on the host), with the bookkeeping DEM needs on top:
 
 * :func:`allocate` (host, not jittable) measures the packing and fixes every capacity in a
   static, hashable :class:`NeighborSpec`: the grid, the particles per cell, the pair-list
-  length, and for every mesh wall its triangle bins and sphere-triangle list length.
+  length, and for every wall the length of its contact list: the spheres within the skin of an
+  analytic wall, the sphere-triangle pairs of a mesh (with its triangle bins).
 * :func:`update` (inside jit) rebuilds all lists when any particle has moved more than half the
   skin since the last build (in the lab frame, and in the body frame of every mesh wall, so a
   moving mesh triggers rebuilds too). It remaps the tangential springs onto the new lists: a pair
   listed before and after keeps its spring whatever its new slot, a new pair starts at zero, and
-  a pair that broke already had its spring zeroed by the contact law.
+  a pair that broke already had its spring zeroed by the contact law. Wall contacts are remapped
+  the same way, by (sphere, triangle); an analytic wall's entries have triangle 0.
 * A list that does not fit sets ``Neighbors.overflow`` (sticky): the results of that chunk are
   wrong and the host must redo it with :func:`grow` and :func:`resize` (``diffdem.engine`` does
   this); nothing is ever dropped silently.
@@ -23,6 +25,10 @@ O(N K), not O(27 N K)). The compacted pair list is ordered by i, then by cell, s
 pairs read nearby memory. Cells are at least 2 r_max + skin wide; particles outside the grid are
 clamped into its border cells, which keeps the search exact (clamping never increases a distance)
 and only costs time.
+
+Why analytic walls are listed too: evaluated against every sphere, the three walls of the
+bowl cost a quarter of its step (1422 spheres x 3 walls for a few hundred contacts); listed,
+they cost the spheres within the skin (benchmarks/results/bowl_speed.json).
 
 Integer indices never carry gradients: the lists are built from ``stop_gradient`` positions;
 the forces computed on them are differentiable in positions and parameters.
@@ -76,7 +82,8 @@ class NeighborSpec:
     cell_capacity: int
     pair_capacity: int
     mesh_grids: tuple = ()  # per wall: None (analytic) or MeshGrid
-    facet_capacity: tuple = ()  # per wall: 0 (analytic) or list length
+    #: per wall: its contact-list length, 0 for an analytic wall that sees every sphere
+    facet_capacity: tuple = ()
 
 
 @jax.tree_util.register_dataclass
@@ -86,14 +93,16 @@ class Neighbors:
 
     pair_i: jnp.ndarray  # (P,) int32, i < j; padding i == j == 0
     pair_j: jnp.ndarray  # (P,)
-    wall_pairs: tuple  # per wall: None or (particle (F,), triangle (F,)); padding triangle -1
+    #: per wall: None (every sphere) or (particle (F,), triangle (F,)): padding triangle -1,
+    #: triangle 0 for the listed spheres of an analytic wall
+    wall_pairs: tuple
     reference: jnp.ndarray  # (N, 3) lab positions at the last build
     reference_body: tuple  # per wall: None or (N, 3) body-frame positions at the last build
     overflow: jnp.ndarray  # bool, sticky
     builds: jnp.ndarray  # int, number of builds
     max_occupancy: jnp.ndarray  # int, largest cell occupancy seen
     max_pairs: jnp.ndarray  # int, largest pair count seen
-    max_facets: tuple  # per wall: int, largest list length seen (0 analytic)
+    max_facets: tuple  # per wall: int, largest list length seen (0: not listed)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -132,6 +141,19 @@ def _build_facets(mesh_grid: MeshGrid, capacity: int, skin: float, wall, x, radi
     return (particle, triangle), xb, count, count > capacity
 
 
+def _build_wall_list(capacity: int, skin: float, wall, x, radius, t):
+    """The spheres within ``skin`` of an analytic wall (lab frame), and for a moving wall the
+    body-frame positions that tell when the list is stale."""
+    ok = wall.contact(x, radius, t).delta > -skin
+    count = jnp.sum(ok, dtype=jnp.int32)
+    flat = jnp.flatnonzero(ok, size=capacity, fill_value=-1)
+    valid = flat >= 0
+    particle = jnp.where(valid, flat, 0).astype(jnp.int32)
+    triangle = jnp.where(valid, 0, -1).astype(jnp.int32)
+    xb = wall.to_body(x, t) if hasattr(wall, "to_body") else None
+    return (particle, triangle), xb, count, count > capacity
+
+
 def build(spec: NeighborSpec, position, radius, walls=(), t=0.0) -> Neighbors:
     """Fresh lists at ``position`` (jittable; ``spec`` static)."""
     x = jax.lax.stop_gradient(position)
@@ -141,13 +163,17 @@ def build(spec: NeighborSpec, position, radius, walls=(), t=0.0) -> Neighbors:
     grids = spec.mesh_grids or (None,) * len(walls)
     caps = spec.facet_capacity or (0,) * len(walls)
     for wall, mg, cap in zip(walls, grids, caps, strict=True):
-        if mg is None:
+        if cap == 0:
             wall_pairs.append(None)
             ref_body.append(None)
             max_f.append(jnp.asarray(0, jnp.int32))
             continue
-        wp, xb, cnt, ovf = _build_facets(mg, cap, spec.skin, wall, x, radius,
-                                         jax.lax.stop_gradient(t))
+        if mg is None:
+            wp, xb, cnt, ovf = _build_wall_list(cap, spec.skin, wall, x, radius,
+                                                jax.lax.stop_gradient(t))
+        else:
+            wp, xb, cnt, ovf = _build_facets(mg, cap, spec.skin, wall, x, radius,
+                                             jax.lax.stop_gradient(t))
         wall_pairs.append(wp)
         ref_body.append(xb)
         max_f.append(cnt)
@@ -330,12 +356,15 @@ def _mesh_grid(wall, cell: float, margin: float) -> MeshGrid:
 
 
 def allocate(position, radius, walls=(), t: float = 0.0, skin: float | None = None,
-             capacity_factor: float = 1.5, domain=None) -> tuple[NeighborSpec, Neighbors]:
+             capacity_factor: float = 1.5, domain=None,
+             list_walls: bool = True) -> tuple[NeighborSpec, Neighbors]:
     """Measure the packing and fix the capacities (host side; not jittable).
 
     ``skin`` (m) defaults to 0.3 r_max; ``domain`` = (lo, hi) corners of the cell grid, default
     the particles' bounding box grown by one cell (particles leaving it stay correct, slower).
     Capacities are ``capacity_factor`` times the counts measured now (plus a little slack).
+    ``list_walls=False`` evaluates analytic walls against every sphere instead of listing the
+    spheres within the skin (the same forces; meshes are always listed).
     """
     x = np.asarray(position, dtype=float)
     r = np.asarray(radius, dtype=float)
@@ -371,14 +400,18 @@ def allocate(position, radius, walls=(), t: float = 0.0, skin: float | None = No
                        else None for w in walls)
     # the pair count from a k-d tree; a first build with generous room measures the facet lists
     n_pairs = len(brute_force_pairs(x, r, skin, tree=True))
-    if all(g is None for g in mesh_grids):
+    listed = tuple(g is not None or list_walls for g in mesh_grids)
+    if not any(listed):
         cap = NeighborSpec(skin, grid, occupancy, n_pairs, mesh_grids, (0,) * len(walls))
         probe = Neighbors(None, None, (), None, (), False, 1, occupancy, n_pairs,
                           (0,) * len(walls))
         spec = _sized(cap, probe, capacity_factor)
         return spec, _jit_build(spec, jnp.asarray(x), jnp.asarray(r), tuple(walls), t)
+    # first capacities: every sphere for an analytic wall (it cannot need more), generous room
+    # for a mesh (a sphere can touch several triangles)
     spec = NeighborSpec(skin, grid, occupancy, max(16, 2 * n_pairs), mesh_grids,
-                        tuple(0 if g is None else max(16, 4 * len(x)) for g in mesh_grids))
+                        tuple(0 if not ls else len(x) if g is None else max(16, 4 * len(x))
+                              for g, ls in zip(mesh_grids, listed, strict=True)))
     for _ in range(8):
         nbrs = _jit_build(spec, jnp.asarray(x), jnp.asarray(r), tuple(walls), t)
         if not did_overflow(nbrs):
@@ -397,8 +430,8 @@ def _sized(spec: NeighborSpec, nbrs: Neighbors, factor: float) -> NeighborSpec:
     def cap(count, slack):
         return int(math.ceil(int(count) * factor)) + slack
 
-    facets = tuple(0 if g is None else max(cap(m, 8), 8)
-                   for g, m in zip(spec.mesh_grids, nbrs.max_facets, strict=True))
+    facets = tuple(0 if c == 0 else max(cap(m, 8), 8)
+                   for c, m in zip(spec.facet_capacity, nbrs.max_facets, strict=True))
     return replace(spec, cell_capacity=max(cap(nbrs.max_occupancy, 1), 2),
                    pair_capacity=max(cap(nbrs.max_pairs, 16), 16), facet_capacity=facets)
 
@@ -464,8 +497,7 @@ def rebuild_into(spec: NeighborSpec, nbrs: Neighbors, state, params):
 
 def empty_history(spec: NeighborSpec, state):
     """State with zero springs sized for ``spec`` (pairs and mesh contacts)."""
-    ms = tuple(None if g is None else jnp.zeros((c, 3))
-               for g, c in zip(spec.mesh_grids, spec.facet_capacity, strict=True))
+    ms = tuple(None if c == 0 else jnp.zeros((c, 3)) for c in spec.facet_capacity)
     return replace(state, pair_spring=jnp.zeros((spec.pair_capacity, 3)), mesh_spring=ms)
 
 
