@@ -215,16 +215,18 @@ def compute_forces(state: State, params: Params, layout: Layout, model: Model) -
         delta = jnp.where(i != j, r[i] + r[j] - dist, -1.0)  # i == j: padding of a pair list
         li = (r[i] - 0.5 * delta)[:, None]
         lj = (r[j] - 0.5 * delta)[:, None]
-        v_rel = (v[i] + jnp.cross(w[i], -li * n)) - (v[j] + jnp.cross(w[j], lj * n))
-        v_damp = (vd[i] + jnp.cross(wd[i], -li * n)) - (vd[j] + jnp.cross(wd[j], lj * n))
+        # contact-point velocities v_i + w_i x (-l_i n) - v_j - w_j x (l_j n), one cross each
+        v_rel = (v[i] - v[j]) + jnp.cross(n, li * w[i] + lj * w[j])
+        v_damp = (vd[i] - vd[j]) + jnp.cross(n, li * wd[i] + lj * wd[j])
         twist = 0.5 * jnp.sum((w[i] + w[j]) * n, axis=-1)
         a, b = mat[i], mat[j]
         props = PairProps(e_tab[a, b], harmonic(r[i], r[j]), harmonic(mass[i], mass[j]),
                           kt_tab[a, b], a_tab[a, b], params.friction[a, b])
         res = contact_force(delta, n, v_rel, twist, state.pair_spring, props, model.dt,
                             model.tension, v_damp)
-        rows.append((i, jnp.concatenate([res.force, jnp.cross(-li * n, res.tangential)], 1)))
-        rows.append((j, jnp.concatenate([-res.force, jnp.cross(lj * n, -res.tangential)], 1)))
+        arm = jnp.cross(res.tangential, n)  # torques (-l_i n) x F_t on i, (l_j n) x (-F_t) on j
+        rows.append((i, jnp.concatenate([res.force, li * arm], 1)))
+        rows.append((j, jnp.concatenate([-res.force, lj * arm], 1)))
         pair_spring, pair_normal = res.spring, res.normal
 
     # sphere-wall: a wall with a contact list (every mesh; analytic walls under the engine's
