@@ -1,0 +1,280 @@
+"""Bowl forward speed: particle-steps/s on the paper's bowl, and what each engine choice costs.
+
+The scene is `diffdem bowl`'s default (1422 spheres, stiffness x0.01, dt = 0.25 r_min
+sqrt(rho/(sE)) = 1.47 us, settle 0.25 s, then 1.25 revolutions of the rod: 436 400 steps).
+
+1. ``whole``: the whole scene through the command's own library path (chunks, overflow checks,
+   tunnelling census), float64: wall time, particle-steps/s for the settle and the drag apart,
+   and the window-mean F_n with its block-averaged standard error (the physics must not move
+   while the speed does).
+2. ``variants``: from the state at the end of that run (the dragged bed, rod turning), each
+   engine choice timed over ``--steps`` steps, best of ``--repeats`` interleaved calls (this
+   machine is shared: ratios come from one run, interleaved, never from two runs):
+   the engine as shipped; compiled with XLA's default CPU fusions (YNNPACK); analytic walls
+   evaluated against every sphere instead of listed; the dashpots at the half-step velocity;
+   float32 (a subprocess, DIFFDEM_PRECISION=float32).
+3. ``peers`` (``--peers``): the same whole scene, same dt, in LIGGGHTS and Yade
+   (benchmarks/peers/run.py, one thread each), right after diffdem's run in the same
+   invocation. (A speed-only run of a few thousand steps from the loose start says little: the
+   spheres are still falling, with few contacts.)
+
+Writes benchmarks/results/bowl_speed_<platform>.json (and .md), with the machine, versions and
+command, after every phase (``"complete": false`` until the last).
+
+    python benchmarks/bowl_speed.py                 # ~10 min on 2 CPU cores
+    python benchmarks/bowl_speed.py --peers         # and the peers (~15 min more)
+    python benchmarks/bowl_speed.py --settle-time 0.02 --revolutions 0.05 --steps 500  # quick
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import replace
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+
+
+def _setup(state_npz, list_walls=True, model_kw=None):
+    """The engine at a saved state of the bowl: (params, sim, state, model)."""
+    import jax.numpy as jnp
+    import numpy as np
+
+    from diffdem import engine
+    from diffdem.config import load_bowl_config
+    from diffdem.integrate import Model
+    from diffdem.scenes import bowl
+
+    d = np.load(state_npz)
+    cfg = load_bowl_config(None, {("run", "stiffness_scale"): float(d["stiffness_scale"])})
+    x, r = d["position"], d["radius"]
+    params, wall_material, _, _ = bowl.build(cfg, x, r)
+    model = Model(dt=float(d["dt"]), **(model_kw or {}))
+    sim = engine.setup(x, params, np.zeros(len(r), int), list(wall_material), model,
+                       velocity=d["velocity"], spin=d["spin"], domain=bowl.domain(cfg, r),
+                       overlap_tolerance=1.0, list_walls=list_walls)
+    return params, sim, replace(sim.state, time=jnp.asarray(float(d["time"]))), model
+
+
+def _timer(state_npz, steps, list_walls=True, model_kw=None, options=None):
+    """A function that runs ``steps`` steps from the saved state and returns the seconds."""
+    import jax
+
+    from diffdem import compilation, engine
+
+    params, sim, state, model = _setup(state_npz, list_walls, model_kw)
+    records = max(1, steps // 100)
+    opts = compilation.engine_options() if options is None else options
+    run = jax.jit(lambda s, n: engine.rollout(s, n, params, sim.layout, model, sim.spec,
+                                              records, steps // records, False, False),
+                  compiler_options=opts or None)
+    jax.block_until_ready(run(state, sim.nbrs))  # compile
+
+    def timed():
+        t0 = time.perf_counter()
+        s, n, _ = run(state, sim.nbrs)
+        jax.block_until_ready(s.position)
+        if bool(n.overflow):
+            raise RuntimeError("the lists overflowed during a timed run")
+        return time.perf_counter() - t0
+
+    return timed, len(params.radius), steps // records * records
+
+
+def variants(state_npz, steps, repeats, log):
+    timers = {
+        "engine (as shipped)": {},
+        "XLA default CPU fusions (YNNPACK)": {"options": {}},
+        "analytic walls against every sphere": {"list_walls": False},
+        "dashpots at the half-step velocity": {"model_kw": {"damping_velocity": "half-step"}},
+    }
+    made = {k: _timer(state_npz, steps, **kw) for k, kw in timers.items()}
+    best = dict.fromkeys(made, math.inf)
+    for _ in range(repeats):
+        for k, (timed, _, _) in made.items():
+            best[k] = min(best[k], timed())
+    out = {}
+    for k, (_, n, s) in made.items():
+        out[k] = {"seconds": best[k], "steps": s, "particle_steps_per_s": n * s / best[k]}
+        log(f"  {k}: {n * s / best[k]:.3g} particle-steps/s")
+    env = dict(os.environ, DIFFDEM_PRECISION="float32")
+    cmd = [sys.executable, __file__, "--float32-child", str(state_npz), "--steps", str(steps),
+           "--repeats", str(repeats)]
+    child = subprocess.run(cmd, env=env, capture_output=True, text=True)
+    if child.returncode == 0:
+        out["float32"] = json.loads(child.stdout.strip().splitlines()[-1])
+        log(f"  float32: {out['float32']['particle_steps_per_s']:.3g} particle-steps/s")
+    else:
+        out["float32"] = {"error": child.stderr.strip().splitlines()[-1:]}
+    base = out["engine (as shipped)"]["particle_steps_per_s"]
+    for v in out.values():
+        if "particle_steps_per_s" in v:
+            v["relative_to_engine"] = v["particle_steps_per_s"] / base
+    return out
+
+
+def whole(args, log):
+    """The whole scene, as `diffdem bowl` runs it; saves the final state for the variants."""
+    import numpy as np
+
+    from diffdem.commands.bowl import analyse, run_scene
+    from diffdem.config import load_bowl_config
+
+    over = {("run", "stiffness_scale"): args.stiffness_scale,
+            ("run", "revolutions"): args.revolutions, ("run", "window_end"): args.revolutions,
+            ("run", "window_start"): min(0.25, args.revolutions / 4)}
+    if args.settle_time is not None:
+        over[("run", "settle_time")] = args.settle_time
+    cfg = load_bowl_config(None, over)
+    settle = cfg["run"]["settle_time"]
+    marks = []
+
+    def progress(p):
+        marks.append((p.sim_time, p.steps_done, p.wall_seconds))
+
+    t0 = time.perf_counter()
+    res = run_scene(cfg, progress=progress)
+    wall = time.perf_counter() - t0
+    n = len(res["r"])
+    # settle and drag apart, from the chunk marks nearest the end of the settle
+    k = min(range(len(marks)), key=lambda i: abs(marks[i][0] - settle))
+    _, s_steps, s_wall = marks[k]
+    # the first chunk holds the compilation: its time is reported apart
+    first = marks[0]
+    summary = analyse(cfg, res)
+    summary.pop("series")
+    state = res["state"]
+    npz = Path(tempfile.mkdtemp()) / "state.npz"
+    np.savez(npz, position=np.asarray(state.position), velocity=np.asarray(state.velocity),
+             spin=np.asarray(state.spin), time=float(state.time), radius=res["r"],
+             dt=res["dt"], stiffness_scale=args.stiffness_scale)
+    out = {"particles": n, "steps": res["steps"], "dt_s": res["dt"], "wall_time_s": wall,
+           "particle_steps_per_s": n * res["steps"] / wall,
+           "first_chunk_s (compile + run)": first[2],
+           "settle_particle_steps_per_s": n * (s_steps - first[1]) / (s_wall - first[2]),
+           "drag_particle_steps_per_s": n * (res["steps"] - s_steps) / (wall - s_wall),
+           "F_n_mean_N": summary["F_n_mean_N"], "F_n_sem_N": summary["F_n_sem_N"],
+           "window_s": summary["window_s"], "in_bowl": summary["in_bowl"],
+           "revolutions": args.revolutions, "stiffness_scale": args.stiffness_scale}
+    log(f"whole scene: {res['steps']} steps in {wall:.0f} s = {out['particle_steps_per_s']:.3g} "
+        f"particle-steps/s; F_n = {out['F_n_mean_N']:.3f} +/- {out['F_n_sem_N']:.3f} N")
+    return out, npz
+
+
+def peers(args, log):
+    """The whole scene in LIGGGHTS and Yade (benchmarks/peers/run.py, one thread each), right
+    after diffdem's run in this invocation; their entries of peers_cpu.json, summarised."""
+    cmd = [sys.executable, str(HERE / "peers" / "run.py"), "--codes", *args.peer_codes,
+           "--revolutions", str(args.revolutions), "--stiffness-scale", str(args.stiffness_scale)]
+    log(f"peers: {' '.join(cmd)}")
+    done = subprocess.run(cmd, capture_output=True, text=True)
+    if done.returncode != 0:
+        log(f"  peers failed: {done.stderr.strip()[-300:]}")
+        return {"error": done.stderr.strip()[-300:], "command": " ".join(cmd)}
+    runs = json.loads((HERE / "results" / "peers_cpu.json").read_text())["runs"]
+    out = {"command": " ".join(cmd), "codes": {}}
+    for code in args.peer_codes:
+        c = runs[f"{code}_s{args.stiffness_scale:g}_rev{args.revolutions:g}"]
+        out["codes"][code] = {k: c.get(k) for k in (
+            "version", "particle_steps_per_s", "particle_steps_per_s_settle",
+            "particle_steps_per_s_drag", "run_s", "F_n_mean_N", "F_n_sem_N", "threads")}
+        log(f"  {code}: {c['particle_steps_per_s']:.3g} particle-steps/s, F_n = "
+            f"{c['F_n_mean_N']:.3f} +/- {c['F_n_sem_N']:.3f} N")
+    return out
+
+
+def write(path: Path, doc: dict):
+    path.write_text(json.dumps(doc, indent=2))
+    lines = [f"# Bowl speed ({doc['provenance']['machine']['platform']}, written by "
+             "benchmarks/bowl_speed.py; do not edit)", "",
+             f"`{doc['provenance']['command']}`, {doc['provenance']['utc']}, "
+             f"{doc['provenance']['machine']['cpu']}, {doc['provenance']['machine']['cpu_count']} "
+             f"CPUs, jax {doc['provenance']['versions']['jax']}", ""]
+    w = doc.get("whole")
+    if w:
+        lines += [f"Whole scene ({w['particles']} spheres, {w['steps']} steps, dt {w['dt_s']:.4g} "
+                  f"s): {w['wall_time_s']:.0f} s, **{w['particle_steps_per_s']:.3g} "
+                  f"particle-steps/s** (settle {w['settle_particle_steps_per_s']:.3g}, drag "
+                  f"{w['drag_particle_steps_per_s']:.3g}); F_n = {w['F_n_mean_N']:.3f} ± "
+                  f"{w['F_n_sem_N']:.3f} N (standard error).", ""]
+    if doc.get("variants"):
+        lines += ["| variant | particle-steps/s | relative |", "|---|---|---|"]
+        for k, v in doc["variants"].items():
+            if "particle_steps_per_s" in v:
+                lines.append(f"| {k} | {v['particle_steps_per_s']:.3g} | "
+                             f"{v['relative_to_engine']:.2f} |")
+        lines.append("")
+    p = doc.get("peers")
+    if p and "codes" in p and w:
+        lines += ["The whole scene, same dt, one after another in this invocation (diffdem: "
+                  "float64, XLA's threads on all cores; the peers one thread each, their own "
+                  "facet walls, see benchmarks/results/peers_cpu.md):", "",
+                  "| code | particle-steps/s | settle / drag | F_n [N] | diffdem / code |",
+                  "|---|---|---|---|---|",
+                  f"| diffdem | {w['particle_steps_per_s']:.3g} | "
+                  f"{w['settle_particle_steps_per_s']:.3g} / {w['drag_particle_steps_per_s']:.3g}"
+                  f" | {w['F_n_mean_N']:.3f} ± {w['F_n_sem_N']:.3f} | 1 |"]
+        for code, c in p["codes"].items():
+            lines.append(f"| {code} | {c['particle_steps_per_s']:.3g} | "
+                         f"{c['particle_steps_per_s_settle']:.3g} / "
+                         f"{c['particle_steps_per_s_drag']:.3g} | {c['F_n_mean_N']:.3f} ± "
+                         f"{c['F_n_sem_N']:.3f} | "
+                         f"{w['particle_steps_per_s'] / c['particle_steps_per_s']:.2f} |")
+        lines.append("")
+    path.with_suffix(".md").write_text("\n".join(lines))
+
+
+def float32_child(args):
+    import numpy as np
+
+    timed, n, s = _timer(args.float32_child, args.steps)
+    best = min(timed() for _ in range(args.repeats))
+    print(json.dumps({"seconds": best, "steps": s, "particle_steps_per_s": n * s / best,
+                      "dtype": str(np.asarray(_setup(args.float32_child)[2].position).dtype)}))
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--revolutions", type=float, default=1.25)
+    ap.add_argument("--stiffness-scale", type=float, default=0.01)
+    ap.add_argument("--settle-time", type=float, help="s (default: the scene's 0.25)")
+    ap.add_argument("--steps", type=int, default=5000, help="steps per timed variant call")
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--peers", action="store_true", help="also run LIGGGHTS and Yade")
+    ap.add_argument("--peer-codes", nargs="+", default=["liggghts", "yade"])
+    ap.add_argument("--float32-child", metavar="STATE", help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    if args.float32_child:
+        return float32_child(args)
+
+    import jax
+
+    import diffdem  # noqa: F401  (float64)
+    from diffdem.provenance import provenance
+
+    out = HERE / "results" / f"bowl_speed_{jax.default_backend()}.json"
+    doc = {"complete": False, "provenance": provenance(argv if argv is not None else sys.argv)}
+
+    def log(msg):
+        print(msg, flush=True)
+
+    doc["whole"], npz = whole(args, log)
+    write(out, doc)
+    doc["variants"] = variants(npz, args.steps, args.repeats, log)
+    write(out, doc)
+    if args.peers:
+        doc["peers"] = peers(args, log)
+    doc["complete"] = True
+    write(out, doc)
+    log(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    main()

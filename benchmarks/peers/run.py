@@ -1,0 +1,460 @@
+"""The drag-finishing bowl in the peers, Yade and LIGGGHTS: the scene diffdem runs, their speed
+and their force on the rod.
+
+    python benchmarks/peers/run.py                          # both codes, 1.25 rev at s = 0.01
+    python benchmarks/peers/run.py --codes liggghts         # one code (the other's entry stays)
+    python benchmarks/peers/run.py --steps 20000            # speed only: no window statistics
+
+Every number of the scene is taken from diffdem (``load_bowl_config`` with the stiffness scale
+and revolutions given here, the packaged 1422-sphere packing, ``bowl.time_step``'s dt) and
+written into the peers' inputs in ``benchmarks/peers/runs/<code>/`` (ignored by git). Each code
+runs single-threaded (OMP_NUM_THREADS=1, Yade ``-j1``); the wall time of its settle and drag
+loops (Yade: timed inside its script; LIGGGHTS: the "Loop time" lines of its log) gives
+particle-steps/s = 1422 steps / s. The rod force is recorded every ``run.record_interval``
+(1e-4 s) as the mean over that interval in both codes, turned into the workpiece frame by
+``bowl.workpiece_forces`` with the angle counted from the step the rod starts, and its mean,
+std and block-averaged standard error (``diffdem.statistics.block_sem``) over 0.25-1.25
+revolutions after the start are written, with each run's code version, command, wall time, steps
+and dt, to ``benchmarks/results/peers_cpu.json``, and a table to ``peers_cpu.md``. Runs merge
+into those files under ``<code>_<run>`` names, so codes and speed-only runs can be run apart.
+
+Both peers get the same surfaces as triangles from diffdem.mesh: a square floor of two triangles
+(fewest edges), the bowl's wall and the rod's side as ``walls.segments`` (96) flats (they lie at
+most R (1 - cos(pi/96)) = 27 um (bowl) / 2.7 um (rod) inside the circles) and a fan for the
+rod's bottom cap. The sides are one triangle pair high for Yade and cut into rings 20 mm high
+for LIGGGHTS (why: YADE_RING_HEIGHT below). diffdem's own facet model (walls.model = "facets")
+cuts the same surfaces finer; its default is analytic walls. How the peers' contact models
+differ from diffdem's (PHYSICS.md, tension = "allow"):
+
+* Yade (``Ip2_FrictMat_FrictMat_MindlinPhys(en=...)`` + ``Law2_ScGeom_MindlinPhys_Mindlin``):
+  a facet contact takes R_eq = 2r/3 (Ig2_Facet_Sphere_ScGeom gives the facet radius 2r), not r,
+  so k_n and k_t are lower by sqrt(2/3) = 0.82 at equal overlap; every facet a sphere touches
+  is a contact of its own (over a shared edge, and on the rod's fan cap near its centre, a
+  sphere pushes more than once: the results give the facet contacts per sphere on the rod);
+  the normal force is clamped at zero, with the damping ratio from e by Thornton et al. (2013,
+  eq. B6) for that clamped law; the tangential damping c_s = 2 beta sqrt(m k_s) uses k_s
+  (c_t != c_n). Spring k_t = 4 G_m/(2 - nu_m) sqrt(R_eq delta) with the means G_m, nu_m, as in
+  diffdem. Its rod force is summed over the rod's facets after every step by a Python hook
+  (utils.sumForces), whose own time the results give.
+* LIGGGHTS (``pair_style gran model hertz tangential history``, ``fix wall/gran`` on STL
+  meshes): flat facets, R_eq = r (its mesh code decides edge and corner contacts; edges between
+  faces less than ``curvature`` apart are inactive, so a flat made of triangles pushes once);
+  normal damping as eq. (9)-(10); gamma_t uses the tangential stiffness S_t = 8 G* sqrt(R delta)
+  in place of k_n (c_t != c_n); G* by the series rule 1/G* = sum 2 (2 - nu)(1 + nu)/E (equal
+  to diffdem's mean rule for ceramic-ceramic, not for ceramic-steel); the tangential spring is
+  the stored displacement times the current k_t (not incremental); the normal force may turn
+  tensile (limitForce off, the default; as diffdem's "allow"). ``hard_particles yes`` lets it
+  take E > 1 GPa in SI units.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import re
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+RUNS = HERE / "runs"
+RESULTS = HERE.parent / "results"
+CODES = ("yade", "liggghts")
+#: Yade makes a contact of every facet a sphere touches, so its sides are one ring high (fewest
+#: edges); LIGGGHTS refuses slivers (smallest angle under its curvature, 0.256 deg) and, when
+#: told to tolerate the rod's one-ring sides (100 mm x 0.33 mm), gave spurious force spikes:
+#: rings of 20 mm keep every angle above 0.9 deg (its soft limit is 0.5 deg)
+YADE_RING_HEIGHT = math.inf
+LIGGGHTS_RING_HEIGHT = 0.020
+
+
+class PeerError(RuntimeError):
+    """A peer is missing, failed or wrote nothing usable (the message says which and where)."""
+
+
+# ---------------------------------------------------------------------------------------------
+# the scene, from diffdem
+
+
+def scene(stiffness_scale: float, revolutions: float, steps: int | None) -> dict:
+    """Every number the peers need, taken from diffdem's bowl scene; ``steps`` (speed-only
+    runs) cuts the run to that many steps in total."""
+    from diffdem.config import load_bowl_config
+    from diffdem.scenes import bowl
+
+    cfg = load_bowl_config(None, {("run", "stiffness_scale"): stiffness_scale,
+                                  ("run", "revolutions"): revolutions,
+                                  ("run", "window_end"): revolutions})
+    x, r = bowl.read_packing(bowl.packaged_packing(), None)
+    bowl.check_geometry(cfg, x, r)
+    dt, _ = bowl.time_step(cfg, r)
+    run, rod, k = cfg["run"], cfg["rod"], cfg["contact"]
+    e_c, e_s = bowl.moduli(cfg)
+    omega = rod["speed"] / rod["axis_distance"]
+    period = 2 * math.pi / omega
+    every = max(1, round(run["record_interval"] / dt))
+    # the settle phase ends on a record boundary, so that no record straddles the start
+    settle = round(run["settle_time"] / (dt * every)) * every
+    total = math.ceil((run["settle_time"] + revolutions * period) / (dt * every)) * every
+    if steps is not None:
+        total = steps
+        settle = min(settle, steps)
+    start = settle * dt
+    return {
+        "cfg": cfg, "x": x, "r": r, "dt": dt, "omega": omega, "period": period,
+        "record_every": every, "settle_steps": settle, "drag_steps": total - settle,
+        "steps": total, "rod_start_s": start, "speed_only": steps is not None,
+        "window_s": [start + run["window_start"] * period, start + run["window_end"] * period],
+        "ceramic": {"E": e_c, "nu": cfg["ceramic"]["poisson_ratio"],
+                    "rho": cfg["ceramic"]["density"]},
+        "steel": {"E": e_s, "nu": cfg["steel"]["poisson_ratio"]},  # walls: no mass
+        "e_cc": k["restitution_cc"], "e_cs": k["restitution_cs"],
+        "mu_cc": k["friction_cc"], "mu_cs": k["friction_cs"], "gravity": run["gravity"],
+        "stiffness_scale": stiffness_scale, "revolutions": revolutions,
+    }
+
+
+def triangles(cfg, ring_height: float) -> dict:
+    """(T, 3, 3) corners of the bowl and of the rod: the floor a square of two triangles, the
+    sides ``walls.segments`` flats cut into rings at most ``ring_height`` high, the rod's
+    bottom cap a fan."""
+    from diffdem.mesh import cylinder_mesh, rectangle
+
+    b, rod, n = cfg["bowl"], cfg["rod"], cfg["walls"]["segments"]
+    R = b["radius"]
+
+    def rings(height):
+        return max(1, math.ceil(height / ring_height))
+
+    meshes = (rectangle((-R, -R), (R, R), 1, 1),
+              cylinder_mesh(R, 0.0, b["height"], n, rings(b["height"]), inside=True),
+              cylinder_mesh(rod["radius"], rod["bottom"], rod["top"], n,
+                            rings(rod["top"] - rod["bottom"]), inside=False, cap_lower=True,
+                            center=(rod["axis_distance"], 0.0, 0.0)))
+    corners = [np.asarray(m.triangle_corners) for m in meshes]
+    return {"bowl": np.concatenate(corners[:2]), "rod": corners[2]}
+
+
+# ---------------------------------------------------------------------------------------------
+# running a peer
+
+
+def require(binary: str) -> str:
+    path = shutil.which(binary)
+    if path is None:
+        raise PeerError(f"{binary} is not installed (not on PATH); on Debian: "
+                        f"apt-get install {binary}")
+    return path
+
+
+def execute(cmd: list[str], cwd: Path, log: Path) -> float:
+    """Run ``cmd`` single-threaded with stdout+stderr to ``log``; the wall seconds."""
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    env.pop("VIRTUAL_ENV", None)  # Yade's IPython warns inside this project's venv
+    t0 = time.perf_counter()
+    with open(log, "w") as fh:
+        rc = subprocess.call(cmd, cwd=cwd, env=env, stdout=fh, stderr=subprocess.STDOUT)
+    wall = time.perf_counter() - t0
+    if rc != 0:
+        tail = "".join(log.read_text(errors="replace").splitlines(keepends=True)[-15:])
+        raise PeerError(f"{cmd[0]} exited with status {rc} (log: {log}):\n{tail}")
+    return wall
+
+
+def version(cmd: list[str], pattern: str, cwd: Path) -> str:
+    out = subprocess.run(cmd, cwd=cwd, capture_output=True, text=True, timeout=120,
+                         env=dict(os.environ, OMP_NUM_THREADS="1"))
+    m = re.search(pattern, out.stdout + out.stderr)
+    return m.group(0).strip() if m else "unknown"
+
+
+def run_yade(sc: dict, work: Path) -> dict:
+    """Yade through yade_bowl.py: records, phase times, final positions."""
+    yade = require("yade")
+    tri = triangles(sc["cfg"], YADE_RING_HEIGHT)
+    keys = ("dt", "omega", "record_every", "settle_steps", "drag_steps", "ceramic", "steel",
+            "e_cc", "e_cs", "mu_cc", "mu_cs", "gravity")
+    inp = {k: sc[k] for k in keys}
+    inp.update(bowl_triangles=tri["bowl"].tolist(), rod_triangles=tri["rod"].tolist(),
+               packing=np.column_stack([sc["x"], sc["r"]]).tolist())
+    (work / "scene.json").write_text(json.dumps(inp))
+    cmd = [yade, "-j1", "-n", "-x", str(HERE / "yade_bowl.py"), "scene.json", "out.json"]
+    wall = execute(cmd, work, work / "yade.log")
+    out = json.loads((work / "out.json").read_text())
+    rec = np.asarray(out["records"], dtype=float).reshape(-1, 4)
+    contacts = np.asarray(out["rod_contacts"], dtype=float).reshape(-1, 2)
+    touching = contacts[:, 1] > 0
+    return {
+        "version": version([yade, "--version"], r"Yade version:\s*\S+", work),
+        "command": " ".join(["OMP_NUM_THREADS=1"] + cmd), "wall_s": wall,
+        "settle_s": out["settle_s"], "drag_s": out["drag_s"], "steps_done": out["steps"],
+        "time": rec[:, 0], "force": rec[:, 1:], "final_positions": out["final_positions"],
+        "final_radii": sc["r"],
+        "record": "mean over each record interval (sum of the rod facets' forces every step, "
+                  "by a PyRunner with utils.sumForces)",
+        "record_hook_s": out["record_hook_s"],
+        "rod_facet_contacts_per_sphere": (float(contacts[touching, 0].sum()
+                                                / contacts[touching, 1].sum())
+                                          if touching.any() else None),
+    }
+
+
+def num(value) -> str:
+    """A number as LIGGGHTS reads it, to full double precision."""
+    return format(float(value), ".17g")
+
+
+def liggghts_input(sc: dict, skin: float) -> str:
+    c, s, e = sc["ceramic"], sc["steel"], sc["record_every"]
+    lines = [
+        "# the drag-finishing bowl, written by benchmarks/peers/run.py (do not edit)",
+        "atom_style granular", "atom_modify map array", "boundary f f f", "newton off",
+        "communicate single vel yes", "units si", "read_data packing.data",
+        f"neighbor {num(skin)} bin", "neigh_modify delay 0", "hard_particles yes",
+        f"fix m1 all property/global youngsModulus peratomtype {num(c['E'])} {num(s['E'])}",
+        f"fix m2 all property/global poissonsRatio peratomtype {num(c['nu'])} {num(s['nu'])}",
+        "fix m3 all property/global coefficientRestitution peratomtypepair 2 "
+        f"{num(sc['e_cc'])} {num(sc['e_cs'])} {num(sc['e_cs'])} {num(sc['e_cs'])}",
+        "fix m4 all property/global coefficientFriction peratomtypepair 2 "
+        f"{num(sc['mu_cc'])} {num(sc['mu_cs'])} {num(sc['mu_cs'])} {num(sc['mu_cs'])}",
+        "pair_style gran model hertz tangential history", "pair_coeff * *",
+        f"timestep {num(sc['dt'])}", f"fix gravi all gravity {num(sc['gravity'])} vector 0 0 -1",
+        "fix bowl all mesh/surface file bowl.stl type 2",
+        "fix rod all mesh/surface/stress file rod.stl type 2",
+        "fix walls all wall/gran model hertz tangential history mesh n_meshes 2 meshes bowl rod",
+        "fix integr all nve/sphere",
+        # the mean of the rod force over each record interval, written at its end
+        f"fix rodforce all ave/time 1 {e} {e} f_rod[1] f_rod[2] f_rod[3] file rod_force.txt",
+        "thermo_style custom step atoms ke cpu", f"thermo {100 * e}",
+        "thermo_modify lost ignore norm no",
+        f"run {sc['settle_steps']}",
+    ]
+    if sc["drag_steps"] > 0:
+        lines += [f"fix turn all move/mesh mesh rod rotate origin 0. 0. 0. axis 0. 0. 1. "
+                  f"period {num(sc['period'])}", f"run {sc['drag_steps']}"]
+    lines.append("write_dump all custom final.dump id x y z radius")
+    return "\n".join(lines) + "\n"
+
+
+def liggghts_data(sc: dict) -> str:
+    from diffdem.scenes import bowl
+
+    lo, hi = bowl.domain(sc["cfg"], sc["r"])
+    rho = sc["ceramic"]["rho"]
+    head = ["LIGGGHTS data file: the bowl packing, written by benchmarks/peers/run.py", "",
+            f"{len(sc['r'])} atoms", "2 atom types", ""]
+    head += [f"{num(lo[k])} {num(hi[k])} {a}lo {a}hi" for k, a in enumerate("xyz")]
+    atoms = [f"{i + 1} 1 {num(2 * r)} {num(rho)} {num(p[0])} {num(p[1])} {num(p[2])}"
+             for i, (p, r) in enumerate(zip(sc["x"], sc["r"], strict=True))]
+    return "\n".join(head + ["", "Atoms", ""] + atoms) + "\n"
+
+
+def run_liggghts(sc: dict, work: Path) -> dict:
+    """LIGGGHTS: records (fix ave/time), loop times of settle and drag, final positions."""
+    from diffdem.mesh import write_stl
+
+    lmp = require("liggghts")
+    for name, corners in triangles(sc["cfg"], LIGGGHTS_RING_HEIGHT).items():
+        write_stl(work / f"{name}.stl", corners, binary=False, name=name)  # 3.8.0 reads ASCII
+    (work / "packing.data").write_text(liggghts_data(sc))
+    # skin half the smallest radius, as Yade's default verletDist
+    (work / "bowl.in").write_text(liggghts_input(sc, 0.5 * float(np.min(sc["r"]))))
+    for stale in ("rod_force.txt", "final.dump"):
+        (work / stale).unlink(missing_ok=True)
+    # no -screen none: 3.8.0 crashes writing a mesh warning to a closed screen
+    cmd = [lmp, "-in", "bowl.in", "-log", "log.liggghts"]
+    if shutil.which("stdbuf"):  # line-buffered, so that an error reaches screen.txt
+        cmd = ["stdbuf", "-oL"] + cmd
+    wall = execute(cmd, work, work / "screen.txt")
+    loops = [(float(t), int(n)) for t, n in re.findall(
+        r"Loop time of (\S+) on \d+ procs for (\d+) steps", (work / "log.liggghts").read_text())]
+    rec = np.loadtxt(work / "rod_force.txt", comments="#", ndmin=2)
+    dump = np.loadtxt(work / "final.dump", skiprows=9, ndmin=2)
+    settle_s = loops[0][0] if sc["settle_steps"] else 0.0
+    return {
+        "version": version([lmp, "-log", "none", "-h"], r"LIGGGHTS \(Version [^)]*\)", work),
+        "command": " ".join(["OMP_NUM_THREADS=1"] + cmd), "wall_s": wall,
+        "settle_s": settle_s, "drag_s": sum(t for t, _ in loops) - settle_s,
+        "steps_done": sum(n for _, n in loops),
+        "time": (rec[:, 0] - 0.5 * (sc["record_every"] - 1)) * sc["dt"], "force": rec[:, 1:4],
+        "final_positions": dump[:, 1:4], "final_radii": dump[:, 4],
+        "record": "mean over each record interval (fix ave/time 1 N N of fix "
+                  "mesh/surface/stress's total force)",
+    }
+
+
+# ---------------------------------------------------------------------------------------------
+# what the runs give
+
+
+def window_statistics(sc: dict, time_s, force) -> dict:
+    """Mean, std and block-averaged SE of F_n, F_t, F_z over the window (None if speed-only)."""
+    from diffdem.scenes import bowl
+    from diffdem.statistics import block_sem
+
+    fn, ft, fz = bowl.workpiece_forces(time_s, force, sc["omega"], sc["rod_start_s"])
+    lo, hi = sc["window_s"]
+    win = (time_s >= lo) & (time_s <= hi)
+    out = {"window_s": None if sc["speed_only"] else [lo, hi], "window_records": int(win.sum())}
+    for name, series in (("F_n", fn), ("F_t", ft), ("F_z", fz)):
+        if sc["speed_only"]:
+            out.update({f"{name}_{k}": None for k in ("mean_N", "std_N", "sem_N")})
+            continue
+        w = series[win]
+        sem = block_sem(w)
+        out.update({f"{name}_mean_N": float(w.mean()), f"{name}_std_N": float(w.std(ddof=1)),
+                    f"{name}_sem_N": sem.sem, f"{name}_sem_converged": sem.converged,
+                    f"{name}_max_abs_N": float(np.max(np.abs(w)))})
+    settled = time_s <= sc["rod_start_s"]
+    if settled.any():  # the rod at rest: a check of signs (F_z > 0 from the bed below its cap)
+        tail = settled & (time_s >= 0.8 * sc["rod_start_s"])
+        out["F_lab_last_settle_N"] = force[tail].mean(axis=0).tolist() if tail.any() else None
+    return out
+
+
+def summarise(code: str, sc: dict, raw: dict) -> dict:
+    from diffdem.scenes import bowl
+
+    n = len(sc["r"])
+    if raw["steps_done"] != sc["steps"]:
+        raise PeerError(f"{code} ran {raw['steps_done']} steps, {sc['steps']} were asked for")
+    run_s = raw["settle_s"] + raw["drag_s"]
+    out = {"code": code, "version": raw["version"], "command": raw["command"],
+           "particles": n, "dt_s": sc["dt"], "steps": sc["steps"],
+           "settle_steps": sc["settle_steps"], "drag_steps": sc["drag_steps"],
+           "stiffness_scale": sc["stiffness_scale"], "revolutions": sc["revolutions"],
+           "rod_speed_m_s": sc["cfg"]["rod"]["speed"],
+           "speed_only": sc["speed_only"], "threads": 1, "wall_s": raw["wall_s"],
+           "run_s": run_s, "settle_s": raw["settle_s"], "drag_s": raw["drag_s"],
+           "particle_steps_per_s": n * sc["steps"] / run_s,
+           "particle_steps_per_s_settle": (n * sc["settle_steps"] / raw["settle_s"]
+                                           if sc["settle_steps"] else None),
+           "particle_steps_per_s_drag": (n * sc["drag_steps"] / raw["drag_s"]
+                                         if sc["drag_steps"] else None),
+           "particle_steps_per_s_whole_process": n * sc["steps"] / raw["wall_s"],
+           # the machine is shared: other work on it slows the peers down
+           "load_average_1min_at_end": os.getloadavg()[0],
+           "record_interval_s": sc["record_every"] * sc["dt"], "record": raw["record"],
+           "records": len(raw["time"])}
+    if "record_hook_s" in raw:  # Yade records through Python after every step
+        out["record_hook_s"] = raw["record_hook_s"]
+        out["particle_steps_per_s_without_hook"] = (n * sc["steps"]
+                                                    / (run_s - raw["record_hook_s"]))
+        out["rod_facet_contacts_per_sphere"] = raw["rod_facet_contacts_per_sphere"]
+    out.update(window_statistics(sc, raw["time"], raw["force"]))
+    x = np.asarray(raw["final_positions"], dtype=float).reshape(-1, 3)
+    out.update(bowl.census(sc["cfg"], x, np.asarray(raw["final_radii"], dtype=float)))
+    out["deleted_by_code"] = n - len(x)  # LIGGGHTS drops spheres that leave its box
+    return out
+
+
+def write_markdown(results: dict, path: Path):
+    from diffdem.scenes import bowl
+
+    lines = ["# Peers on the bowl scene, one CPU thread (written by benchmarks/peers/run.py; "
+             "do not edit)", ""]
+    for name, c in results["runs"].items():
+        p = c["provenance"]
+        lines.append(f"- {name}: {c['version']}; `{c['command']}` via `{p['command']}`, "
+                     f"{p['utc']}, {p['machine']['cpu']}, {p['machine']['cpu_count']} CPUs")
+    lines += ["", f"Measured (Uhlmann et al. 2015): F_n = {bowl.MEASURED_F_N[0]} N ± "
+              f"{bowl.MEASURED_F_N[1]} N (std); the paper's Yade model: "
+              f"{bowl.PAPER_DEM_F_N[0]} N ± {bowl.PAPER_DEM_F_N[1]} N.", ""]
+    diffdem = HERE.parent.parent / "calibration" / "bowl" / "results.json"
+    if diffdem.is_file():
+        ours = {(c.get("rod_speed_m_s"), c["stiffness_scale"]) for c in results["runs"].values()}
+        for case, d in json.loads(diffdem.read_text()).get("cases", {}).items():
+            if (d.get("rod_speed_m_s"), d.get("stiffness_scale")) not in ours:
+                continue
+            lines.append(f"diffdem, {case} (calibration/bowl/results.json, analytic walls): "
+                         f"F_n = {d['F_n_mean_N']:.3f} ± {d['F_n_sem_N']:.3f} N (SE), "
+                         f"{d['particle_steps_per_s']:.3g} particle-steps/s.")
+        lines.append("")
+    lines += ["| run | steps | dt [s] | F_n mean [N] | SE (block) | std [N] | F_t [N] | F_z [N] "
+              "| bed [mm] | out of bowl | p-steps/s | settle / drag p-steps/s | run / process "
+              "wall [s] | load at end |", "|" + "---|" * 14]
+
+    def num(v, f):
+        return "–" if v is None else format(v, f)
+
+    for name, c in results["runs"].items():
+        lines.append(
+            f"| {name} | {c['steps']} | {c['dt_s']:.4g} | {num(c['F_n_mean_N'], '.3f')} "
+            f"| {num(c['F_n_sem_N'], '.3f')} | {num(c['F_n_std_N'], '.2f')} "
+            f"| {num(c['F_t_mean_N'], '.3f')} | {num(c['F_z_mean_N'], '.3f')} "
+            f"| {1e3 * c['bed_height_m']:.1f} | {c['out_of_bowl'] + c['under_floor']} "
+            f"| {c['particle_steps_per_s']:.3g} | {num(c['particle_steps_per_s_settle'], '.3g')}"
+            f" / {num(c['particle_steps_per_s_drag'], '.3g')} "
+            f"| {c['run_s']:.1f} / {c['wall_s']:.1f} "
+            f"| {num(c.get('load_average_1min_at_end'), '.2f')} |")
+    lines += ["", "F_n = F · (-sin θ, cos θ, 0), θ = ω (t - rod start), over 0.25-1.25 revolutions "
+              "after the start; each force record is the mean over its 1e-4 s interval. "
+              "Particle-steps/s = 1422 × steps / seconds of the code's own loops (settle and "
+              "drag timed apart); the process wall time adds start-up and input reading. The "
+              "machine is shared: the 1-minute load average at the end of a run (2 CPUs) "
+              "says how much other work competed with the peer's one thread.",
+              ""]
+    for name, c in results["runs"].items():
+        if c.get("rod_facet_contacts_per_sphere") is not None:
+            lines.append(f"- {name}: each sphere touching the rod had on average "
+                         f"{c['rod_facet_contacts_per_sphere']:.2f} facet contacts with it "
+                         "(Yade counts every touched facet).")
+        if c.get("record_hook_s") is not None:
+            lines.append(f"- {name}: the Python hook that sums the rod force after every step "
+                         f"took {c['record_hook_s']:.1f} s of the {c['run_s']:.1f} s; without "
+                         f"it {c['particle_steps_per_s_without_hook']:.3g} particle-steps/s.")
+    path.write_text("\n".join(lines) + "\n")
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--codes", nargs="+", choices=CODES, default=list(CODES))
+    ap.add_argument("--revolutions", type=float, default=1.25)
+    ap.add_argument("--stiffness-scale", type=float, default=0.01)
+    ap.add_argument("--steps", type=int, default=None,
+                    help="run only this many steps in all (speed only: no window statistics)")
+    args = ap.parse_args(argv)
+    if args.steps is not None and args.steps < 1:
+        ap.error("--steps must be positive")
+
+    from diffdem.provenance import provenance
+
+    runners = {"yade": run_yade, "liggghts": run_liggghts}
+    try:
+        for code in args.codes:  # fail before any long run if one is missing
+            require(code)
+        sc = scene(args.stiffness_scale, args.revolutions, args.steps)
+        label = (f"s{args.stiffness_scale:g}_" + (f"steps{args.steps}" if args.steps
+                                                  else f"rev{args.revolutions:g}"))
+        RESULTS.mkdir(exist_ok=True)
+        out_json = RESULTS / "peers_cpu.json"
+        results = json.loads(out_json.read_text()) if out_json.is_file() else {"runs": {}}
+        for code in args.codes:
+            work = RUNS / code
+            work.mkdir(parents=True, exist_ok=True)
+            print(f"{code}: {sc['steps']} steps of {sc['dt']:.4g} s (settle "
+                  f"{sc['settle_steps']}, drag {sc['drag_steps']}) in {work}", flush=True)
+            summary = summarise(code, sc, runners[code](sc, work))
+            summary["provenance"] = provenance(argv if argv is not None else sys.argv)
+            results["runs"][f"{code}_{label}"] = summary
+            results["provenance"] = summary["provenance"]  # of the last invocation
+            out_json.write_text(json.dumps(results, indent=2))
+            write_markdown(results, RESULTS / "peers_cpu.md")
+            fn = summary["F_n_mean_N"]
+            print(f"{code}: {summary['particle_steps_per_s']:.3g} particle-steps/s"
+                  + ("" if fn is None else f", F_n = {fn:.3f} +/- {summary['F_n_sem_N']:.3f} N"),
+                  flush=True)
+    except PeerError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
