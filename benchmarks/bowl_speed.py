@@ -34,17 +34,16 @@ import math
 import os
 import subprocess
 import sys
-import tempfile
 import time
-from dataclasses import replace
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
+#: the state at the end of the whole run, where the variants start (ignored by git)
+STATE = HERE / "results" / "bowl_speed_state.npz"
 
 
 def _setup(state_npz, list_walls=True, model_kw=None):
     """The engine at a saved state of the bowl: (params, sim, state, model)."""
-    import jax.numpy as jnp
     import numpy as np
 
     from diffdem import engine
@@ -59,8 +58,8 @@ def _setup(state_npz, list_walls=True, model_kw=None):
     model = Model(dt=float(d["dt"]), **(model_kw or {}))
     sim = engine.setup(x, params, np.zeros(len(r), int), list(wall_material), model,
                        velocity=d["velocity"], spin=d["spin"], domain=bowl.domain(cfg, r),
-                       overlap_tolerance=1.0, list_walls=list_walls)
-    return params, sim, replace(sim.state, time=jnp.asarray(float(d["time"]))), model
+                       list_walls=list_walls, time=float(d["time"]), overlap_tolerance=0.5)
+    return params, sim, sim.state, model
 
 
 def _timer(state_npz, steps, list_walls=True, model_kw=None, options=None):
@@ -151,7 +150,7 @@ def whole(args, log):
     summary = analyse(cfg, res)
     summary.pop("series")
     state = res["state"]
-    npz = Path(tempfile.mkdtemp()) / "state.npz"
+    npz = STATE
     np.savez(npz, position=np.asarray(state.position), velocity=np.asarray(state.velocity),
              spin=np.asarray(state.spin), time=float(state.time), radius=res["r"],
              dt=res["dt"], stiffness_scale=args.stiffness_scale)
@@ -249,6 +248,8 @@ def main(argv=None):
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--peers", action="store_true", help="also run LIGGGHTS and Yade")
     ap.add_argument("--peer-codes", nargs="+", default=["liggghts", "yade"])
+    ap.add_argument("--reuse-whole", action="store_true",
+                    help="keep the whole-scene run of the last invocation (and its end state)")
     ap.add_argument("--float32-child", metavar="STATE", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.float32_child:
@@ -265,7 +266,13 @@ def main(argv=None):
     def log(msg):
         print(msg, flush=True)
 
-    doc["whole"], npz = whole(args, log)
+    if args.reuse_whole:  # the whole run of the last invocation, with its own provenance
+        last = json.loads(out.read_text())
+        doc["whole"], npz = last["whole"], STATE
+        doc["whole"].setdefault("provenance", last["provenance"])
+    else:
+        doc["whole"], npz = whole(args, log)
+        doc["whole"]["provenance"] = doc["provenance"]
     write(out, doc)
     doc["variants"] = variants(npz, args.steps, args.repeats, log)
     write(out, doc)

@@ -144,18 +144,20 @@ def check_initial(state: State, params: Params, nbrs: nb.Neighbors,
 def setup(position, params: Params, particle_material, wall_material, model: Model,
           velocity=None, spin=None, skin: float | None = None, capacity_factor: float = 1.5,
           domain=None, overlap_tolerance: float = OVERLAP_TOLERANCE,
-          list_walls: bool = True) -> Simulation:
+          list_walls: bool = True, time: float = 0.0) -> Simulation:
     """Allocate lists (host), build the initial state and check it (InputError on bad input).
-    ``list_walls``: see :func:`diffdem.neighbors.allocate`."""
+    ``list_walls``: see :func:`diffdem.neighbors.allocate`; ``time``: the time of the start
+    state (moving walls stand where they are then)."""
     x = np.asarray(position, dtype=float)
     if x.ndim != 2 or x.shape[1] != 3:
         raise InputError(f"positions must be an (N, 3) array, got shape {x.shape}")
     if len(params.walls) != len(np.atleast_1d(wall_material)) and len(params.walls):
         raise InputError(f"{len(params.walls)} walls but {len(wall_material)} wall materials")
-    spec, nbrs = nb.allocate(x, params.radius, params.walls, 0.0, skin, capacity_factor, domain,
+    spec, nbrs = nb.allocate(x, params.radius, params.walls, time, skin, capacity_factor, domain,
                              list_walls)
     state = initial_state(x, velocity, spin, n_pairs=spec.pair_capacity,
                           n_walls=len(params.walls))
+    state = replace(state, time=jnp.asarray(float(time)))
     state = nb.empty_history(spec, state)
     layout = make_layout(particle_material, wall_material, pairs=(np.zeros(0, np.int32),) * 2)
     check_initial(state, params, nbrs, layout, overlap_tolerance)
