@@ -11,7 +11,8 @@ to the sphere, ``point_velocity`` is the wall's surface velocity at the contact 
 their geometry is traced (differentiable), their kind is static.
 
 Analytic walls (:class:`Plane`, :class:`Cylinder`, :class:`SolidCylinder`, :class:`Disc`) are
-evaluated against every particle. Triangle meshes (:class:`diffdem.mesh.Mesh`) have
+evaluated against every particle given (the engine gives them the spheres its lists hold
+within the skin of each wall). Triangle meshes (:class:`diffdem.mesh.Mesh`) have
 ``is_mesh = True`` and implement ``contact_listed(x, radius, triangle, t)`` for the
 sphere-triangle pairs of a neighbour list instead. :class:`Moving` wraps either kind with
 prescribed kinematics. The force and torque each wall receives are returned by
