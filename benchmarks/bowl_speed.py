@@ -13,6 +13,8 @@ sqrt(rho/(sE)) = 1.47 us, settle 0.25 s, then 1.25 revolutions of the rod: 436 4
    the engine as shipped; compiled with XLA's default CPU fusions (YNNPACK); analytic walls
    evaluated against every sphere instead of listed; the dashpots at the half-step velocity;
    float32 (a subprocess, DIFFDEM_PRECISION=float32).
+   With ``--float32`` the whole scene runs again in float32: its speed and its F_n beside
+   float64's (the accuracy cost, as far as the statistics resolve it).
 3. ``peers`` (``--peers``): the same whole scene, same dt, in LIGGGHTS and Yade
    (benchmarks/peers/run.py, one thread each), right after diffdem's run in the same
    invocation. (A speed-only run of a few thousand steps from the loose start says little: the
@@ -23,6 +25,7 @@ command, after every phase (``"complete": false`` until the last).
 
     python benchmarks/bowl_speed.py                 # ~10 min on 2 CPU cores
     python benchmarks/bowl_speed.py --peers         # and the peers (~15 min more)
+    python benchmarks/bowl_speed.py --float32       # and the whole scene in float32 (~5 min)
     python benchmarks/bowl_speed.py --settle-time 0.02 --revolutions 0.05 --steps 500  # quick
 """
 
@@ -119,7 +122,7 @@ def variants(state_npz, steps, repeats, log):
     return out
 
 
-def whole(args, log):
+def whole(args, log, save_state=True):
     """The whole scene, as `diffdem bowl` runs it; saves the final state for the variants."""
     import numpy as np
 
@@ -150,10 +153,11 @@ def whole(args, log):
     summary = analyse(cfg, res)
     summary.pop("series")
     state = res["state"]
-    npz = STATE
-    np.savez(npz, position=np.asarray(state.position), velocity=np.asarray(state.velocity),
-             spin=np.asarray(state.spin), time=float(state.time), radius=res["r"],
-             dt=res["dt"], stiffness_scale=args.stiffness_scale)
+    npz = STATE if save_state else None
+    if save_state:
+        np.savez(npz, position=np.asarray(state.position), velocity=np.asarray(state.velocity),
+                 spin=np.asarray(state.spin), time=float(state.time), radius=res["r"],
+                 dt=res["dt"], stiffness_scale=args.stiffness_scale)
     out = {"particles": n, "steps": res["steps"], "dt_s": res["dt"], "wall_time_s": wall,
            "particle_steps_per_s": n * res["steps"] / wall,
            "first_chunk_s (compile + run)": first[2],
@@ -203,6 +207,16 @@ def write(path: Path, doc: dict):
                   f"particle-steps/s** (settle {w['settle_particle_steps_per_s']:.3g}, drag "
                   f"{w['drag_particle_steps_per_s']:.3g}); F_n = {w['F_n_mean_N']:.3f} ± "
                   f"{w['F_n_sem_N']:.3f} N (standard error).", ""]
+    f32 = doc.get("whole_float32")
+    if f32 and w and "F_n_mean_N" in f32:
+        diff = f32["F_n_mean_N"] - w["F_n_mean_N"]
+        err = math.hypot(f32["F_n_sem_N"], w["F_n_sem_N"])
+        lines += [f"The whole scene in float32: {f32['wall_time_s']:.0f} s, "
+                  f"{f32['particle_steps_per_s']:.3g} particle-steps/s "
+                  f"({f32['particle_steps_per_s'] / w['particle_steps_per_s']:.2f}x float64); "
+                  f"F_n = {f32['F_n_mean_N']:.3f} ± {f32['F_n_sem_N']:.3f} N, float32 - float64 "
+                  f"= {diff:.3f} ± {err:.3f} N (combined standard error; the flow is chaotic, so "
+                  "only a difference beyond it would be a cost of float32).", ""]
     if doc.get("variants"):
         lines += ["| variant | particle-steps/s | relative |", "|---|---|---|"]
         for k, v in doc["variants"].items():
@@ -230,6 +244,24 @@ def write(path: Path, doc: dict):
     path.with_suffix(".md").write_text("\n".join(lines))
 
 
+def whole_float32(args, log):
+    """The whole scene again in float32 (a subprocess): its speed, and its F_n beside float64's.
+    The flow is chaotic, so the two runs differ by their statistics at least; the difference
+    with its combined standard error is what the accuracy cost can be said to be."""
+    env = dict(os.environ, DIFFDEM_PRECISION="float32")
+    cmd = [sys.executable, __file__, "--whole-child", "--revolutions", str(args.revolutions),
+           "--stiffness-scale", str(args.stiffness_scale)]
+    if args.settle_time is not None:
+        cmd += ["--settle-time", str(args.settle_time)]
+    child = subprocess.run(cmd, env=env, capture_output=True, text=True)
+    if child.returncode != 0:
+        return {"error": child.stderr.strip().splitlines()[-1:]}
+    out = json.loads(child.stdout.strip().splitlines()[-1])
+    log(f"  float32 whole scene: {out['particle_steps_per_s']:.3g} particle-steps/s, F_n = "
+        f"{out['F_n_mean_N']:.3f} +/- {out['F_n_sem_N']:.3f} N")
+    return out
+
+
 def float32_child(args):
     import numpy as np
 
@@ -250,10 +282,22 @@ def main(argv=None):
     ap.add_argument("--peer-codes", nargs="+", default=["liggghts", "yade"])
     ap.add_argument("--reuse-whole", action="store_true",
                     help="keep the whole-scene run of the last invocation (and its end state)")
+    ap.add_argument("--float32", action="store_true",
+                    help="also run the whole scene in float32 (its speed and F_n)")
+    ap.add_argument("--whole-child", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--float32-child", metavar="STATE", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.float32_child:
         return float32_child(args)
+    if args.whole_child:
+        import jax.numpy as jnp
+
+        import diffdem  # noqa: F401  (the precision DIFFDEM_PRECISION asks for)
+
+        res, _ = whole(args, lambda m: None, save_state=False)
+        res["dtype"] = str(jnp.asarray(1.0).dtype)
+        print(json.dumps(res))
+        return None
 
     import jax
 
@@ -266,18 +310,27 @@ def main(argv=None):
     def log(msg):
         print(msg, flush=True)
 
-    if args.reuse_whole:  # the whole run of the last invocation, with its own provenance
-        last = json.loads(out.read_text())
+    if args.reuse_whole:  # the whole run of the last invocation, with its own provenance,
+        last = json.loads(out.read_text())  # and its peers' and float32 runs unless rerun
         doc["whole"], npz = last["whole"], STATE
         doc["whole"].setdefault("provenance", last["provenance"])
+        for phase in ("peers", "whole_float32"):
+            if phase in last:
+                doc[phase] = last[phase]
+                doc[phase].setdefault("provenance", last["provenance"])
     else:
         doc["whole"], npz = whole(args, log)
         doc["whole"]["provenance"] = doc["provenance"]
     write(out, doc)
     doc["variants"] = variants(npz, args.steps, args.repeats, log)
     write(out, doc)
+    if args.float32:
+        doc["whole_float32"] = whole_float32(args, log)
+        doc["whole_float32"]["provenance"] = doc["provenance"]
+        write(out, doc)
     if args.peers:
         doc["peers"] = peers(args, log)
+        doc["peers"]["provenance"] = doc["provenance"]
     doc["complete"] = True
     write(out, doc)
     log(f"wrote {out}")
