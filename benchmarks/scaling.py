@@ -36,9 +36,12 @@ import diffdem  # noqa: F401  (float64 unless DIFFDEM_PRECISION=float32)
 from diffdem import engine
 from diffdem import neighbors as nb
 from diffdem.integrate import Model, Params
+from diffdem.materials import Material
 from diffdem.walls import Plane
 
 R = 3e-3
+#: the paper's ceramic and steel softened x0.01 (a larger time step)
+SOFT = (Material(7.7e8, 0.19, 2656.0, name="ceramic"), Material(2.1e9, 0.3, 7610.0, name="steel"))
 
 
 def column(n: int, seed: int = 0):
@@ -54,10 +57,8 @@ def column(n: int, seed: int = 0):
     r = rng.uniform(0.95, 1.05, n) * R
     walls = (Plane.make(), Plane.make((0, 0, 0), (1, 0, 0)), Plane.make((width, 0, 0), (-1, 0, 0)),
              Plane.make((0, 0, 0), (0, 1, 0)), Plane.make((0, width, 0), (0, -1, 0)))
-    params = Params(jnp.asarray(r), jnp.array([7.7e8, 2.1e9]), jnp.array([0.19, 0.3]),
-                    jnp.array([2656.0, 7610.0]), jnp.array([[0.86, 0.68], [0.68, 0.68]]),
-                    jnp.array([[0.34, 0.28], [0.28, 0.28]]), jnp.array([0.0, 0.0, -9.81]),
-                    walls)
+    params = Params.of(r, SOFT, [[0.86, 0.68], [0.68, 0.68]], [[0.34, 0.28], [0.28, 0.28]],
+                       walls=walls)
     domain = ((0.0, 0.0, 0.0), (width, width, (layers + 2) * spacing))
     v = rng.normal(0, 0.01, (n, 3))
     return x, v, params, domain

@@ -229,3 +229,22 @@ def test_restitution_converges_faster_than_first_order_with_full_step_damping():
     assert all(full[a] > full[b] for a, b in ((50, 100), (100, 200), (200, 400)))
     assert full[100] * 4 < half[100] and full[400] * 4 < half[400]
     assert full[400] < 1e-4
+
+
+def test_params_from_named_materials_match_the_arrays_and_refuse_bad_tables():
+    from diffdem.materials import CERAMIC, STEEL, Material
+
+    p = Params.of([1e-3, 2e-3], (CERAMIC, STEEL), [[0.86, 0.68], [0.68, 0.68]],
+                  [[0.34, 0.28], [0.28, 0.28]])
+    q = Params(jnp.array([1e-3, 2e-3]), jnp.array([77e9, 210e9]), jnp.array([0.19, 0.30]),
+               jnp.array([2656.0, 7610.0]), jnp.array([[0.86, 0.68], [0.68, 0.68]]),
+               jnp.array([[0.34, 0.28], [0.28, 0.28]]), jnp.array([0.0, 0.0, -9.81]))
+    for a, b in zip(jax.tree_util.tree_leaves(p), jax.tree_util.tree_leaves(q), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    with pytest.raises(InputError, match=r"restitution must be symmetric: entry \(0, 1\) is "
+                       r"0.68 but \(1, 0\) is 0.7"):
+        Params.of([1e-3], (CERAMIC, STEEL), [[0.86, 0.68], [0.7, 0.68]], [[0.3] * 2] * 2)
+    with pytest.raises(InputError, match="friction must be a 2 x 2 table"):
+        Params.of([1e-3], (CERAMIC, STEEL), [[0.86, 0.68], [0.68, 0.68]], [0.3, 0.3])
+    with pytest.raises(InputError, match="material 'bad': poisson_ratio"):
+        Params.of([1e-3], (Material(1e9, 0.6, 1.0, name="bad"),), [[0.5]], [[0.3]])

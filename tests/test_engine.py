@@ -11,9 +11,12 @@ import pytest
 from diffdem import engine
 from diffdem import neighbors as nb
 from diffdem.integrate import Model, Params
+from diffdem.materials import Material
 from diffdem.walls import Cylinder, Moving, Plane, SolidCylinder, Translation
 
 R = 3e-3
+#: the paper's ceramic and steel softened x0.01 (a larger time step)
+SOFT = (Material(7.7e8, 0.19, 2656.0, name="ceramic"), Material(2.1e9, 0.3, 7610.0, name="steel"))
 
 
 def _scene(n=10, seed=0, walls=None, gap=8e-6, speed=0.3):
@@ -27,10 +30,8 @@ def _scene(n=10, seed=0, walls=None, gap=8e-6, speed=0.3):
     x = x + rng.uniform(-3e-6, 3e-6, x.shape)
     v = -speed * (x - x.mean(0)) / np.linalg.norm(x - x.mean(0), axis=1, keepdims=True)
     walls = (Plane.make(), Cylinder.make(0.02, inside=True)) if walls is None else walls
-    params = Params(jnp.asarray(r), jnp.array([7.7e8, 2.1e9]), jnp.array([0.19, 0.3]),
-                    jnp.array([2656.0, 7610.0]), jnp.array([[0.86, 0.68], [0.68, 0.68]]),
-                    jnp.array([[0.34, 0.28], [0.28, 0.28]]), jnp.array([0.0, 0.0, -9.81]),
-                    walls)
+    params = Params.of(r, SOFT, [[0.86, 0.68], [0.68, 0.68]], [[0.34, 0.28], [0.28, 0.28]],
+                       walls=walls)
     return x, v, params
 
 

@@ -14,7 +14,7 @@ Typical use (a bowl scene assembled from these pieces)::
              Cylinder.make(0.05, lower=0.0, upper=0.1, inside=True),  # bowl wall
              Moving(rod, Rotation.make(omega=20.0, start_time=0.25)))  # rod about the z axis
     # (or facets: Moving(load_stl("rod.stl", scale=1e-3), Rotation.make(...)))
-    params = Params(radius, E, nu, rho, e_table, mu_table, gravity, walls)
+    params = Params.of(radius, (CERAMIC, STEEL), e_table, mu_table, walls=walls)
     sim = setup(position, params, particle_material, wall_material=[1, 1, 1],
                 model=Model(dt), domain=((-0.06, -0.06, -0.01), (0.06, 0.06, 0.12)))
     state, nbrs, rec, sim = simulate(sim, params, n_records=1000, record_every=100,

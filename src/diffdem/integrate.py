@@ -34,6 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from diffdem.contact import PairProps, contact_force, safe_norm
+from diffdem.errors import InputError, plain
 from diffdem.materials import effective_modulus, harmonic, sphere_mass, tangential_modulus
 from diffdem.mesh import merge_similar_contacts
 from diffdem.restitution import check_tension, damping_alpha
@@ -52,6 +53,34 @@ class Params:
     friction: jnp.ndarray  # (M, M), symmetric
     gravity: jnp.ndarray  # (3,)
     walls: tuple = ()  # wall pytrees (diffdem.walls)
+
+    @staticmethod
+    def of(radius, materials, restitution, friction, gravity=(0.0, 0.0, -9.81),
+           walls=()) -> Params:
+        """Params from named materials: ``materials`` a sequence of
+        :class:`diffdem.materials.Material` (index = material id), ``restitution`` and
+        ``friction`` symmetric (M, M) tables of the pairs (nested sequences). Checks the
+        materials and the tables (InputError naming the material or the entry)."""
+        mats = [m.checked() for m in materials]
+        m = len(mats)
+        tables = {}
+        for name, table in (("restitution", restitution), ("friction", friction)):
+            t = np.asarray(table, dtype=float)
+            if t.shape != (m, m):
+                raise InputError(f"{name} must be a {m} x {m} table (one row and column per "
+                                 f"material), got shape {t.shape}")
+            bad = np.argwhere(~np.isclose(t, t.T, rtol=0, atol=0))
+            if len(bad):
+                a, b = bad[0]
+                raise InputError(f"{name} must be symmetric: entry ({a}, {b}) is "
+                                 f"{plain(t[a, b])} but ({b}, {a}) is {plain(t[b, a])}")
+            tables[name] = jnp.asarray(t)
+        return Params(jnp.asarray(radius, dtype=float),
+                      jnp.asarray([mt.youngs_modulus for mt in mats], dtype=float),
+                      jnp.asarray([mt.poisson_ratio for mt in mats], dtype=float),
+                      jnp.asarray([mt.density for mt in mats], dtype=float),
+                      tables["restitution"], tables["friction"],
+                      jnp.asarray(gravity, dtype=float), tuple(walls))
 
 
 @jax.tree_util.register_dataclass

@@ -99,6 +99,7 @@ def run_scene(cfg, *, progress=None, resume_file: Path | None = None, stop_after
     fingerprint = _fingerprint(cfg, x, r)
     done, parts, state, nbrs = 0, [], None, None
     tunnelled = set()
+    enlarged = 0  # list enlargements (each redoes a chunk and compiles the step again)
     if resume_file is not None and resume_file.is_file():
         with open(resume_file, "rb") as fh:
             saved = pickle.load(fh)
@@ -107,13 +108,16 @@ def run_scene(cfg, *, progress=None, resume_file: Path | None = None, stop_after
             state = jax.tree_util.tree_map(jax.numpy.asarray, saved["state"])
             nbrs = jax.tree_util.tree_map(jax.numpy.asarray, saved["nbrs"])
             done, parts, tunnelled = saved["done"], saved["parts"], set(saved["tunnelled"])
+            enlarged = saved.get("enlarged", 0)
     t0 = time.perf_counter()
     chunks = 0
     while done < n_records:
         m = min(chunk, n_records - done)
         before = np.asarray((state if state is not None else sim.state).position)
+        caps = _capacities(sim.spec)
         state, nbrs, rec, sim = engine.simulate(sim, params, m, record_every, state=state,
                                                 nbrs=nbrs, particles=particles)
+        enlarged += _capacities(sim.spec) != caps
         after = np.asarray(state.position)
         tunnelled |= set(bowl.escaped_through_wall(cfg, before, after).tolist())
         parts.append(rec)
@@ -121,11 +125,12 @@ def run_scene(cfg, *, progress=None, resume_file: Path | None = None, stop_after
         chunks += 1
         if progress is not None:
             progress(engine.Progress(chunks, done * record_every, n_records * record_every,
-                                     float(state.time), time.perf_counter() - t0, 0,
+                                     float(state.time), time.perf_counter() - t0, enlarged,
                                      int(nbrs.builds)))
         if resume_file is not None:
             _save(resume_file, {"fingerprint": fingerprint, "sim": sim, "done": done,
                                 "parts": parts, "tunnelled": sorted(tunnelled),
+                                "enlarged": enlarged,
                                 "state": jax.tree_util.tree_map(np.asarray, state),
                                 "nbrs": jax.tree_util.tree_map(np.asarray, nbrs)})
         if stop_after is not None and chunks >= stop_after and done < n_records:
@@ -137,7 +142,12 @@ def run_scene(cfg, *, progress=None, resume_file: Path | None = None, stop_after
     return {"records": recs, "state": state, "x": x, "r": r, "dt": dt, "omega": omega,
             "steps": n_records * record_every, "record_every": record_every,
             "steps_per_contact": steps_per_contact, "tunnelled": sorted(tunnelled),
-            "wall_material": wall_material, "rod_wall": rod_wall}
+            "wall_material": wall_material, "rod_wall": rod_wall, "list_enlargements": enlarged,
+            "list_builds": int(nbrs.builds)}
+
+
+def _capacities(spec) -> tuple:
+    return spec.cell_capacity, spec.pair_capacity, spec.facet_capacity
 
 
 def analyse(cfg, res) -> dict:
@@ -263,6 +273,8 @@ def run(args) -> int:
                     "dt_s": res["dt"], "steps_per_contact": res["steps_per_contact"],
                     "stiffness_scale": cfg["run"]["stiffness_scale"],
                     "rod_speed_m_s": cfg["rod"]["speed"], "wall_time_s": wall,
+                    "list_builds": res["list_builds"],
+                    "list_enlargements": res["list_enlargements"],
                     "particle_steps_per_s": n * res["steps"] / wall})
     warnings = []
     if summary["under_floor"] or summary["through_wall"]:

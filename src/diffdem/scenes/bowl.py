@@ -25,12 +25,11 @@ from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
 
-import jax.numpy as jnp
 import numpy as np
 
 from diffdem.contact import hertz_stiffness
 from diffdem.errors import InputError, plain
-from diffdem.materials import effective_modulus, sphere_mass
+from diffdem.materials import Material, effective_modulus, sphere_mass
 from diffdem.restitution import TENSION_VARIANTS
 from diffdem.scales import check_time_step, hertz_impact
 from diffdem.schema import INTEGER, NUMBER, STRING, Key
@@ -272,13 +271,11 @@ def build(cfg: BowlConfig, x: np.ndarray, r: np.ndarray):
     e_c, e_s = moduli(cfg)
     omega = cfg["rod"]["speed"] / cfg["rod"]["axis_distance"]
     walls, rod_wall = walls_of(cfg, float(np.min(r)))
-    e = jnp.array([[k["restitution_cc"], k["restitution_cs"]],
-                   [k["restitution_cs"], k["restitution_cs"]]])
-    mu = jnp.array([[k["friction_cc"], k["friction_cs"]], [k["friction_cs"], k["friction_cs"]]])
-    params = Params(radius=jnp.asarray(r), youngs_modulus=jnp.array([e_c, e_s]),
-                    poisson_ratio=jnp.array([c["poisson_ratio"], s["poisson_ratio"]]),
-                    density=jnp.array([c["density"], math.inf]), restitution=e, friction=mu,
-                    gravity=jnp.array([0.0, 0.0, -cfg["run"]["gravity"]]), walls=walls)
+    e = [[k["restitution_cc"], k["restitution_cs"]], [k["restitution_cs"], k["restitution_cs"]]]
+    mu = [[k["friction_cc"], k["friction_cs"]], [k["friction_cs"], k["friction_cs"]]]
+    ceramic = Material(e_c, c["poisson_ratio"], c["density"], name="ceramic")
+    steel = Material(e_s, s["poisson_ratio"], name="steel")  # prescribed walls: no mass
+    params = Params.of(r, (ceramic, steel), e, mu, (0.0, 0.0, -cfg["run"]["gravity"]), walls)
     return params, (1,) * len(walls), omega, rod_wall
 
 
