@@ -97,6 +97,10 @@ def variants(state_npz, steps, repeats, log):
         "analytic walls against every sphere": {"list_walls": False},
         "dashpots at the half-step velocity": {"model_kw": {"damping_velocity": "half-step"}},
     }
+    from diffdem import compilation
+
+    if not compilation.engine_options():  # a GPU, or an XLA without the option: no variant
+        timers.pop("XLA default CPU fusions (YNNPACK)")
     made = {k: _timer(state_npz, steps, **kw) for k, kw in timers.items()}
     best = dict.fromkeys(made, math.inf)
     for _ in range(repeats):
@@ -120,6 +124,15 @@ def variants(state_npz, steps, repeats, log):
         if "particle_steps_per_s" in v:
             v["relative_to_engine"] = v["particle_steps_per_s"] / base
     return out
+
+
+def _rate(particle_steps, seconds):
+    """particle-steps/s, or None where a phase fell inside one chunk (too short to time)."""
+    return particle_steps / seconds if seconds > 0 and particle_steps > 0 else None
+
+
+def _g(x) -> str:
+    return "–" if x is None else f"{x:.3g}"
 
 
 def whole(args, log, save_state=True):
@@ -161,8 +174,8 @@ def whole(args, log, save_state=True):
     out = {"particles": n, "steps": res["steps"], "dt_s": res["dt"], "wall_time_s": wall,
            "particle_steps_per_s": n * res["steps"] / wall,
            "first_chunk_s (compile + run)": first[2],
-           "settle_particle_steps_per_s": n * (s_steps - first[1]) / (s_wall - first[2]),
-           "drag_particle_steps_per_s": n * (res["steps"] - s_steps) / (wall - s_wall),
+           "settle_particle_steps_per_s": _rate(n * (s_steps - first[1]), s_wall - first[2]),
+           "drag_particle_steps_per_s": _rate(n * (res["steps"] - s_steps), wall - s_wall),
            "F_n_mean_N": summary["F_n_mean_N"], "F_n_sem_N": summary["F_n_sem_N"],
            "window_s": summary["window_s"], "in_bowl": summary["in_bowl"],
            "revolutions": args.revolutions, "stiffness_scale": args.stiffness_scale}
@@ -199,13 +212,14 @@ def write(path: Path, doc: dict):
              "benchmarks/bowl_speed.py; do not edit)", "",
              f"`{doc['provenance']['command']}`, {doc['provenance']['utc']}, "
              f"{doc['provenance']['machine']['cpu']}, {doc['provenance']['machine']['cpu_count']} "
-             f"CPUs, jax {doc['provenance']['versions']['jax']}", ""]
+             f"CPUs, jax {doc['provenance']['versions']['jax']}, device {doc.get('device')}",
+             ""]
     w = doc.get("whole")
     if w:
         lines += [f"Whole scene ({w['particles']} spheres, {w['steps']} steps, dt {w['dt_s']:.4g} "
                   f"s): {w['wall_time_s']:.0f} s, **{w['particle_steps_per_s']:.3g} "
-                  f"particle-steps/s** (settle {w['settle_particle_steps_per_s']:.3g}, drag "
-                  f"{w['drag_particle_steps_per_s']:.3g}); F_n = {w['F_n_mean_N']:.3f} ± "
+                  f"particle-steps/s** (settle {_g(w['settle_particle_steps_per_s'])}, drag "
+                  f"{_g(w['drag_particle_steps_per_s'])}); F_n = {w['F_n_mean_N']:.3f} ± "
                   f"{w['F_n_sem_N']:.3f} N (standard error).", ""]
     f32 = doc.get("whole_float32")
     if f32 and w and "F_n_mean_N" in f32:
@@ -232,7 +246,7 @@ def write(path: Path, doc: dict):
                   "| code | particle-steps/s | settle / drag | F_n [N] | diffdem / code |",
                   "|---|---|---|---|---|",
                   f"| diffdem | {w['particle_steps_per_s']:.3g} | "
-                  f"{w['settle_particle_steps_per_s']:.3g} / {w['drag_particle_steps_per_s']:.3g}"
+                  f"{_g(w['settle_particle_steps_per_s'])} / {_g(w['drag_particle_steps_per_s'])}"
                   f" | {w['F_n_mean_N']:.3f} ± {w['F_n_sem_N']:.3f} | 1 |"]
         for code, c in p["codes"].items():
             lines.append(f"| {code} | {c['particle_steps_per_s']:.3g} | "
@@ -280,6 +294,7 @@ def main(argv=None):
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--peers", action="store_true", help="also run LIGGGHTS and Yade")
     ap.add_argument("--peer-codes", nargs="+", default=["liggghts", "yade"])
+    ap.add_argument("--out-dir", default=str(HERE / "results"), help="where the results go")
     ap.add_argument("--reuse-whole", action="store_true",
                     help="keep the whole-scene run of the last invocation (and its end state)")
     ap.add_argument("--float32", action="store_true",
@@ -304,8 +319,11 @@ def main(argv=None):
     import diffdem  # noqa: F401  (float64)
     from diffdem.provenance import provenance
 
-    out = HERE / "results" / f"bowl_speed_{jax.default_backend()}.json"
-    doc = {"complete": False, "provenance": provenance(argv if argv is not None else sys.argv)}
+    out = Path(args.out_dir) / f"bowl_speed_{jax.default_backend()}.json"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    dev = jax.devices()[0]
+    doc = {"complete": False, "provenance": provenance(argv if argv is not None else sys.argv),
+           "device": f"{dev.platform}: {getattr(dev, 'device_kind', '')}"}
 
     def log(msg):
         print(msg, flush=True)

@@ -33,7 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import diffdem  # noqa: F401  (float64 unless DIFFDEM_PRECISION=float32)
-from diffdem import engine
+from diffdem import compilation, engine
 from diffdem import neighbors as nb
 from diffdem.integrate import Model, Params
 from diffdem.materials import Material
@@ -78,8 +78,8 @@ def bench(n: int, steps: int, grad_steps: int, budget: float, log) -> dict:
                        skin=0.3 * R)
     out["setup_s"] = time.perf_counter() - t0
     out["pair_capacity"] = sim.spec.pair_capacity
-    fwd = jax.jit(engine.rollout, static_argnames=("model", "spec", "n_records",
-                                                   "record_every", "checkpoint"))
+    fwd = compilation.jit(engine.rollout, static_argnames=("model", "spec", "n_records",
+                                                           "record_every", "checkpoint"))
 
     def run(k, state, nbrs):
         res = fwd(state, nbrs, params, sim.layout, model, sim.spec, 1, k, checkpoint=False)
