@@ -69,7 +69,10 @@ class Params:
             if t.shape != (m, m):
                 raise InputError(f"{name} must be a {m} x {m} table (one row and column per "
                                  f"material), got shape {t.shape}")
-            bad = np.argwhere(~np.isclose(t, t.T, rtol=0, atol=0))
+            if not np.all(np.isfinite(t)):
+                a, b = np.argwhere(~np.isfinite(t))[0]
+                raise InputError(f"{name} entry ({a}, {b}) must be finite, got {plain(t[a, b])}")
+            bad = np.argwhere(t != t.T)
             if len(bad):
                 a, b = bad[0]
                 raise InputError(f"{name} must be symmetric: entry ({a}, {b}) is "

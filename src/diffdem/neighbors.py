@@ -8,11 +8,12 @@ overflow flag on the host), with the bookkeeping DEM needs on top:
   length, and for every wall the length of its contact list: the spheres within the skin of an
   analytic wall, the sphere-triangle pairs of a mesh (with its triangle bins).
 * :func:`update` (inside jit) rebuilds all lists when any particle has moved more than half the
-  skin since the last build (in the lab frame, and in the body frame of every mesh wall, so a
-  moving mesh triggers rebuilds too). It remaps the tangential springs onto the new lists: a pair
-  listed before and after keeps its spring whatever its new slot, a new pair starts at zero, and
-  a pair that broke already had its spring zeroed by the contact law. Wall contacts are remapped
-  the same way, by (sphere, triangle); an analytic wall's entries have triangle 0.
+  skin since the last build (in the lab frame, and in the body frame of every listed moving
+  wall, so a moving mesh or rod triggers rebuilds too). It remaps the tangential springs onto
+  the new lists: a pair listed before and after keeps its spring whatever its new slot, a new
+  pair starts at zero, and a pair that broke already had its spring zeroed by the contact law.
+  Wall contacts are remapped the same way, by (sphere, triangle); an analytic wall's entries
+  have triangle 0.
 * A list that does not fit sets ``Neighbors.overflow`` (sticky): the results of that chunk are
   wrong and the host must redo it with :func:`grow` and :func:`resize` (``diffdem.engine`` does
   this); nothing is ever dropped silently.
@@ -26,9 +27,10 @@ pairs read nearby memory. Cells are at least 2 r_max + skin wide; particles outs
 clamped into its border cells, which keeps the search exact (clamping never increases a distance)
 and only costs time.
 
-Why analytic walls are listed too: evaluated against every sphere, the three walls of the
-bowl cost a quarter of its step (1422 spheres x 3 walls for a few hundred contacts); listed,
-they cost the spheres within the skin (benchmarks/results/bowl_speed.json).
+Why analytic walls are listed too: evaluated against every sphere, the bowl's three walls
+cost 3 x 1422 contact evaluations per step for a few hundred contacts; listed, they cost the
+spheres within the skin (the variant "analytic walls against every sphere" of
+benchmarks/results/bowl_speed_cpu.md measures the difference).
 
 Integer indices never carry gradients: the lists are built from ``stop_gradient`` positions;
 the forces computed on them are differentiable in positions and parameters.
