@@ -132,7 +132,7 @@ def bench(n: int, steps: int, grad_steps: int, budget: float, log) -> dict:
                                   checkpoint=True)
         return jnp.mean(st.position[:, 2])
 
-    g = jax.jit(jax.value_and_grad(loss, argnums=(0, 1, 2)))
+    g = compilation.jit(jax.value_and_grad(loss, argnums=(0, 1, 2)))
     a = (7.7e8, 0.86, 0.34)
     t0 = time.perf_counter()
     _block(g(*a))
