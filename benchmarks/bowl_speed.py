@@ -277,12 +277,12 @@ def whole_float32(args, log):
 
 
 def float32_child(args):
-    import numpy as np
+    import jax.numpy as jnp
 
     timed, n, s = _timer(args.float32_child, args.steps)
     best = min(timed() for _ in range(args.repeats))
     print(json.dumps({"seconds": best, "steps": s, "particle_steps_per_s": n * s / best,
-                      "dtype": str(np.asarray(_setup(args.float32_child)[2].position).dtype)}))
+                      "dtype": str(jnp.asarray(1.0).dtype)}))
 
 
 def main(argv=None):

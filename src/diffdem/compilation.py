@@ -4,10 +4,10 @@ On CPU, recent XLA hands element-wise and reduction fusions to YNNPACK. For the 
 engine's step (gathers, (P, 3) arrays reduced over their 3-wide minor axis, scatters) those
 fusions ran ~1.8x slower than XLA's own loop emitter (measured on the 1422-sphere bowl: the
 variant "XLA default CPU fusions" of benchmarks/results/bowl_speed_cpu.md); for the drop
-scene's fit they are faster. So the option is
-set per jitted function, not globally: :func:`jit` is ``jax.jit`` with
-:data:`ENGINE_OPTIONS` added when the default backend is a CPU and this jaxlib accepts them
-(an older one that does not compiles without them; on a GPU none are added).
+scene's fit they are faster. So the option is set per jitted function, not globally:
+:func:`jit` is ``jax.jit`` with :data:`ENGINE_OPTIONS` added when the default backend is a CPU
+and this jaxlib accepts them (an older one that does not compiles without them; on a GPU none
+are added).
 
 ``DIFFDEM_XLA_DEFAULTS=1`` in the environment turns the options off (to measure their effect).
 """
