@@ -9,12 +9,14 @@ SRC = Path(__file__).parents[1] / "src"
 #: layers from the bottom; a module belongs to the first prefix that matches its name
 LAYERS = [
     ("diffdem.errors", "diffdem.provenance", "diffdem.compilation", "diffdem.schema",
-     "diffdem.calibrate.lm"),
+     "diffdem.frozen", "diffdem.calibrate.lm"),
     ("diffdem.materials", "diffdem.restitution", "diffdem.scales", "diffdem.contact",
      "diffdem.statistics",
-     "diffdem.records", "diffdem.calibrate.least_squares", "diffdem.calibrate.experiment"),
+     "diffdem.records", "diffdem.io", "diffdem.calibrate.least_squares",
+     "diffdem.calibrate.experiment"),
     ("diffdem.walls",),
     ("diffdem.mesh",),
+    ("diffdem.forces",),
     ("diffdem.neighbors", "diffdem.integrate"),
     ("diffdem.engine", "diffdem.verification", "diffdem.scenes", "diffdem.config"),
     ("diffdem.calibrate",),

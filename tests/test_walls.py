@@ -18,8 +18,9 @@ from diffdem.integrate import (
     make_layout,
     rollout,
 )
+from diffdem.io.stl import write_stl
 from diffdem.materials import effective_modulus
-from diffdem.mesh import Mesh, cylinder_mesh, load_stl, rectangle, write_stl
+from diffdem.mesh import Mesh, cylinder_mesh, load_stl, rectangle
 from diffdem.walls import (
     Cylinder,
     Disc,
@@ -51,21 +52,21 @@ def _forces(x, v, w, walls, radius=R, t=0.0):
     n = len(x)
     r = np.full(n, radius)
     params, mats = _params(r, walls)
-    wall_pairs, mesh_spring = [], []
+    wall_pairs, listed_spring = [], []
     for wall in walls:
-        if getattr(wall, "is_mesh", False):
+        if wall.mesh is not None:
             t_count = wall.mesh.topology.n_triangles
             p = np.repeat(np.arange(n, dtype=np.int32), t_count)
             tri = np.tile(np.arange(t_count, dtype=np.int32), n)
             wall_pairs.append((jnp.asarray(p), jnp.asarray(tri)))
-            mesh_spring.append(jnp.zeros((len(p), 3)))
+            listed_spring.append(jnp.zeros((len(p), 3)))
         else:
             wall_pairs.append(None)
-            mesh_spring.append(None)
+            listed_spring.append(None)
     layout = make_layout(mats, [1] * len(walls), pairs=(np.zeros(0, np.int32),) * 2,
                          wall_pairs=wall_pairs)
     s = initial_state(x, v, w, n_pairs=0, n_walls=len(walls))
-    s = replace(s, mesh_spring=tuple(mesh_spring), time=jnp.asarray(t))
+    s = replace(s, listed_spring=tuple(listed_spring), time=jnp.asarray(t))
     return _jit_forces(s, params, layout, Model(dt=1e-6))
 
 

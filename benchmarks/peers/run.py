@@ -257,7 +257,7 @@ def liggghts_data(sc: dict) -> str:
 
 def run_liggghts(sc: dict, work: Path) -> dict:
     """LIGGGHTS: records (fix ave/time), loop times of settle and drag, final positions."""
-    from diffdem.mesh import write_stl
+    from diffdem.io.stl import write_stl
 
     lmp = require("liggghts")
     for name, corners in triangles(sc["cfg"], LIGGGHTS_RING_HEIGHT).items():

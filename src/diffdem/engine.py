@@ -125,10 +125,10 @@ def check_initial(state: State, params: Params, nbrs: nb.Neighbors,
             raise InputError(f"particles {i[k]} and {j[k]} overlap by {depth[k]:.3g} of the "
                              f"smaller radius at the start (tolerance {tolerance:g})")
     for w, wall in enumerate(params.walls):
-        if getattr(wall, "is_mesh", False):
+        if nbrs.wall_pairs[w] is not None:  # the geometry of the wall's listed entries
             p, tri = nbrs.wall_pairs[w]
             wc = wall.contact_listed(state.position[p], params.radius[p], tri, state.time)
-            depth = np.asarray(wc.delta) / r[np.asarray(p)]
+            depth = np.where(np.asarray(tri) >= 0, np.asarray(wc.delta), -1.0) / r[np.asarray(p)]
             who = np.asarray(p)
         else:
             wc = wall.contact(state.position, params.radius, state.time)

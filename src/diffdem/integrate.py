@@ -4,7 +4,8 @@ Three pytrees and one static record keep apart what changes, what is differentia
 is fixed:
 
 * :class:`State` — time, positions, velocities, spins, the accelerations of the last step and
-  the contact history (tangential springs of every candidate pair and of every sphere-wall pair);
+  the contact history (tangential springs of every candidate pair and of every sphere-wall
+  contact);
 * :class:`Params` — traced, differentiable: radii, material moduli/densities, per-material-pair
   restitution and friction, gravity, wall geometry. Changing them never recompiles;
 * :class:`Layout` — integer bookkeeping (material index of each body, candidate pairs): traced
@@ -21,7 +22,8 @@ limited by the t^(1/4) cusp of the Tsuji force at contact onset (measured in
 tests/test_core_integrate.py). The tangential spring, a displacement history, still moves with
 the half-step velocity that moved the positions. Candidate pairs here are all pairs
 (``all_pairs``): enough for small systems; the cell/Verlet lists of the many-particle engine
-replace ``Layout.pair_i/pair_j`` without changing the step.
+replace ``Layout.pair_i/pair_j`` without changing the step. The forces of a step are assembled
+by :func:`compute_forces` from the pair and wall parts of :mod:`diffdem.forces`.
 """
 
 from __future__ import annotations
@@ -33,10 +35,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from diffdem.contact import PairProps, contact_force, safe_norm
 from diffdem.errors import InputError, plain
-from diffdem.materials import effective_modulus, harmonic, sphere_mass, tangential_modulus
-from diffdem.mesh import merge_similar_contacts
+from diffdem.forces import Bodies, Tables, pair_forces, wall_forces
+from diffdem.materials import effective_modulus, sphere_mass, tangential_modulus
 from diffdem.restitution import check_tension, damping_alpha
 
 
@@ -126,9 +127,12 @@ class State:
     velocity: jnp.ndarray  # (N, 3)
     spin: jnp.ndarray  # (N, 3) angular velocity
     pair_spring: jnp.ndarray  # (P, 3) tangential spring of each candidate pair, force on i
-    wall_spring: jnp.ndarray  # (N, W, 3)
+    #: per wall: (N, 3) spring of every sphere with a wall that sees every sphere, None for a
+    #: listed wall (its springs are in listed_spring)
+    wall_spring: tuple = ()
     step: jnp.ndarray = field(default_factory=lambda: jnp.asarray(0))
-    mesh_spring: tuple = ()  # per wall: None, or (F, 3) history of its listed wall contacts
+    #: per wall: None, or (F, 3) spring of each entry of its contact list (Layout.wall_pairs)
+    listed_spring: tuple = ()
     acceleration: jnp.ndarray | None = None  # (N, 3) of the last step (gravity included)
     angular_acceleration: jnp.ndarray | None = None  # (N, 3) of the last step
 
@@ -137,11 +141,11 @@ class Forces(NamedTuple):
     force: jnp.ndarray  # (N, 3) contact forces on particles
     torque: jnp.ndarray  # (N, 3)
     pair_spring: jnp.ndarray
-    wall_spring: jnp.ndarray
+    wall_spring: tuple  # as State.wall_spring
     wall_force: jnp.ndarray  # (W, 3) force exerted by the particles on each wall
     pair_normal: jnp.ndarray  # (P,) normal force of each pair (compression > 0)
     wall_torque: jnp.ndarray | None = None  # (W, 3) torque on each wall about the lab origin
-    mesh_spring: tuple = ()
+    listed_spring: tuple = ()  # as State.listed_spring
 
 
 class Snapshot(NamedTuple):
@@ -175,7 +179,7 @@ def initial_state(position, velocity=None, spin=None, n_pairs=0, n_walls=0) -> S
         velocity=zeros if velocity is None else jnp.asarray(velocity, dtype=float),
         spin=zeros if spin is None else jnp.asarray(spin, dtype=float),
         pair_spring=jnp.zeros((n_pairs, 3)),
-        wall_spring=jnp.zeros((n, n_walls, 3)),
+        wall_spring=tuple(jnp.zeros((n, 3)) for _ in range(n_walls)),
         acceleration=jnp.zeros_like(x),
         angular_acceleration=jnp.zeros_like(x),
     )
@@ -185,32 +189,13 @@ def particle_mass(params: Params, layout: Layout):
     return sphere_mass(params.radius, params.density[layout.particle_material])
 
 
-def _material_pair_tables(params: Params, model: Model):
-    """(M, M) tables of E_eq, the tangential modulus and alpha."""
+def material_tables(params: Params, model: Model) -> Tables:
+    """(M, M) tables of E_eq, the tangential modulus, alpha and friction."""
     E, nu = params.youngs_modulus, params.poisson_ratio
     e_eq = effective_modulus(E[:, None], nu[:, None], E[None, :], nu[None, :])
     kt_mod = tangential_modulus(E[:, None], nu[:, None], E[None, :], nu[None, :], model.shear_rule)
     alpha = damping_alpha(params.restitution, model.tension)
-    return e_eq, kt_mod, alpha
-
-
-def _hand_over(hist, touching, particle, n):
-    """Move a sphere's mesh spring to the next facet when it rolls or slides across facets.
-
-    A sphere crossing from one triangle to its neighbour ends one listed contact and starts
-    another in the same step; the surface is the same, so the spring carries over. Rule: if a
-    sphere, on this mesh and in this step, loses exactly one contact that had a spring and gains
-    exactly one new contact, the new one takes the old spring (contact_force then rotates it into
-    the new tangent plane). Anything more ambiguous starts from zero.
-    """
-    had = jnp.any(hist != 0.0, axis=-1)
-    lost = had & ~touching
-    new = touching & ~had
-    n_lost = jax.ops.segment_sum(lost.astype(jnp.int32), particle, n)
-    n_new = jax.ops.segment_sum(new.astype(jnp.int32), particle, n)
-    lost_spring = jax.ops.segment_sum(jnp.where(lost[:, None], hist, 0.0), particle, n)
-    take = new & (n_lost[particle] == 1) & (n_new[particle] == 1)
-    return jnp.where(take[:, None], lost_spring[particle], hist)
+    return Tables(e_eq, kt_mod, alpha, params.friction)
 
 
 def _damping_velocity(state: State, model: Model):
@@ -225,108 +210,45 @@ def _damping_velocity(state: State, model: Model):
 
 
 def compute_forces(state: State, params: Params, layout: Layout, model: Model) -> Forces:
-    x, v, w = state.position, state.velocity, state.spin
-    r = params.radius
-    mass = particle_mass(params, layout)
-    mat = layout.particle_material
-    e_tab, kt_tab, a_tab = _material_pair_tables(params, model)
+    """The contact forces and torques on every particle, and on every wall, at ``state``: the
+    pairs of ``layout`` and each wall (its contact list where ``layout.wall_pairs`` has one,
+    else every sphere) evaluated apart (:mod:`diffdem.forces`), their rows added up here."""
+    x = state.position
     vd, wd = _damping_velocity(state, model)
-    force = jnp.zeros_like(x)
-    torque = jnp.zeros_like(x)
-    # (particle, (F, 6) force and torque rows) of every listed contact, added by one scatter at
-    # the end: 1.4x faster than one scatter per array and end (measured, 7930 pairs)
-    rows = []
-
-    # sphere-sphere
-    i, j = layout.pair_i, layout.pair_j
-    pair_spring, pair_normal = state.pair_spring, jnp.zeros(i.shape)
-    if i.shape[0] > 0:
-        d = x[i] - x[j]
-        dist = safe_norm(d)
-        n = d / jnp.where(dist > 0, dist, 1.0)[:, None]
-        delta = jnp.where(i != j, r[i] + r[j] - dist, -1.0)  # i == j: padding of a pair list
-        li = (r[i] - 0.5 * delta)[:, None]
-        lj = (r[j] - 0.5 * delta)[:, None]
-        # contact-point velocities v_i + w_i x (-l_i n) - v_j - w_j x (l_j n), one cross each
-        v_rel = (v[i] - v[j]) + jnp.cross(n, li * w[i] + lj * w[j])
-        v_damp = (vd[i] - vd[j]) + jnp.cross(n, li * wd[i] + lj * wd[j])
-        twist = 0.5 * jnp.sum((w[i] + w[j]) * n, axis=-1)
-        a, b = mat[i], mat[j]
-        props = PairProps(e_tab[a, b], harmonic(r[i], r[j]), harmonic(mass[i], mass[j]),
-                          kt_tab[a, b], a_tab[a, b], params.friction[a, b])
-        res = contact_force(delta, n, v_rel, twist, state.pair_spring, props, model.dt,
-                            model.tension, v_damp)
-        arm = jnp.cross(res.tangential, n)  # torques (-l_i n) x F_t on i, (l_j n) x (-F_t) on j
-        rows.append((i, jnp.concatenate([res.force, li * arm], 1)))
-        rows.append((j, jnp.concatenate([-res.force, lj * arm], 1)))
-        pair_spring, pair_normal = res.spring, res.normal
-
-    # sphere-wall: a wall with a contact list (every mesh; analytic walls under the engine's
-    # lists) sees its listed (particle, triangle) pairs, an analytic one without every particle
-    wall_forces, wall_torques, wall_springs, mesh_springs = [], [], [], []
-    wall_pairs = layout.wall_pairs or (None,) * len(params.walls)
-    mesh_state = state.mesh_spring or (None,) * len(params.walls)
+    bodies = Bodies(x, state.velocity, state.spin, vd, wd, params.radius,
+                    particle_mass(params, layout), layout.particle_material)
+    tables = material_tables(params, model)
+    pairs = pair_forces(bodies, tables, layout.pair_i, layout.pair_j, state.pair_spring, model)
+    # (particle, (F, 6) force and torque rows) of every listed contact, added by one scatter
+    rows = list(pairs.rows)
+    force, torque = jnp.zeros_like(x), jnp.zeros_like(x)
+    n_walls = len(params.walls)
+    wall_pairs = layout.wall_pairs or (None,) * n_walls
+    unlisted = state.wall_spring or (None,) * n_walls
+    listed = state.listed_spring or (None,) * n_walls
+    on_wall, on_wall_torque, wall_spring, listed_spring = [], [], [], []
     for k, wall in enumerate(params.walls):
-        wm = layout.wall_material[k]
-        is_mesh = getattr(wall, "is_mesh", False)
-        if is_mesh and wall_pairs[k] is None:
-            raise ValueError(f"wall {k} is a mesh: its contacts need Layout.wall_pairs "
-                             "(see diffdem.neighbors)")
-        if wall_pairs[k] is not None:
-            p, tri = wall_pairs[k]
-            ok = tri >= 0
-            if is_mesh:
-                wc = wall.contact_listed(x[p], r[p], tri, state.time)
-                wc = wc._replace(delta=merge_similar_contacts(
-                    jnp.where(ok, wc.delta, -1.0), wc.normal, p, x.shape[0],
-                    wall.mesh.merge_angle))
-                hist = _hand_over(mesh_state[k], wc.delta > 0, p, x.shape[0])
-            else:
-                wc = wall.contact(x[p], r[p], state.time)
-                wc = wc._replace(delta=jnp.where(ok, wc.delta, -1.0))
-                hist = mesh_state[k]
+        is_listed = wall_pairs[k] is not None
+        wf = wall_forces(bodies, tables, wall, layout.wall_material[k], wall_pairs[k],
+                         listed[k] if is_listed else unlisted[k], state.time, model)
+        if is_listed:
+            rows.append((wf.particle, jnp.concatenate([wf.force, wf.torque], 1)))
         else:
-            p = None
-            wc = wall.contact(x, r, state.time)
-            hist = state.wall_spring[:, k]
-        xs, vs, ws, rs, ms = (x, v, w, r, mass) if p is None else (x[p], v[p], w[p], r[p],
-                                                                 mass[p])
-        vds, wds = (vd, wd) if p is None else (vd[p], wd[p])
-        mt = mat if p is None else mat[p]
-        n = wc.normal
-        lever = (rs - 0.5 * wc.delta)[:, None]
-        v_rel = vs + jnp.cross(ws, -lever * n) - wc.point_velocity
-        v_damp = vds + jnp.cross(wds, -lever * n) - wc.point_velocity
-        twist = 0.5 * jnp.sum(ws * n, axis=-1)
-        props = PairProps(e_tab[mt, wm], harmonic(rs, wc.wall_radius), ms, kt_tab[mt, wm],
-                          a_tab[mt, wm], params.friction[mt, wm])
-        res = contact_force(wc.delta, n, v_rel, twist, hist, props, model.dt, model.tension,
-                            v_damp)
-        t_sphere = jnp.cross(-lever * n, res.tangential)
-        if p is None:
-            force = force + res.force
-            torque = torque + t_sphere
-            wall_springs.append(res.spring)
-            mesh_springs.append(None)
-        else:
-            rows.append((p, jnp.concatenate([res.force, t_sphere], 1)))
-            wall_springs.append(jnp.zeros_like(x))
-            mesh_springs.append(res.spring)
-        contact_point = xs - lever * n
-        wall_forces.append(-jnp.sum(res.force, axis=0))
-        wall_torques.append(-jnp.sum(jnp.cross(contact_point, res.force), axis=0))
+            force, torque = force + wf.force, torque + wf.torque
+        wall_spring.append(unlisted[k] if is_listed else wf.spring)
+        listed_spring.append(wf.spring if is_listed else listed[k])
+        on_wall.append(wf.on_wall)
+        on_wall_torque.append(wf.on_wall_torque)
     if rows:
         both = jnp.zeros((x.shape[0], 6), x.dtype).at[jnp.concatenate([k for k, _ in rows])].add(
             jnp.concatenate([v for _, v in rows]))
         force, torque = force + both[:, :3], torque + both[:, 3:]
-    n_walls = len(params.walls)
-    wall_force = jnp.stack(wall_forces) if n_walls else jnp.zeros((0, 3))
-    wall_torque = jnp.stack(wall_torques) if n_walls else jnp.zeros((0, 3))
-    wall_spring = jnp.stack(wall_springs, axis=1) if n_walls else state.wall_spring
-    has_mesh = any(s is not None for s in mesh_springs)
-    mesh_spring = tuple(mesh_springs) if has_mesh else state.mesh_spring
-    return Forces(force, torque, pair_spring, wall_spring, wall_force, pair_normal, wall_torque,
-                  mesh_spring)
+    wall_force = jnp.stack(on_wall) if n_walls else jnp.zeros((0, 3))
+    wall_torque = jnp.stack(on_wall_torque) if n_walls else jnp.zeros((0, 3))
+    has_list = any(s is not None for s in listed_spring)
+    return Forces(force, torque, pairs.spring, tuple(wall_spring) if n_walls else
+                  state.wall_spring, wall_force, pairs.normal, wall_torque,
+                  tuple(listed_spring) if has_list else state.listed_spring)
 
 
 def step(state: State, params: Params, layout: Layout, model: Model) -> tuple[State, Forces]:
@@ -340,7 +262,7 @@ def step(state: State, params: Params, layout: Layout, model: Model) -> tuple[St
     v = state.velocity + acc * dt
     w = state.spin + ang * dt
     new = State(state.time + dt, state.position + v * dt, v, w, f.pair_spring, f.wall_spring,
-                state.step + 1, f.mesh_spring, acc, ang)
+                state.step + 1, f.listed_spring, acc, ang)
     return new, f
 
 

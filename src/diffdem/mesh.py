@@ -1,4 +1,5 @@
-"""Triangle meshes as walls: topology, sphere-triangle contact, STL input/output, tessellations.
+"""Triangle meshes as walls: topology, sphere-triangle contact, tessellations, and a mesh from an
+STL file (the file format itself: :mod:`diffdem.io.stl`).
 
 Contact without double counting. For a sphere centre p, every listed triangle finds its closest
 point and the feature it lies on (face, edge or vertex), with the region tests of Ericson
@@ -20,15 +21,14 @@ than ``Mesh.merge_angle`` (30 degrees by default: a tessellated smooth surface s
 only the deeper one is kept (:func:`merge_similar_contacts`), so a tessellated concave cylinder
 pushes like the analytic one, while a sphere in a real corner keeps one contact per wall.
 When a sphere rolls or slides onto the next facet its tangential spring moves with it
-(``integrate._hand_over``). Mesh contacts take the mesh as locally flat (R = inf in R_eq).
+(:func:`hand_over_springs`). Both rules are the mesh's bookkeeping of its listed contacts
+(:meth:`Mesh.resolve_listed`, the protocol of :mod:`diffdem.walls`). Mesh contacts take the
+mesh as locally flat (R = inf in R_eq).
 """
 
 from __future__ import annotations
 
-import hashlib
-import struct
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -36,6 +36,8 @@ import numpy as np
 
 from diffdem.contact import safe_norm
 from diffdem.errors import InputError
+from diffdem.frozen import Frozen
+from diffdem.io.stl import read_stl
 from diffdem.walls import WallContact
 
 #: relative width of the tie band of the region tests (of squared edge lengths / edge lengths)
@@ -44,32 +46,16 @@ REGION_TOL = 1e-9
 DEGENERATE_TOL = 1e-10
 
 
-class _Frozen:
-    """A read-only numpy array that is hashable (by content digest): static pytree metadata."""
-
-    def __init__(self, array):
-        self.array = np.ascontiguousarray(array)
-        self.array.setflags(write=False)
-        self._digest = hashlib.sha1(self.array.tobytes() + str(self.array.shape).encode()
-                                    ).hexdigest()
-
-    def __hash__(self):
-        return hash(self._digest)
-
-    def __eq__(self, other):
-        return isinstance(other, _Frozen) and other._digest == self._digest
-
-
 @dataclass(frozen=True)
 class Topology:
     """Integer connectivity of a mesh (static). T triangles, E edges, V vertices."""
 
-    triangles: _Frozen  # (T, 3) vertex ids, counter-clockwise about the face normal
-    tri_edges: _Frozen  # (T, 3) edge id of local edge k = (v_k, v_{k+1})
-    edge_vertices: _Frozen  # (E, 2) canonical: low id, high id
-    edge_tris: _Frozen  # (E, 2) adjacent triangles, -1 if boundary
-    vertex_edges: _Frozen  # (V, K) incident edges, -1 padded
-    vertex_owner: _Frozen  # (V,) lowest incident triangle
+    triangles: Frozen  # (T, 3) vertex ids, counter-clockwise about the face normal
+    tri_edges: Frozen  # (T, 3) edge id of local edge k = (v_k, v_{k+1})
+    edge_vertices: Frozen  # (E, 2) canonical: low id, high id
+    edge_tris: Frozen  # (E, 2) adjacent triangles, -1 if boundary
+    vertex_edges: Frozen  # (V, K) incident edges, -1 padded
+    vertex_owner: Frozen  # (V,) lowest incident triangle
 
     @property
     def n_triangles(self) -> int:
@@ -109,10 +95,10 @@ def build_topology(triangles: np.ndarray, n_vertices: int) -> Topology:
     vertex_owner = np.full(n_vertices, np.iinfo(np.int64).max)
     np.minimum.at(vertex_owner, tri.reshape(-1), np.repeat(np.arange(t_count), 3))
     i32 = np.int32
-    return Topology(_Frozen(tri.astype(i32)), _Frozen(tri_edges.astype(i32)),
-                    _Frozen(edges.astype(i32)), _Frozen(edge_tris.astype(i32)),
-                    _Frozen(vertex_edges.astype(i32)),
-                    _Frozen(np.minimum(vertex_owner, np.iinfo(i32).max).astype(i32)))
+    return Topology(Frozen(tri.astype(i32)), Frozen(tri_edges.astype(i32)),
+                    Frozen(edges.astype(i32)), Frozen(edge_tris.astype(i32)),
+                    Frozen(vertex_edges.astype(i32)),
+                    Frozen(np.minimum(vertex_owner, np.iinfo(i32).max).astype(i32)))
 
 
 def _check_triangles(vertices: np.ndarray, triangles: np.ndarray, source: str = "mesh"):
@@ -149,8 +135,6 @@ class Mesh:
     #: deepest kept): a tessellated smooth concave surface must not push twice
     merge_angle: float = field(default=30.0, metadata=dict(static=True))
 
-    is_mesh = True
-
     @property
     def mesh(self) -> Mesh:
         return self
@@ -185,7 +169,8 @@ class Mesh:
         return self.vertices[self.topology.triangles.array]
 
     def contact(self, x, radius, t):
-        raise TypeError("a Mesh is evaluated through a neighbour list: use contact_listed")
+        raise TypeError("a Mesh is evaluated through a neighbour list: give its contacts in "
+                        "Layout.wall_pairs (see diffdem.neighbors) and use contact_listed")
 
     def contact_listed(self, x, radius, triangle, t) -> WallContact:
         """Contacts of spheres ``x`` (F, 3) with listed triangles ``triangle`` (F,) int.
@@ -205,6 +190,16 @@ class Mesh:
                       side * cls.normal)
         delta = jnp.where(valid, radius - gap, -1.0)
         return WallContact(delta, n, jnp.zeros_like(x), jnp.full(delta.shape, jnp.inf))
+
+    def resolve_listed(self, wc: WallContact, particle, triangle, n_particles: int, spring):
+        """Of the listed contacts (``contact_listed``, lab or body frame alike), keep one per
+        smooth surface of each sphere (:func:`merge_similar_contacts`; padding dropped) and
+        give a contact that took over from the previous facet that facet's spring
+        (:func:`hand_over_springs`)."""
+        delta = merge_similar_contacts(jnp.where(triangle >= 0, wc.delta, -1.0), wc.normal,
+                                       particle, n_particles, self.merge_angle)
+        return wc._replace(delta=delta), hand_over_springs(spring, delta > 0, particle,
+                                                           n_particles)
 
     def distance_listed(self, x, triangle):
         """Distance from x (F, 3) to listed triangles (no feature rules): for neighbour lists."""
@@ -239,6 +234,26 @@ def merge_similar_contacts(delta, normal, particle, n_particles: int, merge_angl
         kept = kept | leader
         alive = alive & ~similar & ~leader
     return jnp.where(kept | alive, delta, -1.0)
+
+
+def hand_over_springs(spring, touching, particle, n_particles: int):
+    """Move a sphere's mesh spring to the next facet when it rolls or slides across facets.
+
+    A sphere crossing from one triangle to its neighbour ends one listed contact and starts
+    another in the same step; the surface is the same, so the spring carries over. Rule: if a
+    sphere, on this mesh and in this step, loses exactly one contact that had a spring and gains
+    exactly one new contact, the new one takes the old spring (the contact law then rotates it
+    into the new tangent plane). Anything more ambiguous starts from zero.
+    """
+    had = jnp.any(spring != 0.0, axis=-1)
+    lost = had & ~touching
+    new = touching & ~had
+    n_lost = jax.ops.segment_sum(lost.astype(jnp.int32), particle, n_particles)
+    n_new = jax.ops.segment_sum(new.astype(jnp.int32), particle, n_particles)
+    lost_spring = jax.ops.segment_sum(jnp.where(lost[:, None], spring, 0.0), particle,
+                                      n_particles)
+    take = new & (n_lost[particle] == 1) & (n_new[particle] == 1)
+    return jnp.where(take[:, None], lost_spring[particle], spring)
 
 
 class _Feature:
@@ -333,70 +348,13 @@ def _counted(vertices, topo: Topology, p, tri, cls: _Feature):
 
 
 def load_stl(path, scale: float = 1.0) -> Mesh:
-    """Read an ASCII or binary STL file (coordinates times ``scale``, e.g. 1e-3 for mm).
+    """A mesh wall from an ASCII or binary STL file (coordinates times ``scale``, e.g. 1e-3 for
+    mm; the file is read by :func:`diffdem.io.stl.read_stl`, its corners welded by
+    :meth:`Mesh.from_soup`).
 
     Raises InputError naming the file if it is not a readable STL or has degenerate triangles.
     """
-    path = Path(path)
-    try:
-        data = path.read_bytes()
-    except OSError as exc:
-        raise InputError(f"{path}: cannot read mesh file ({exc.strerror})") from None
-    corners = _parse_stl(data, str(path))
-    return Mesh.from_soup(corners * scale, source=str(path))
-
-
-def _parse_stl(data: bytes, name: str) -> np.ndarray:
-    if len(data) >= 84:
-        (count,) = struct.unpack_from("<I", data, 80)
-        if len(data) == 84 + 50 * count and count > 0:
-            rec = np.frombuffer(data, dtype=np.dtype([("n", "<f4", 3), ("v", "<f4", (3, 3)),
-                                                      ("attr", "<u2")]), count=count, offset=84)
-            return rec["v"].astype(float)
-    head = data[:1024].lstrip().lower()
-    if head.startswith(b"solid"):
-        try:
-            text = data.decode("ascii")
-        except UnicodeDecodeError:
-            raise InputError(f"{name}: not an STL file (neither binary nor ASCII STL)") from None
-        coords = []
-        for line_no, line in enumerate(text.splitlines(), 1):
-            words = line.split()
-            if words and words[0].lower() == "vertex":
-                try:
-                    coords.append([float(w) for w in words[1:4]])
-                except ValueError:
-                    raise InputError(f"{name}:{line_no}: bad vertex line {line.strip()!r}"
-                                     ) from None
-                if len(words) != 4:
-                    raise InputError(f"{name}:{line_no}: bad vertex line {line.strip()!r}")
-        if not coords or len(coords) % 3:
-            raise InputError(f"{name}: ASCII STL with {len(coords)} vertices (need a positive "
-                             f"multiple of 3)")
-        return np.asarray(coords).reshape(-1, 3, 3)
-    raise InputError(f"{name}: not an STL file (neither binary nor ASCII STL)")
-
-
-def write_stl(path, mesh_or_corners, binary: bool = True, name: str = "diffdem"):
-    corners = np.asarray(mesh_or_corners.triangle_corners if isinstance(mesh_or_corners, Mesh)
-                         else mesh_or_corners, dtype=float)
-    normals = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
-    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
-    if binary:
-        rec = np.zeros(len(corners), dtype=np.dtype([("n", "<f4", 3), ("v", "<f4", (3, 3)),
-                                                     ("attr", "<u2")]))
-        rec["n"], rec["v"] = normals, corners
-        Path(path).write_bytes(name.encode()[:80].ljust(80, b" ")
-                               + struct.pack("<I", len(corners)) + rec.tobytes())
-        return
-    lines = [f"solid {name}"]
-    for nrm, tri in zip(normals, corners, strict=True):
-        lines.append(f"  facet normal {nrm[0]:.17g} {nrm[1]:.17g} {nrm[2]:.17g}")
-        lines.append("    outer loop")
-        lines += [f"      vertex {p[0]:.17g} {p[1]:.17g} {p[2]:.17g}" for p in tri]
-        lines += ["    endloop", "  endfacet"]
-    lines.append(f"endsolid {name}")
-    Path(path).write_text("\n".join(lines) + "\n")
+    return Mesh.from_soup(read_stl(path) * scale, source=str(path))
 
 
 # ---------------------------------------------------------------------------------------------

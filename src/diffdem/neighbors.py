@@ -47,7 +47,7 @@ import numpy as np
 
 from diffdem import compilation
 from diffdem.errors import InputError, plain
-from diffdem.mesh import _Frozen
+from diffdem.frozen import Frozen
 
 _OFFSETS = np.array([(dx, dy, dz) for dz in (-1, 0, 1) for dy in (-1, 0, 1) for dx in (-1, 0, 1)],
                     dtype=np.int32)
@@ -72,7 +72,7 @@ class MeshGrid:
     """Triangle bins of one mesh wall, in the mesh's body frame (static)."""
 
     grid: Grid
-    cell_triangles: _Frozen  # (cells, K) triangle ids, -1 padded
+    cell_triangles: Frozen  # (cells, K) triangle ids, -1 padded
 
 
 @dataclass(frozen=True)
@@ -259,13 +259,13 @@ def remap_history(old_a, old_b, old_valid, values, new_a, new_b, new_valid):
     return jnp.where(keep, taken, 0.0)
 
 
-def _remap_state(old: Neighbors, new: Neighbors, pair_spring, mesh_spring):
+def _remap_state(old: Neighbors, new: Neighbors, pair_spring, listed_spring):
     ps = remap_history(old.pair_i, old.pair_j, old.pair_i != old.pair_j, pair_spring,
                        new.pair_i, new.pair_j, new.pair_i != new.pair_j)
-    if not mesh_spring and all(w is None for w in old.wall_pairs):
-        return ps, tuple(mesh_spring)
+    if not listed_spring and all(w is None for w in old.wall_pairs):
+        return ps, tuple(listed_spring)
     ms = []
-    for ow, nw, hist in zip(old.wall_pairs, new.wall_pairs, mesh_spring or
+    for ow, nw, hist in zip(old.wall_pairs, new.wall_pairs, listed_spring or
                             (None,) * len(old.wall_pairs), strict=True):
         if ow is None:
             ms.append(hist)
@@ -296,7 +296,7 @@ def update(spec: NeighborSpec, nbrs: Neighbors, state, params):
 
     def rebuild(_):
         new = build(spec, state.position, params.radius, walls, state.time)
-        ps, ms = _remap_state(nbrs, new, state.pair_spring, state.mesh_spring)
+        ps, ms = _remap_state(nbrs, new, state.pair_spring, state.listed_spring)
         new = replace(new, overflow=new.overflow | nbrs.overflow, builds=nbrs.builds + 1,
                       max_occupancy=jnp.maximum(new.max_occupancy, nbrs.max_occupancy),
                       max_pairs=jnp.maximum(new.max_pairs, nbrs.max_pairs),
@@ -305,10 +305,10 @@ def update(spec: NeighborSpec, nbrs: Neighbors, state, params):
         return new, ps, ms
 
     def keep(_):
-        return nbrs, state.pair_spring, tuple(state.mesh_spring)
+        return nbrs, state.pair_spring, tuple(state.listed_spring)
 
     new, ps, ms = jax.lax.cond(need, rebuild, keep, None)
-    return new, replace(state, pair_spring=ps, mesh_spring=ms)
+    return new, replace(state, pair_spring=ps, listed_spring=ms)
 
 
 def did_overflow(nbrs: Neighbors) -> bool:
@@ -354,7 +354,7 @@ def _mesh_grid(wall, cell: float, margin: float) -> MeshGrid:
     start = np.concatenate([[0], np.cumsum(per)[:-1]])
     rank = np.arange(len(cells)) - start[cells[o]]
     table[cells[o], rank] = tris[o]
-    return MeshGrid(grid, _Frozen(table))
+    return MeshGrid(grid, Frozen(table))
 
 
 def allocate(position, radius, walls=(), t: float = 0.0, skin: float | None = None,
@@ -398,8 +398,8 @@ def allocate(position, radius, walls=(), t: float = 0.0, skin: float | None = No
     ijk = np.clip(np.floor((x - lo) / cell).astype(int), 0, shape - 1)
     cid = ijk[:, 0] + shape[0] * (ijk[:, 1] + shape[1] * ijk[:, 2])
     occupancy = int(np.bincount(cid).max())
-    mesh_grids = tuple(_mesh_grid(w, cell, r_max + skin) if getattr(w, "is_mesh", False)
-                       else None for w in walls)
+    mesh_grids = tuple(None if w.mesh is None else _mesh_grid(w, cell, r_max + skin)
+                       for w in walls)
     # the pair count from a k-d tree; a first build with generous room measures the facet lists
     n_pairs = len(brute_force_pairs(x, r, skin, tree=True))
     listed = tuple(g is not None or list_walls for g in mesh_grids)
@@ -473,7 +473,7 @@ def resize(spec: NeighborSpec, nbrs: Neighbors, state):
 
     p = spec.pair_capacity
     wp, ms = [], []
-    hist = state.mesh_spring or (None,) * len(nbrs.wall_pairs)
+    hist = state.listed_spring or (None,) * len(nbrs.wall_pairs)
     for w, cap, h in zip(nbrs.wall_pairs, spec.facet_capacity or (0,) * len(nbrs.wall_pairs),
                          hist, strict=True):
         if w is None:
@@ -484,7 +484,7 @@ def resize(spec: NeighborSpec, nbrs: Neighbors, state):
             ms.append(pad(h, cap, 0.0))
     nbrs = replace(nbrs, pair_i=pad(nbrs.pair_i, p, 0), pair_j=pad(nbrs.pair_j, p, 0),
                    wall_pairs=tuple(wp), overflow=jnp.asarray(False))
-    state = replace(state, pair_spring=pad(state.pair_spring, p, 0.0), mesh_spring=tuple(ms))
+    state = replace(state, pair_spring=pad(state.pair_spring, p, 0.0), listed_spring=tuple(ms))
     return nbrs, state
 
 
@@ -492,15 +492,20 @@ def rebuild_into(spec: NeighborSpec, nbrs: Neighbors, state, params):
     """Fresh lists with ``spec``'s capacities at the state's positions, springs carried over
     (for a start list that itself overflowed, so that re-padding it would not be enough)."""
     new = _jit_build(spec, state.position, params.radius, tuple(params.walls), state.time)
-    ps, ms = _remap_state(nbrs, new, state.pair_spring, state.mesh_spring)
+    ps, ms = _remap_state(nbrs, new, state.pair_spring, state.listed_spring)
     new = replace(new, builds=nbrs.builds + 1)
-    return new, replace(state, pair_spring=ps, mesh_spring=ms)
+    return new, replace(state, pair_spring=ps, listed_spring=ms)
 
 
 def empty_history(spec: NeighborSpec, state):
-    """State with zero springs sized for ``spec`` (pairs and mesh contacts)."""
-    ms = tuple(None if c == 0 else jnp.zeros((c, 3)) for c in spec.facet_capacity)
-    return replace(state, pair_spring=jnp.zeros((spec.pair_capacity, 3)), mesh_spring=ms)
+    """State with zero springs sized for ``spec``: pairs, and the contact list of each listed
+    wall (whose per-sphere springs are then dropped: None)."""
+    caps = spec.facet_capacity
+    ms = tuple(None if c == 0 else jnp.zeros((c, 3)) for c in caps)
+    ws = tuple(None if c else s for c, s in zip(caps, state.wall_spring or (None,) * len(caps),
+                                                 strict=True))
+    return replace(state, pair_spring=jnp.zeros((spec.pair_capacity, 3)), listed_spring=ms,
+                   wall_spring=ws)
 
 
 def brute_force_pairs(position, radius, skin: float, tree: bool = False) -> set:

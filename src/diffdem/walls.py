@@ -1,23 +1,30 @@
 """Walls: rigid, prescribed bodies that spheres touch.
 
-The interface every wall implements (the bowl's cylinders, facets and moving walls will add
-classes, not change callers)::
+Every wall kind owns its contact path. The protocol (vectorised over the spheres or entries
+given)::
 
-    wall.contact(x, radius, t) -> WallContact(delta, normal, point_velocity, wall_radius)
+    wall.contact(x, radius, t) -> WallContact            # analytic walls: spheres x (N, 3)
+    wall.contact_listed(x, radius, triangle, t) -> WallContact   # listed entries (F, 3), (F,)
+    wall.resolve_listed(wc, particle, triangle, n_particles, spring) -> (WallContact, spring)
+    wall.mesh                                             # the Mesh to bin, None if analytic
 
-vectorised over particles (``x`` is (N, 3), ``radius`` (N,)). ``normal`` points from the wall
-to the sphere, ``point_velocity`` is the wall's surface velocity at the contact point, and
-``wall_radius`` its radius of curvature there (inf for a plane) for R_eq. Walls are pytrees:
-their geometry is traced (differentiable), their kind is static.
+``normal`` points from the wall to the sphere, ``point_velocity`` is the wall's surface
+velocity at the contact point, and ``wall_radius`` its radius of curvature there (inf for a
+plane) for R_eq. ``contact_listed`` is the geometry of the entries of a contact list (a sphere
+and, for a mesh, a triangle; padding entries have triangle < 0), ``resolve_listed`` the kind's
+bookkeeping on top: which entries count and which tangential spring each starts from (an
+analytic wall drops the padding; a mesh also keeps one contact per smooth surface and hands a
+spring over to the next facet, see :mod:`diffdem.mesh`). :func:`listed_contacts` is the two in
+order. Walls are pytrees: their geometry is traced (differentiable), their kind is static.
 
-Analytic walls (:class:`Plane`, :class:`Cylinder`, :class:`SolidCylinder`, :class:`Disc`) are
-evaluated against every particle given (the engine gives them the spheres its lists hold
-within the skin of each wall). Triangle meshes (:class:`diffdem.mesh.Mesh`) have
-``is_mesh = True`` and implement ``contact_listed(x, radius, triangle, t)`` for the
-sphere-triangle pairs of a neighbour list instead. :class:`Moving` wraps either kind with
-prescribed kinematics. The force and torque each wall receives are returned by
-``integrate.compute_forces`` (``Forces.wall_force``, ``Forces.wall_torque``, torque about the lab
-origin).
+Analytic walls (:class:`Plane`, :class:`Cylinder`, :class:`SolidCylinder`, :class:`Disc`,
+sharing :class:`AnalyticWall`) can be evaluated against every particle (``contact``) or against
+the spheres a neighbour list holds within the skin of the wall (``contact_listed``, what the
+engine does). Triangle meshes (:class:`diffdem.mesh.Mesh`) are always listed, by
+sphere-triangle pairs. :class:`Moving` wraps either kind with prescribed kinematics: its
+geometry is the wrapped wall's in the body frame, its bookkeeping the wrapped wall's. The force
+and torque each wall receives are assembled by :mod:`diffdem.forces` (``Forces.wall_force``,
+``Forces.wall_torque`` of ``integrate.compute_forces``, torque about the lab origin).
 """
 
 from __future__ import annotations
@@ -40,9 +47,32 @@ class WallContact(NamedTuple):
     wall_radius: jnp.ndarray  # (N,) radius of curvature of the wall (inf: flat)
 
 
+def listed_contacts(wall, x, radius, particle, triangle, t, spring):
+    """The contacts of a wall's list: entries (``particle`` (F,) into ``x`` (N, 3) and
+    ``radius`` (N,), ``triangle`` (F,), padding triangle < 0) and the tangential springs
+    (F, 3) they start from: ``(WallContact (F,), spring (F, 3))``; entries that do not count
+    have delta = -1."""
+    wc = wall.contact_listed(x[particle], radius[particle], triangle, t)
+    return wall.resolve_listed(wc, particle, triangle, x.shape[0], spring)
+
+
+class AnalyticWall:
+    """What the analytic walls share: a listed entry is a sphere (its triangle is 0, padding
+    -1), its geometry the wall's ``contact``, its spring the one the list carried."""
+
+    #: no triangles to bin: the neighbour lists take the spheres within the skin of the wall
+    mesh = None
+
+    def contact_listed(self, x, radius, triangle, t) -> WallContact:
+        return self.contact(x, radius, t)
+
+    def resolve_listed(self, wc: WallContact, particle, triangle, n_particles: int, spring):
+        return wc._replace(delta=jnp.where(triangle >= 0, wc.delta, -1.0)), spring
+
+
 @jax.tree_util.register_dataclass
 @dataclass(frozen=True)
-class Plane:
+class Plane(AnalyticWall):
     """An infinite plane through ``point`` with unit ``normal`` (the side the spheres are on),
     translating at constant ``velocity`` (m/s; tangential components model a moving belt)."""
 
@@ -104,7 +134,7 @@ def _axial_frame(x, center, axis):
 
 @jax.tree_util.register_dataclass
 @dataclass(frozen=True)
-class Cylinder:
+class Cylinder(AnalyticWall):
     """The curved surface of a circular cylinder, axis through ``center`` along unit ``axis``,
     for axial coordinates (measured from ``center``) in [``lower``, ``upper``].
 
@@ -145,7 +175,7 @@ class Cylinder:
 
 @jax.tree_util.register_dataclass
 @dataclass(frozen=True)
-class SolidCylinder:
+class SolidCylinder(AnalyticWall):
     """A solid finite cylinder (a rod with flat ends): spheres outside it touch the curved side,
     an end face or the rim, whichever is nearest (one contact, no double counting).
     Axial range [``lower``, ``upper``] from ``center`` along ``axis``; the rim is sharp (R = inf
@@ -196,7 +226,7 @@ class SolidCylinder:
 
 @jax.tree_util.register_dataclass
 @dataclass(frozen=True)
-class Disc:
+class Disc(AnalyticWall):
     """A flat disc (an end cap, a floor) of ``radius`` centred at ``center`` with unit
     ``normal``. Two-sided: the contact is with the nearest point of the disc (face or rim)."""
 
@@ -302,12 +332,9 @@ class Moving:
     motion: object
 
     @property
-    def is_mesh(self) -> bool:
-        return getattr(self.wall, "is_mesh", False)
-
-    @property
     def mesh(self):
-        return self.wall.mesh if self.is_mesh else None
+        """The wrapped wall's mesh (body frame), None for an analytic wall."""
+        return self.wall.mesh
 
     def kinematics(self, t):
         t = jnp.asarray(t, dtype=float)
@@ -333,3 +360,6 @@ class Moving:
         rot, c, _, _ = self.kinematics(t)
         wc = self.wall.contact_listed((x - c) @ rot, radius, triangle, t)
         return self._to_lab(wc, x, radius, t)
+
+    def resolve_listed(self, wc: WallContact, particle, triangle, n_particles: int, spring):
+        return self.wall.resolve_listed(wc, particle, triangle, n_particles, spring)

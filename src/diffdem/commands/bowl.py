@@ -5,7 +5,6 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-import pickle
 import sys
 import time
 from pathlib import Path
@@ -65,13 +64,6 @@ def _fingerprint(cfg, x, r) -> str:
     return hashlib.sha256(blob + x.tobytes() + r.tobytes() + __version__.encode()).hexdigest()
 
 
-def _save(path: Path, payload: dict):
-    tmp = path.with_name(f".{path.name}.partial")
-    with open(tmp, "wb") as fh:
-        pickle.dump(payload, fh)
-    tmp.replace(path)
-
-
 def run_scene(cfg, *, progress=None, resume_file: Path | None = None, stop_after=None,
               particles: bool = False):
     """Settle and drag; returns a dict of the records (numpy), the final state and the run's
@@ -82,6 +74,7 @@ def run_scene(cfg, *, progress=None, resume_file: Path | None = None, stop_after
 
     from diffdem import engine
     from diffdem.integrate import Model
+    from diffdem.io.checkpoint import load_checkpoint, save_checkpoint
     from diffdem.scenes import bowl
 
     x, r = bowl.read_packing(cfg.packing or bowl.packaged_packing(), cfg["media"].get("count"))
@@ -100,15 +93,13 @@ def run_scene(cfg, *, progress=None, resume_file: Path | None = None, stop_after
     done, parts, state, nbrs = 0, [], None, None
     tunnelled = set()
     enlarged = 0  # list enlargements (each redoes a chunk and compiles the step again)
-    if resume_file is not None and resume_file.is_file():
-        with open(resume_file, "rb") as fh:
-            saved = pickle.load(fh)
-        if saved.get("fingerprint") == fingerprint:
-            sim = saved["sim"]
-            state = jax.tree_util.tree_map(jax.numpy.asarray, saved["state"])
-            nbrs = jax.tree_util.tree_map(jax.numpy.asarray, saved["nbrs"])
-            done, parts, tunnelled = saved["done"], saved["parts"], set(saved["tunnelled"])
-            enlarged = saved.get("enlarged", 0)
+    saved = None if resume_file is None else load_checkpoint(resume_file)
+    if saved is not None and saved.get("fingerprint") == fingerprint:
+        sim = saved["sim"]
+        state = jax.tree_util.tree_map(jax.numpy.asarray, saved["state"])
+        nbrs = jax.tree_util.tree_map(jax.numpy.asarray, saved["nbrs"])
+        done, parts, tunnelled = saved["done"], saved["parts"], set(saved["tunnelled"])
+        enlarged = saved.get("enlarged", 0)
     t0 = time.perf_counter()
     chunks = 0
     while done < n_records:
@@ -128,11 +119,11 @@ def run_scene(cfg, *, progress=None, resume_file: Path | None = None, stop_after
                                      float(state.time), time.perf_counter() - t0, enlarged,
                                      int(nbrs.builds)))
         if resume_file is not None:
-            _save(resume_file, {"fingerprint": fingerprint, "sim": sim, "done": done,
-                                "parts": parts, "tunnelled": sorted(tunnelled),
-                                "enlarged": enlarged,
-                                "state": jax.tree_util.tree_map(np.asarray, state),
-                                "nbrs": jax.tree_util.tree_map(np.asarray, nbrs)})
+            save_checkpoint(resume_file, {"fingerprint": fingerprint, "sim": sim, "done": done,
+                                          "parts": parts, "tunnelled": sorted(tunnelled),
+                                          "enlarged": enlarged,
+                                          "state": jax.tree_util.tree_map(np.asarray, state),
+                                          "nbrs": jax.tree_util.tree_map(np.asarray, nbrs)})
         if stop_after is not None and chunks >= stop_after and done < n_records:
             raise KeyboardInterrupt
     recs = engine.Record(*(np.concatenate([getattr(p, f) for p in parts])
@@ -190,28 +181,19 @@ def analyse(cfg, res) -> dict:
 
 
 def _write_h5(path: Path, cfg, res, summary: dict, series: dict):
-    import h5py
-
+    from diffdem.io.hdf5 import write_hdf5
     from diffdem.provenance import provenance
 
-    tmp = path.with_name(f".{path.name}.partial")
-    with h5py.File(tmp, "w") as fh:
-        g = fh.create_group("force")
-        for k, v in series.items():
-            g.create_dataset(k, data=np.asarray(v))
-        g.create_dataset("lab_N", data=res["records"].wall_force_mean[:, res["rod_wall"]])
-        p = fh.create_group("parameters")
-        for table, keys in cfg.values.items():
-            for k, v in keys.items():
-                p.attrs[f"{table}.{k}"] = v
-        p.attrs["packing"] = str(cfg.packing or "packaged")
-        s = fh.create_group("final_state")
-        s.create_dataset("position_m", data=np.asarray(res["state"].position))
-        s.create_dataset("velocity_m_s", data=np.asarray(res["state"].velocity))
-        s.create_dataset("radius_m", data=res["r"])
-        fh.attrs["summary_json"] = json.dumps(summary)
-        fh.attrs["provenance_json"] = json.dumps(provenance(), default=str)
-    tmp.replace(path)
+    force = {k: np.asarray(v) for k, v in series.items()}
+    force["lab_N"] = res["records"].wall_force_mean[:, res["rod_wall"]]
+    parameters = {f"{table}.{k}": v for table, keys in cfg.values.items() for k, v in keys.items()}
+    parameters["packing"] = str(cfg.packing or "packaged")
+    final = {"position_m": np.asarray(res["state"].position),
+             "velocity_m_s": np.asarray(res["state"].velocity), "radius_m": res["r"]}
+    write_hdf5(path, {"force": force, "parameters": {}, "final_state": final},
+               group_attrs={"parameters": parameters},
+               attrs={"summary_json": json.dumps(summary),
+                      "provenance_json": json.dumps(provenance(), default=str)})
 
 
 def plot_force(path: Path, series: dict, summary: dict):

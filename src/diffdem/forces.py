@@ -1,0 +1,115 @@
+"""Contact forces of one step: sphere-sphere pairs and sphere-wall contacts, apart.
+
+:func:`pair_forces` evaluates the candidate pairs, :func:`wall_forces` one wall, through the
+contact path its kind owns (``wall.contact`` against every sphere, or
+:func:`diffdem.walls.listed_contacts` on its contact list). Both see the particles as a
+:class:`Bodies` and the material pairs as :class:`Tables`, and neither adds anything up: each
+returns per-contact force and torque rows, and the caller (``integrate.compute_forces``) adds
+every listed row in one scatter, which was 1.4x faster than one scatter per array and end
+(measured, 7930 pairs).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax.numpy as jnp
+
+from diffdem.contact import PairProps, contact_force, safe_norm
+from diffdem.materials import harmonic
+from diffdem.walls import listed_contacts
+
+
+class Bodies(NamedTuple):
+    """The particles as the contact laws see them at one step, (N, ...) each."""
+
+    position: jnp.ndarray
+    velocity: jnp.ndarray  # the half-step velocity that moves the springs
+    spin: jnp.ndarray
+    damp_velocity: jnp.ndarray  # the velocity the dashpots see (integrate.Model)
+    damp_spin: jnp.ndarray
+    radius: jnp.ndarray
+    mass: jnp.ndarray
+    material: jnp.ndarray  # int material index
+
+    def take(self, index) -> Bodies:
+        """The rows ``index`` (a contact list's particles)."""
+        return Bodies(*(a[index] for a in self))
+
+
+class Tables(NamedTuple):
+    """(M, M) per material pair: E_eq, the tangential modulus, the damping alpha, friction."""
+
+    modulus: jnp.ndarray
+    tangential: jnp.ndarray
+    alpha: jnp.ndarray
+    friction: jnp.ndarray
+
+
+class PairForces(NamedTuple):
+    rows: list  # (particle (P,), (P, 6) force and torque) on i, then on j
+    spring: jnp.ndarray  # (P, 3) the pairs' new tangential springs
+    normal: jnp.ndarray  # (P,) normal force of each pair (compression > 0)
+
+
+class WallForces(NamedTuple):
+    particle: jnp.ndarray | None  # (F,) the spheres of the rows, None: every sphere in order
+    force: jnp.ndarray  # (F, 3) on the spheres
+    torque: jnp.ndarray  # (F, 3) on the spheres, about their centres
+    spring: jnp.ndarray  # (F, 3) the contacts' new tangential springs
+    on_wall: jnp.ndarray  # (3,) force of the spheres on the wall
+    on_wall_torque: jnp.ndarray  # (3,) its torque about the lab origin
+
+
+def pair_forces(b: Bodies, tab: Tables, pair_i, pair_j, spring, model) -> PairForces:
+    """Sphere-sphere contacts of the candidate pairs (i < j; padding entries have i == j)."""
+    i, j = pair_i, pair_j
+    if i.shape[0] == 0:
+        return PairForces([], spring, jnp.zeros(i.shape))
+    x, v, w, vd, wd, r = b.position, b.velocity, b.spin, b.damp_velocity, b.damp_spin, b.radius
+    d = x[i] - x[j]
+    dist = safe_norm(d)
+    n = d / jnp.where(dist > 0, dist, 1.0)[:, None]
+    delta = jnp.where(i != j, r[i] + r[j] - dist, -1.0)  # i == j: padding of a pair list
+    li = (r[i] - 0.5 * delta)[:, None]
+    lj = (r[j] - 0.5 * delta)[:, None]
+    # contact-point velocities v_i + w_i x (-l_i n) - v_j - w_j x (l_j n), one cross each
+    v_rel = (v[i] - v[j]) + jnp.cross(n, li * w[i] + lj * w[j])
+    v_damp = (vd[i] - vd[j]) + jnp.cross(n, li * wd[i] + lj * wd[j])
+    twist = 0.5 * jnp.sum((w[i] + w[j]) * n, axis=-1)
+    a, c = b.material[i], b.material[j]
+    props = PairProps(tab.modulus[a, c], harmonic(r[i], r[j]), harmonic(b.mass[i], b.mass[j]),
+                      tab.tangential[a, c], tab.alpha[a, c], tab.friction[a, c])
+    res = contact_force(delta, n, v_rel, twist, spring, props, model.dt, model.tension, v_damp)
+    arm = jnp.cross(res.tangential, n)  # torques (-l_i n) x F_t on i, (l_j n) x (-F_t) on j
+    rows = [(i, jnp.concatenate([res.force, li * arm], 1)),
+            (j, jnp.concatenate([-res.force, lj * arm], 1))]
+    return PairForces(rows, res.spring, res.normal)
+
+
+def wall_forces(b: Bodies, tab: Tables, wall, material, pairs, spring, t, model) -> WallForces:
+    """One wall's contacts: with ``pairs`` None every sphere against ``wall.contact`` (springs
+    (N, 3)), else the wall's list ``pairs = (particle (F,), triangle (F,))`` through the path
+    its kind owns (springs (F, 3)). ``material`` is the wall's material index."""
+    if pairs is None:
+        particle, s = None, b
+        wc = wall.contact(b.position, b.radius, t)
+    else:
+        particle, triangle = pairs
+        wc, spring = listed_contacts(wall, b.position, b.radius, particle, triangle, t, spring)
+        s = b.take(particle)
+    n = wc.normal
+    lever = (s.radius - 0.5 * wc.delta)[:, None]
+    v_rel = s.velocity + jnp.cross(s.spin, -lever * n) - wc.point_velocity
+    v_damp = s.damp_velocity + jnp.cross(s.damp_spin, -lever * n) - wc.point_velocity
+    twist = 0.5 * jnp.sum(s.spin * n, axis=-1)
+    mt = s.material
+    props = PairProps(tab.modulus[mt, material], harmonic(s.radius, wc.wall_radius), s.mass,
+                      tab.tangential[mt, material], tab.alpha[mt, material],
+                      tab.friction[mt, material])
+    res = contact_force(wc.delta, n, v_rel, twist, spring, props, model.dt, model.tension,
+                        v_damp)
+    torque = jnp.cross(-lever * n, res.tangential)
+    contact_point = s.position - lever * n
+    return WallForces(particle, res.force, torque, res.spring, -jnp.sum(res.force, axis=0),
+                      -jnp.sum(jnp.cross(contact_point, res.force), axis=0))
