@@ -140,3 +140,72 @@ def test_gradient_has_no_nan_for_a_grazing_drop():
     g = jax.grad(lambda h: simulate_drop(DropParams(drop_height=h), DropSetup(impacts=2))
                  .peak_force.sum())(jnp.asarray(1e-7))
     assert np.isfinite(float(g)) and float(g) > 0
+
+
+# ---------------------------------------------------------------- the plate on a sensor
+SENSOR = DropSetup(impacts=2, sensor=True, steps_per_contact=2000)
+
+
+def _record(result, t0, t1, n):
+    t = np.linspace(t0, t1, n)
+    return t, np.asarray(sample_force(result, t))
+
+
+def test_sensor_force_keeps_the_contact_impulse_over_its_ringing():
+    """The sensor's base takes the whole momentum the ball gives the plate (impulse balance of
+    the plate, which starts and ends at rest): m (v_in + v_out) + m g t_contact."""
+    p = DropParams(sensor_damping_ratio=0.1)
+    r = simulate_drop_jit(p, SENSOR)
+    t, f = _record(r, float(r.impact_time[0]) - 1e-6, float(r.impact_time[1]) - 1e-6, 2_000_001)
+    m = sphere_mass(p.radius, p.density)
+    expected = m * (r.v_in[0] + r.v_out[0]) + m * p.gravity * r.contact_duration[0]
+    assert np.trapezoid(f, t) == pytest.approx(float(expected), rel=1e-6)
+
+
+def test_sensor_rings_at_its_damped_frequency_and_decays_at_zeta_omega():
+    p = DropParams(sensor_damping_ratio=0.05)
+    r = simulate_drop_jit(p, SENSOR)
+    start = float(r.impact_time[0] + r.grid_time[0, -1])
+    t, f = _record(r, start, start + 400e-6, 400_001)
+    up = np.flatnonzero((f[:-1] < 0) & (f[1:] >= 0))
+    period = np.mean(np.diff(t[up]))
+    omega = np.sqrt(p.sensor_stiffness / p.plate_mass)
+    wd = omega * np.sqrt(1 - 0.05**2)
+    assert 2 * np.pi / period == pytest.approx(wd, rel=1e-4)
+    peaks = [np.max(np.abs(f[a:b])) for a, b in zip(up[:-1], up[1:], strict=True)]
+    rate = -np.polyfit(t[up[:-1]], np.log(peaks), 1)[0]
+    assert rate == pytest.approx(0.05 * omega, rel=2e-3)
+
+
+def test_a_heavy_stiff_sensor_reads_the_contact_force():
+    """A 10 kg plate on a 1 MHz sensor hardly moves: its reading is the rigid plate's force
+    (to the quasi-static response's (f_contact / f_sensor)² ~ 1e-3)."""
+    heavy = DropParams(plate_mass=10.0, sensor_stiffness=10.0 * (2 * np.pi * 1e6) ** 2,
+                       sensor_damping_ratio=0.7)
+    rs = simulate_drop_jit(heavy, SENSOR)
+    r0 = simulate_drop_jit(heavy, DropSetup(impacts=2, steps_per_contact=2000))
+    assert np.asarray(rs.restitution) == pytest.approx(np.asarray(r0.restitution), abs=1e-7)
+    assert np.asarray(rs.peak_force) == pytest.approx(np.asarray(r0.peak_force), rel=2e-3)
+
+
+def test_the_plate_keeps_energy_so_the_ball_rebounds_below_e():
+    """With an undamped sensor and e ~ 1, the ball's lost energy is the plate's (½ m v² +
+    ½ k y² after separation), and the ball's rebound ratio is below the material's e."""
+    p = DropParams(restitution=1.0 - 1e-9, sensor_damping_ratio=0.0)
+    r = simulate_drop_jit(p, DropSetup(impacts=1, sensor=True, steps_per_contact=8000))
+    m = sphere_mass(p.radius, p.density)
+    lost = 0.5 * m * (r.v_in[0] ** 2 - r.v_out[0] ** 2)
+    y, v = np.asarray(r.ring[0])
+    plate = 0.5 * p.plate_mass * v**2 + 0.5 * p.sensor_stiffness * y**2
+    assert float(lost) == pytest.approx(float(plate), rel=1e-3)
+    assert float(r.restitution[0]) < 1.0 - 1e-4
+
+
+def test_linear_law_gives_each_impact_its_own_e():
+    p = params_for_speed(0.44, restitution=0.6, restitution_slope=0.2)  # gravity ~ 0 in contact
+    r = simulate_drop_jit(p, DropSetup(impacts=3, restitution_law="linear",
+                                       steps_per_contact=4000))
+    expected = 0.6 + 0.2 * np.asarray(r.v_in)
+    assert np.asarray(r.v_in)[1:] == pytest.approx(np.asarray(r.v_out)[:-1], rel=1e-12)
+    assert np.asarray(r.material_restitution) == pytest.approx(expected, abs=1e-12)
+    assert np.asarray(r.restitution) == pytest.approx(expected, abs=2e-5)

@@ -148,11 +148,10 @@ def test_gradient_of_sample_loss_matches_finite_differences():
     rec, _ = _record(7, restitution=0.7, sample_rate=250e3, noise=0.3)
     p = _plan(rec)
     d = p.data()
-    setup = OPTS.setup(1000)
     theta0 = jnp.array([0.7, 0.010, 0.0, float(d.baseline), 1.0])
 
     def loss(e):
-        return 0.5 * jnp.sum(sample_residuals(theta0.at[0].set(e), d, setup)[0] ** 2)
+        return 0.5 * jnp.sum(sample_residuals(theta0.at[0].set(e), d, OPTS, 1000)[0] ** 2)
 
     # near, but not at, the optimum: the first impact onset is taken from the record
     t1 = float(p.prep.centroid[0]) - 10.5e-6

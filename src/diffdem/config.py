@@ -42,6 +42,8 @@ FIT_TABLE = {
     "max_chi2_red": Key(NUMBER, 4.0, "–", "largest reduced χ² accepted. Above it the fit "
                         "reports no e_n and the command exits 4", lo=1.0),
 }
+#: the [sensor] values (each fitted when omitted)
+SENSOR_KEYS = ("plate_mass", "stiffness", "damping_ratio")
 #: every table of a drop-test config
 TABLES = {**DROP_TABLES, "data": DATA_TABLE, "fit": FIT_TABLE}
 
@@ -53,14 +55,25 @@ class DropConfig:
     data: DataSpec
     fit: dict
     source: str  # the file it came from, or "<defaults>"
+    sensor: dict = None  # the [sensor] table as given: "model" and the values it names
+
+    @property
+    def sensor_given(self) -> tuple[str, ...]:
+        """The sensor values the config gives ([sensor] keys other than ``model``)."""
+        return tuple(k for k in SENSOR_KEYS if k in (self.sensor or {}))
 
 
 def parse_drop_config(doc: dict, source: str = "<config>", base_dir: Path | None = None,
                       ) -> DropConfig:
     """Validate a parsed TOML document against :data:`TABLES`."""
     values = validate(doc, TABLES, source, docs="docs/drop.md")
-    params = DropParams(**{f: values[t][k] for (t, k), f in DROP_FIELDS.items()})
+    params = DropParams(**{f: values[t][k] for (t, k), f in DROP_FIELDS.items()
+                           if k in values[t]})
     tension = values["contact"]["tension"]
+    sensor = dict(values["sensor"])
+    given = [k for k in SENSOR_KEYS if k in sensor]
+    # `drop` simulates the sensor when the config describes it whole
+    simulate_sensor = sensor["model"] != "ideal" and len(given) == len(SENSOR_KEYS)
     try:
         params.checked(tension)
     except InputError as err:
@@ -71,8 +84,10 @@ def parse_drop_config(doc: dict, source: str = "<config>", base_dir: Path | None
         if not path.is_absolute() and base_dir is not None:
             path = base_dir / path
         data["file"] = path
-    return DropConfig(params, DropSetup(impacts=values["test"]["impacts"], tension=tension),
-                      DataSpec(**data), values["fit"], source)
+    setup = DropSetup(impacts=values["test"]["impacts"], tension=tension,
+                      sensor=simulate_sensor,
+                      restitution_law=values["contact"]["restitution_law"])
+    return DropConfig(params, setup, DataSpec(**data), values["fit"], source, sensor)
 
 
 def read_toml(path: str | Path) -> dict:

@@ -2,10 +2,10 @@
 
 What every fit here shares, written once: named parameters kept inside their bounds by smooth
 maps from unconstrained variables (:class:`Interval`, :class:`Around`, :class:`Shifted`,
-:class:`Log`), the Gauss-Newton matrix of the free parameters, the gain a further Gauss-Newton
-step would still make (the convergence test), the covariance of the named parameters, the
-Birge-scaled standard deviations, and the verdict. :func:`fit` puts them together for any
-residual function of a dict of named parameters; the drop-test fit
+:class:`Log`, :class:`Scaled`), the Gauss-Newton matrix of the free parameters, the gain a
+further Gauss-Newton step would still make (the convergence test), the covariance of the
+named parameters, the Birge-scaled standard deviations, and the verdict. :func:`fit` puts
+them together for any residual function of a dict of named parameters; the drop-test fit
 (:mod:`diffdem.calibrate.drop`) uses the same pieces inside its multi-start stages.
 
 Residuals are (data - model) / sigma, so 1/2 sum r^2 is the negative log-likelihood and
@@ -95,6 +95,22 @@ class Log(NamedTuple):
 
     def scale(self):
         return self.unit
+
+
+class Scaled(NamedTuple):
+    """value > 0 around a start: value = centre exp(unit z)."""
+
+    centre: float
+    unit: float
+
+    def value(self, z):
+        return self.centre * jnp.exp(self.unit * z)
+
+    def z(self, value):
+        return jnp.log(value / self.centre) / self.unit
+
+    def scale(self):
+        return self.centre * self.unit
 
 
 Bounds = Mapping[str, NamedTuple]

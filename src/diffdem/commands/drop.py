@@ -28,9 +28,10 @@ def add_arguments(p):
 
 
 def impacts_table(result) -> list[dict]:
-    keys = ("impact_time", "peak_force", "contact_duration", "v_in", "v_out", "restitution")
+    keys = ("impact_time", "peak_force", "contact_duration", "v_in", "v_out", "restitution",
+            "material_restitution")
     names = ("time_s", "peak_force_N", "contact_duration_s", "v_in_m_s", "v_out_m_s",
-             "restitution")
+             "restitution", "material_restitution")
     cols = [np.asarray(getattr(result, k)) for k in keys]
     return [{n: float(c[i]) for n, c in zip(names, cols, strict=True)}
             for i in range(len(cols[0]))]
@@ -46,6 +47,11 @@ def run(args) -> int:
 
     cfg = load_drop_config(args.config)
     params, setup = cfg.params, cfg.setup
+    sensor = cfg.sensor or {}
+    if sensor.get("model") == "mass-spring" and not setup.sensor:
+        missing = [k for k in ("plate_mass", "stiffness", "damping_ratio") if k not in sensor]
+        raise InputError(f"{cfg.source}: sensor.model = \"mass-spring\": `drop` needs "
+                         f"sensor.{', sensor.'.join(missing)} to simulate the sensor")
     if args.restitution is not None:
         params = params.replace(restitution=check_restitution(args.restitution, "--restitution"))
     if args.no_tension:
@@ -64,6 +70,9 @@ def run(args) -> int:
     if args.out:
         last = impacts[-1]
         t_end = last["time_s"] + 2 * last["contact_duration_s"]
+        if setup.sensor:  # until the last ringing has decayed to 1e-6 of its start
+            rate = float(result.sensor[1] / (2 * result.sensor[2]))
+            t_end += math.log(1e6) / rate
         times = np.arange(0.0, t_end, 1.0 / args.sample_rate)
         force = np.asarray(sample_force(result, times))
         out_path = Path(args.out)
@@ -76,6 +85,8 @@ def run(args) -> int:
     summary = {
         "config": cfg.source,
         "tension": setup.tension,
+        "sensor": "mass-spring" if setup.sensor else "ideal",
+        "restitution_law": setup.restitution_law,
         "restitution_nominal": float(params.restitution),
         "impacts": impacts,
     }

@@ -105,17 +105,38 @@ def _print_report(r: dict) -> None:
           f"{n['drop_height']['tolerance'] * 1e3:g} mm), offset {n['offset']['value']:.4g} N, "
           f"modulus factor {n['modulus_factor']['value']:.4f} "
           f"({n['modulus_factor']['why']})")
+    law = r["restitution_law"]
+    if law["law"] == "linear" and r["converged"]:
+        print(f"  restitution law e(v) = e_0 + e_1 v: e_0 = {law['e_0']:.6f} +/- "
+              f"{law['e_0_std']:.2g}, e_1 = {law['e_1_s_per_m']:.5f} +/- "
+              f"{law['e_1_std_s_per_m']:.2g} s/m")
+    sensor = r["sensor"]
+    print(f"  sensor: {sensor['model']} ({sensor['why']})")
+    if sensor["model"] == "mass-spring":
+        m, k, z = (sensor[n] for n in ("plate_mass", "sensor_stiffness", "sensor_damping_ratio"))
+        print(f"    plate mass {m['value'] * 1e3:.4g} +/- {m['std'] * 1e3:.2g} g, stiffness "
+              f"{k['value']:.4g} +/- {k['std']:.2g} N/m, damping ratio {z['value']:.4g} +/- "
+              f"{z['std']:.2g}: resonance {sensor['resonance_Hz'] / 1e3:.4g} kHz")
+    bm = r["baseline_model"]
+    if bm and bm["removed"]:
+        hum = (f", hum {bm['hum_frequency_Hz']:.4g} Hz "
+               f"({' '.join(f'{a:.3g}' for a in bm['hum_amplitudes_N'])} N)"
+               if bm["hum_frequency_Hz"] else "")
+        print(f"  baseline removed: drift {bm['drift_N_per_s']:.4g} N/s{hum}")
     print(f"  reduced chi^2 {r['chi2_red']:.3f} (limit {r['max_chi2_red']:g}), iterations "
           f"{r['iterations']} of {r['iteration_budget']}, best of {r['starts']} starts "
           f"(chi^2_red {' '.join(f'{c:.3g}' for c in r['start_chi2_red'])}), converged: "
           f"{'yes' if r['converged'] else 'NO'}")
     print(f"  {'impact':>6} {'t - t1 meas [ms]':>16} {'t - t1 sim [ms]':>15} "
-          f"{'peak sample meas [N]':>20} {'sim [N]':>8} {'peak sim [N]':>12}")
+          f"{'peak sample meas [N]':>20} {'sim [N]':>8} {'peak sim [N]':>12} "
+          f"{'v_in [m/s]':>10} {'e (own rebound)':>22}")
     for imp in r["impacts"]:
+        own = (f"{imp['restitution']:.5f} +/- {imp['restitution_std']:.1g}"
+               + ("" if imp["source"] == "flight times" else " (law)"))
         print(f"  {imp['impact']:>6} {imp['measured_time_since_first_s'] * 1e3:>16.5f} "
               f"{imp['simulated_time_since_first_s'] * 1e3:>15.5f} "
               f"{imp['measured_peak_sample_N']:>20.3f} {imp['simulated_peak_sample_N']:>8.3f} "
-              f"{imp['simulated_peak_N']:>12.3f}")
+              f"{imp['simulated_peak_N']:>12.3f} {imp['v_in_m_s']:>10.4f} {own:>22}")
     for w in r["warnings"]:
         print(f"  warning: {w}")
 

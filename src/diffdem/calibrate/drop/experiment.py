@@ -2,7 +2,7 @@
 
 The record's windowed samples against the simulated sensor force (the sample stage's residuals
 and offset prior, :func:`~diffdem.calibrate.drop.fit.sample_residuals`), over the named
-parameters of :data:`~diffdem.calibrate.drop.fit.THETA` with the bounds of
+parameters of :func:`~diffdem.calibrate.drop.fit.names` with the bounds of
 :func:`~diffdem.calibrate.drop.fit.bounds`. ``e_n`` is shared (the material's restitution);
 the release height, first-impact time, offset and modulus factor belong to the record. It
 starts from a finished single-record fit, which is how a joint fit of several records (or of a
@@ -14,7 +14,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 import numpy as np
 
-from diffdem.calibrate.drop.fit import THETA, FitOutput, bounds, sample_residuals
+from diffdem.calibrate.drop.fit import FitOutput, bounds, names, sample_residuals
 from diffdem.calibrate.drop.plan import Plan
 from diffdem.calibrate.experiment import Experiment
 from diffdem.restitution import min_restitution
@@ -24,12 +24,13 @@ def drop_experiment(p: Plan, out: FitOutput, name: str) -> Experiment:
     """The record of plan ``p``, starting from its fit ``out`` (on the fit's finer grid)."""
     d = p.data()
     theta = np.asarray(out.theta, float)
-    b = bounds(d, float(theta[2]), min_restitution(p.opts.tension))
-    setup = p.opts.setup(2 * p.opts.steps)  # the grid the single fit reported on
+    b = bounds(d, float(theta[2]), min_restitution(p.opts.tension), p.opts)
+    keys = names(p.opts)
 
-    def residuals(th):
-        return sample_residuals(jnp.stack([th[k] for k in THETA]), d, setup)[0]
+    def residuals(th):  # on the grid the single fit reported on
+        return sample_residuals(jnp.stack([th[k] for k in keys]), d, p.opts,
+                                2 * p.opts.steps)[0]
 
-    fixed = {k for k, f in zip(THETA, np.asarray(out.free), strict=True) if f == 0}
-    return Experiment(name, b, dict(zip(THETA, theta.tolist(), strict=True)), residuals,
+    fixed = {k for k, f in zip(keys, np.asarray(out.free), strict=True) if f == 0}
+    return Experiment(name, b, dict(zip(keys, theta.tolist(), strict=True)), residuals,
                       frozenset({"e_n"}), frozenset(fixed))

@@ -49,6 +49,7 @@ from diffdem.calibrate.least_squares import (
     Around,
     Interval,
     Log,
+    Scaled,
     Shifted,
     covariance,
     newton_gain,
@@ -57,15 +58,25 @@ from diffdem.calibrate.least_squares import (
 from diffdem.restitution import min_restitution
 from diffdem.scenes.drop import DropParams, DropSetup, sample_force, simulate_drop
 
-#: names of the physical parameters theta, in order
+#: names of the physical parameters theta, in order: those of every fit, then the slope of the
+#: linear restitution law, then the sensor's (each group only where the options ask for it)
 THETA = ("e_n", "drop_height", "first_impact_time", "offset", "modulus_factor")
+SLOPE = ("restitution_slope",)
+SENSOR = ("plate_mass", "sensor_stiffness", "sensor_damping_ratio")
+SLOPE_UNIT = 0.1  # s/m, unit of the restitution-slope variable
+SENSOR_UNIT = 0.5  # log-units of each sensor parameter per unit of its variable
+#: a plate mass that neither the config nor the sensor's stiffness fixes gets a log-normal prior
+#: of this factor (1 sigma) around its start: the record tells it only through the ball's
+#: energy loss, and its uncertainty must reach e_n's error bar
+MASS_PRIOR_FACTOR = 3.0
 T_SCALE = 1e-6  # s, unit of the first-impact-time variable
 E_SCALE = 0.1  # log-modulus per unit of its variable
 #: release heights the sample stage starts from, in units of the height tolerance around the
 #: feature optimum (see :func:`_valley_starts`)
 START_HEIGHTS = (0.0, -0.5, 0.5, -0.9, 0.9)
-__all__ = ["DECREMENT_TOL", "THETA", "FitData", "FitOptions", "FitOutput", "fit_data",
-           "fit_many", "fit_one", "options_for", "stack", "std_of", "unstack"]
+__all__ = ["DECREMENT_TOL", "SENSOR", "SLOPE", "THETA", "FitData", "FitOptions", "FitOutput",
+           "fit_data", "fit_many", "fit_one", "names", "options_for", "params_of_theta", "stack",
+           "std_of", "unstack"]
 
 
 @dataclass(frozen=True)
@@ -79,9 +90,12 @@ class FitOptions:
     feature_iterations: int = 30  # Levenberg-Marquardt iterations of the feature stage
     sample_iterations: int = 30  # ... and of the sample stage (per start)
     correction_iterations: int = 3  # ... on the grid twice as fine, from the optimum
+    sensor: bool = False  # fit the mass-spring sensor model
+    law: str = "constant"  # restitution law: "constant" or "linear"
 
     def setup(self, steps: int) -> DropSetup:
-        return DropSetup(impacts=self.impacts, tension=self.tension, steps_per_contact=steps)
+        return DropSetup(impacts=self.impacts, tension=self.tension, steps_per_contact=steps,
+                         sensor=self.sensor, restitution_law=self.law)
 
     @property
     def iterations(self) -> int:
@@ -106,17 +120,26 @@ class FitData(NamedTuple):
     impulse: jnp.ndarray
     impulse_sigma: jnp.ndarray
     half_width: jnp.ndarray
+    sensor_start: jnp.ndarray  # (3,) plate mass (kg), stiffness (N/m), damping ratio
+    sensor_free: jnp.ndarray  # (3,) 1.0 where fitted
+    mass_prior: jnp.ndarray  # 1.0: the plate mass has the log-normal prior MASS_PRIOR_FACTOR
+    slope_start: jnp.ndarray  # s/m, the linear law's e_1 to start from (flight-time ratios)
+
+
+def names(opts: FitOptions) -> tuple[str, ...]:
+    """The named parameters theta of a fit with these options, in order."""
+    return THETA + (SLOPE if opts.law == "linear" else ()) + (SENSOR if opts.sensor else ())
 
 
 class FitOutput(NamedTuple):
-    theta: jnp.ndarray  # (5,) after the fine-grid correction
-    theta_coarse: jnp.ndarray  # (5,) optimum on the sample-stage grid
-    cov: jnp.ndarray  # (5, 5) covariance of theta (noise only, not Birge-scaled)
-    free: jnp.ndarray  # (5,) which parameters were fitted
+    theta: jnp.ndarray  # (P,) after the fine-grid correction, P = len(names(opts))
+    theta_coarse: jnp.ndarray  # (P,) optimum on the sample-stage grid
+    cov: jnp.ndarray  # (P, P) covariance of theta (noise only, not Birge-scaled)
+    free: jnp.ndarray  # (P,) which parameters were fitted
     chi2: jnp.ndarray
     dof: jnp.ndarray
     decrement: jnp.ndarray  # loss (chi^2/2 units) a Gauss-Newton step would still gain
-    numerical_shift: jnp.ndarray  # (5,) numerical error estimate (fine-grid correction; for e
+    numerical_shift: jnp.ndarray  # (P,) numerical error estimate (fine-grid correction; for e
     # at least the change of the realised restitution between the grids)
     losses: jnp.ndarray  # (iterations,) loss per iteration: feature stage, then sample stage
     matched: jnp.ndarray  # (K,) simulated pulse lies within the measured window
@@ -128,31 +151,50 @@ class FitOutput(NamedTuple):
     sim_samples: jnp.ndarray  # (K, L) N fitted force at the window times (offset included)
     converged: jnp.ndarray  # bool
     start_losses: jnp.ndarray  # (starts,) final sample-stage loss of each start (chi^2/2)
+    sim_v_in: jnp.ndarray  # (K,) m/s, the ball's approach speeds at the fitted parameters
+    sim_restitution: jnp.ndarray  # (K,) the ball's rebound ratios at the fitted parameters
+    sim_material_restitution: jnp.ndarray  # (K,) the contact law's e at each impact
+    sim_pulse_centroid: jnp.ndarray  # (K,) s, centroid of each contact force after its onset
 
 
 def fit_data(prep: Prepared, params: DropParams, start: float, height_tolerance: float,
-             fit_modulus: bool, length: int | None = None) -> FitData:
+             fit_modulus: bool, length: int | None = None, sensor_start=(0.02, 1.26e9, 0.03),
+             sensor_free=(0.0, 0.0, 0.0), mass_prior: bool = False,
+             slope_start: float = 0.0) -> FitData:
     times, values, mask = pad_to(prep, length or prep.times.shape[1])
     f = lambda x: jnp.asarray(x, dtype=float)  # noqa: E731
     return FitData(jax.tree_util.tree_map(f, params), f(start), f(height_tolerance),
                    f(1.0 if fit_modulus else 0.0), f(times), f(values), f(mask), f(prep.sigma),
                    f(prep.baseline), f(prep.n_quiet), f(prep.centroid), f(prep.centroid_sigma),
-                   f(prep.impulse), f(prep.impulse_sigma), f(prep.half_width))
+                   f(prep.impulse), f(prep.impulse_sigma), f(prep.half_width), f(sensor_start),
+                   f(sensor_free), f(1.0 if mass_prior else 0.0), f(slope_start))
 
 
 def _e_min(opts: FitOptions) -> float:
     return float(min_restitution(opts.tension))
 
 
-def _sim_params(d: FitData, e, h, ef) -> DropParams:
+def _sim_params(d: FitData, e, h, ef, extra: dict | None = None) -> DropParams:
+    """DropParams at these values; ``extra`` holds the slope and sensor values being fitted
+    (the sensor's start values where it has none)."""
     p = d.params
+    extra = extra or {}
+    m, k, z = (extra.get(n, d.sensor_start[i]) for i, n in enumerate(SENSOR))
     return p.replace(restitution=e, drop_height=h, youngs_modulus=p.youngs_modulus * ef,
-                     plate_youngs_modulus=p.plate_youngs_modulus * ef)
+                     plate_youngs_modulus=p.plate_youngs_modulus * ef,
+                     restitution_slope=extra.get("restitution_slope", d.slope_start), plate_mass=m,
+                     sensor_stiffness=k, sensor_damping_ratio=z)
+
+
+def params_of_theta(theta, d: FitData, opts: FitOptions) -> DropParams:
+    v = dict(zip(names(opts), theta, strict=True))
+    return _sim_params(d, v["e_n"], v["drop_height"], v["modulus_factor"], v)
 
 
 def _pulse_features(res):
-    """Centroid offset from onset (s) and impulse (N s) of each simulated pulse (trapezoid)."""
-    tau, f = res.grid_time, res.force
+    """Centroid offset from onset (s) and impulse (N s) of each simulated contact force (the
+    sensor's force has both over all of its ringing: its transfer function is 1 + O(ω²))."""
+    tau, f = res.grid_time, res.contact_force
     dtau = jnp.diff(tau, axis=1)
     impulse = jnp.sum(0.5 * (f[:, 1:] + f[:, :-1]) * dtau, axis=1)
     tf = tau * f
@@ -160,13 +202,19 @@ def _pulse_features(res):
     return cen, impulse
 
 
-def bounds(d: FitData, t1_0, lo) -> dict:
-    """The named parameters theta (in the order of THETA) and the maps that bound them."""
-    return {"e_n": Interval(lo, 1.0),
-            "drop_height": Around(d.params.drop_height, d.height_tolerance),
-            "first_impact_time": Shifted(t1_0, T_SCALE),
-            "offset": Shifted(d.baseline, d.sigma),
-            "modulus_factor": Log(E_SCALE)}  # fixed at 1 (z = 0) unless d.fit_modulus
+def bounds(d: FitData, t1_0, lo, opts: FitOptions) -> dict:
+    """The named parameters theta (in the order of :func:`names`) and the maps that bound them."""
+    b = {"e_n": Interval(lo, 1.0),
+         "drop_height": Around(d.params.drop_height, d.height_tolerance),
+         "first_impact_time": Shifted(t1_0, T_SCALE),
+         "offset": Shifted(d.baseline, d.sigma),
+         "modulus_factor": Log(E_SCALE)}  # fixed at 1 (z = 0) unless d.fit_modulus
+    if opts.law == "linear":
+        b["restitution_slope"] = Shifted(d.slope_start, SLOPE_UNIT)
+    if opts.sensor:
+        for i, n in enumerate(SENSOR):
+            b[n] = Scaled(d.sensor_start[i], SENSOR_UNIT)
+    return b
 
 
 # ---------------------------------------------------------------- stage 1: features
@@ -183,6 +231,7 @@ def feature_residuals(z, d: FitData, opts: FitOptions):
     e = _e_of(z[0], _e_min(opts))
     h = Around(d.params.drop_height, d.height_tolerance).value(z[1])
     res = simulate_drop(_sim_params(d, e, h, 1.0), opts.setup(opts.feature_steps))
+    # (the feature stage keeps the slope and the sensor at their starts)
     cen, impulse = _pulse_features(res)
     c = res.impact_time + cen
     rt = ((c[1:] - c[0]) - (d.centroid[1:] - d.centroid[0])) / jnp.sqrt(
@@ -197,16 +246,20 @@ def feature_residuals(z, d: FitData, opts: FitOptions):
 
 
 # ---------------------------------------------------------------- stage 2: samples
-def sample_residuals(theta, d: FitData, setup: DropSetup):
-    """Scaled residuals of the windowed samples plus the offset prior from the quiet samples."""
-    e, h, t1, off, ef = theta
-    res = simulate_drop(_sim_params(d, e, h, ef), setup)
+def sample_residuals(theta, d: FitData, opts: FitOptions, steps: int):
+    """Scaled residuals of the windowed samples plus the offset prior from the quiet samples
+    (and, with a sensor, the plate mass's prior where it has one)."""
+    t1, off = theta[2], theta[3]
+    res = simulate_drop(params_of_theta(theta, d, opts), opts.setup(steps))
     K, L = d.times.shape
     t_sim = d.times - t1 + res.impact_time[0]
     f = sample_force(res, t_sim.reshape(-1)).reshape(K, L)
     r = (d.values - off - f) / d.sigma * d.mask
-    prior = (off - d.baseline) / d.sigma * jnp.sqrt(d.n_quiet)
-    return jnp.concatenate([r.reshape(-1), prior[None]]), (res, f + off)
+    priors = [(off - d.baseline) / d.sigma * jnp.sqrt(d.n_quiet)]
+    if opts.sensor:
+        m = theta[names(opts).index("plate_mass")]
+        priors.append(d.mass_prior * jnp.log(m / d.sensor_start[0]) / jnp.log(MASS_PRIOR_FACTOR))
+    return jnp.concatenate([r.reshape(-1), jnp.stack(priors)]), (res, f + off)
 
 
 #: width of the timing anchor in window half-widths (see :func:`anchor_residuals`)
@@ -228,11 +281,11 @@ def anchor_residuals(theta, res, d: FitData):
     return (sim - d.centroid) / (ANCHOR_WIDTH * d.half_width)
 
 
-def _theta_of_z(z, d: FitData, t1_0, lo):
-    return jnp.stack([b.value(z[k]) for k, b in enumerate(bounds(d, t1_0, lo).values())])
+def _theta_of_z(z, d: FitData, t1_0, lo, opts: FitOptions):
+    return jnp.stack([b.value(z[k]) for k, b in enumerate(bounds(d, t1_0, lo, opts).values())])
 
 
-def _valley_starts(z1, d: FitData, lo):
+def _valley_starts(z1, d: FitData, lo, extra: int):
     """Sample-stage starts: heights across the tolerance, e keeping the first rebound speed.
 
     The time to the second impact fixes the first rebound speed v1 = e sqrt(2 g h) to ~1e-4,
@@ -252,13 +305,42 @@ def _valley_starts(z1, d: FitData, lo):
         h = d.params.drop_height + tol * t
         e = jnp.clip(e1 * jnp.sqrt(h1 / h), lo + 1e-4, 1.0 - 1e-4)
         z_h = jnp.where(tol > 0, jnp.arctanh(t), 0.0)
-        rows.append(jnp.stack([_z_of_e(e, lo), z_h, 0.0, 0.0, 0.0]))
-    rows[0] = jnp.concatenate([z1, jnp.zeros(3)])  # the feature optimum itself, exactly
+        rows.append(jnp.concatenate([jnp.stack([_z_of_e(e, lo), z_h, 0.0, 0.0, 0.0]),
+                                     jnp.zeros(extra)]))
+    rows[0] = jnp.concatenate([z1, jnp.zeros(3 + extra)])  # the feature optimum itself, exactly
     return jnp.stack(rows)
 
 
-def _free(d: FitData):
-    return jnp.stack([1.0, (d.height_tolerance > 0).astype(float), 1.0, 1.0, d.fit_modulus])
+#: shifts tried by :func:`_best_shift`, over +- the first window's half-width
+SHIFTS = 401
+
+
+def _best_shift(res, t1_0, d: FitData):
+    """The shift of the first simulated pulse that best matches the first measured window.
+
+    With a sensor the measured centroid is taken over the whole ringing, where the noise of a
+    long tail scatters it by microseconds: a start that far off the pulse costs the sample
+    stage its basin. The simulated sensor force at the feature optimum, slid across the window,
+    puts it back on the pulse.
+    """
+    shifts = jnp.linspace(-1.0, 1.0, SHIFTS) * d.half_width[0]
+    meas = (d.values[0] - d.baseline) * d.mask[0]
+
+    def misfit(sft):
+        t_sim = d.times[0] - (t1_0 + sft) + res.impact_time[0]
+        return jnp.sum((meas - sample_force(res, t_sim) * d.mask[0]) ** 2)
+
+    return shifts[jnp.argmin(jax.vmap(misfit)(shifts))]
+
+
+def _free(d: FitData, opts: FitOptions):
+    base = jnp.stack([1.0, (d.height_tolerance > 0).astype(float), 1.0, 1.0, d.fit_modulus])
+    parts = [base]
+    if opts.law == "linear":
+        parts.append(jnp.ones(1))
+    if opts.sensor:
+        parts.append(d.sensor_free)
+    return jnp.concatenate(parts)
 
 
 def fit_core(d: FitData, opts: FitOptions) -> FitOutput:
@@ -282,15 +364,18 @@ def fit_core(d: FitData, opts: FitOptions) -> FitOutput:
     z1, loss1 = z1s[pick], loss1s[pick]
     res1, cen1 = feature_residuals(z1, d, opts)[1]
     t1_0 = d.centroid[0] - cen1[0]  # onset of the first impact in the record clock
-    free = _free(d)
+    if opts.sensor:
+        t1_0 = t1_0 + _best_shift(res1, t1_0, d)
+    free = _free(d, opts)
+    n_par = free.shape[0]
 
     def r_of_z(z):
-        theta = _theta_of_z(z, d, t1_0, lo)
-        r, (res, _) = sample_residuals(theta, d, setup)
+        theta = _theta_of_z(z, d, t1_0, lo, opts)
+        r, (res, _) = sample_residuals(theta, d, opts, opts.steps)
         return jnp.concatenate([r, anchor_residuals(theta, res, d)])
 
     # stage 2: samples, from several starts along the valley of the feature optimum; the best
-    z0 = _valley_starts(z1, d, lo)
+    z0 = _valley_starts(z1, d, lo, n_par - 5)
     zs, loss2s = jax.vmap(lambda z: lm.minimize(r_of_z, z, opts.sample_iterations, free))(z0)
     best = jnp.argmin(jnp.where(jnp.isfinite(loss2s[:, -1]), loss2s[:, -1], jnp.inf))
     z, loss2 = zs[best], loss2s[best]
@@ -301,12 +386,12 @@ def fit_core(d: FitData, opts: FitOptions) -> FitOutput:
     decrement = newton_gain(r_of_z, z, free)
 
     # uncertainty and the discretisation correction, on a grid twice as fine
-    theta_c = _theta_of_z(z, d, t1_0, lo)
-    scale = jnp.stack([jnp.asarray(b.scale(), float) for b in bounds(d, t1_0, lo).values()])
-    fine = opts.setup(2 * opts.steps)
+    theta_c = _theta_of_z(z, d, t1_0, lo, opts)
+    scale = jnp.stack([jnp.asarray(b.scale(), float)
+                       for b in bounds(d, t1_0, lo, opts).values()])
 
     def r_fine(delta):
-        return sample_residuals(theta_c + scale * delta, d, fine)[0]
+        return sample_residuals(theta_c + scale * delta, d, opts, 2 * opts.steps)[0]
 
     # a few Levenberg-Marquardt steps on the fine grid, from the coarse optimum: the shift is
     # the discretisation error the fit can see. (A plain Gauss-Newton step is not enough: a
@@ -314,22 +399,24 @@ def fit_core(d: FitData, opts: FitOptions) -> FitOutput:
     # finer grid moves the edge by ns; the linearised step then jumps far along a flat valley.)
     h_lo = d.params.drop_height - d.height_tolerance
     h_hi = d.params.drop_height + d.height_tolerance
-    delta, _ = lm.minimize(r_fine, jnp.zeros(5), opts.correction_iterations, free)
+    delta, _ = lm.minimize(r_fine, jnp.zeros(n_par), opts.correction_iterations, free)
     theta = theta_c + scale * delta
     theta = theta.at[1].set(jnp.clip(theta[1], h_lo, h_hi))
     shift = theta - theta_c  # the correction applied; its size also serves as an error estimate
     cov = covariance(jax.jacfwd(r_fine)((theta - theta_c) / scale), free, scale)
 
-    r_final, (res, fitted) = sample_residuals(theta, d, fine)
+    r_final, (res, fitted) = sample_residuals(theta, d, opts, 2 * opts.steps)
     # the shift above sees only what the fit can tell apart; the restitution each grid actually
     # realises per impact shows the integrator's error directly (it is not monotone in the
     # grid for the tension-allowed variant), so the larger of the two is kept
-    res_c = simulate_drop(_sim_params(d, theta[0], theta[1], theta[4]), setup)
+    res_c = simulate_drop(params_of_theta(theta, d, opts), setup)
     realised = jnp.max(jnp.abs(res_c.restitution - res.restitution))
     shift = shift.at[0].set(jnp.where(shift[0] < 0, -1.0, 1.0) * jnp.maximum(jnp.abs(shift[0]),
                                                                          realised))
     chi2 = jnp.sum(r_final**2)
-    dof = jnp.sum(d.mask) + 1.0 - jnp.sum(free)
+    # the offset's prior counts as a datum, and so does the plate mass's where it has one
+    n_prior = 1.0 + (d.mass_prior if opts.sensor else 0.0)
+    dof = jnp.sum(d.mask) + n_prior - jnp.sum(free)
     cen, _ = _pulse_features(res)
     K = d.times.shape[0]
     onset = res.impact_time - res.impact_time[0] + theta[2]
@@ -350,7 +437,7 @@ def fit_core(d: FitData, opts: FitOptions) -> FitOutput:
     return FitOutput(theta, theta_c, cov, free, chi2, dof, decrement, shift,
                      jnp.concatenate(losses), matched, res.separated, res.peak_force, onset,
                      centroid, res.contact_duration, fitted * d.mask, converged,
-                     loss2s[:, -1])
+                     loss2s[:, -1], res.v_in, res.restitution, res.material_restitution, cen)
 
 
 fit_one = jax.jit(fit_core, static_argnums=1)

@@ -16,13 +16,14 @@ import jax
 import numpy as np
 
 from diffdem.calibrate.drop.fit import (
-    THETA,
+    MASS_PRIOR_FACTOR,
     FitData,
     FitOptions,
     FitOutput,
     fit_data,
     fit_many,
     fit_one,
+    names,
     options_for,
     stack,
     std_of,
@@ -43,6 +44,15 @@ DEFAULT_MAX_CHI2_RED = FIT_TABLE["max_chi2_red"].default
 #: fit the modulus factor under fit_modulus = "auto" when a contact spans this many samples
 MODULUS_SAMPLES = 10.0
 SAMPLE_CONFIG = Path(__file__).resolve().parents[2] / "data" / "sample_drop.toml"
+#: the plate mass a mass-spring fit starts from when the config gives neither it nor the
+#: sensor's stiffness (a steel plate of some tens of grams); it then has a log-normal prior
+#: of MASS_PRIOR_FACTOR around it, and e_n's error bar carries that
+PLATE_MASS_GUESS = 0.02
+#: the resonance and damping a mass-spring fit starts from when the record shows no ringing
+SENSOR_FREQUENCY_GUESS = 40e3
+DAMPING_RATIO_GUESS = 0.03
+#: a per-impact restitution further than this many sigma from the fitted law is inconsistent
+PER_IMPACT_SIGMAS = 4.0
 
 TENSION_TEXT = {
     "allow": "tension allowed (the paper's model: the damped force may turn slightly tensile at "
@@ -65,10 +75,73 @@ class Plan:
     fit_modulus: bool
     modulus_reason: str
     max_chi2_red: float = DEFAULT_MAX_CHI2_RED
+    sensor_reason: str = "ideal sensor"
+    sensor_start: tuple = (PLATE_MASS_GUESS, 0.0, DAMPING_RATIO_GUESS)
+    sensor_free: tuple = (0.0, 0.0, 0.0)
+    mass_prior: bool = False
+    slope_start: float = 0.0
 
     def data(self, length: int | None = None) -> FitData:
         return fit_data(self.prep, self.config.params, self.start, self.height_tolerance,
-                        self.fit_modulus, length)
+                        self.fit_modulus, length, self.sensor_start, self.sensor_free,
+                        self.mass_prior, self.slope_start)
+
+
+def slope_from_flights(prep: Prepared, gravity: float) -> float:
+    """e_1 of the linear law from the flight-time ratios (0.0 with fewer than two).
+
+    A flight T_k between impacts k and k+1 gives v_out,k = g T_k / 2, so the ratio of two
+    successive flights is the restitution of the impact between them, at v_in = g T_(k-1) / 2,
+    whatever the release height. (Contact durations are ~1e-3 of a flight: a start, not a fit.)
+    """
+    peaks = list(prep.centroid)
+    if prep.next_peak_time is not None:
+        peaks.append(prep.next_peak_time)
+    flights = np.diff(peaks)
+    if flights.size < 3:
+        return 0.0
+    e = flights[1:] / flights[:-1]
+    v = 0.5 * gravity * flights[:-1]
+    slope = float(np.polyfit(v, e, 1)[0])
+    return slope if math.isfinite(slope) else 0.0
+
+
+def sensor_choice(cfg: DropConfig, prep: Prepared):
+    """(use the mass-spring model?, why, start (m_p, k_s, ζ), which are fitted, mass prior?)."""
+    table = cfg.sensor or {"model": "auto"}
+    model = table.get("model", "auto")
+    given = {k: table[k] for k in ("plate_mass", "stiffness", "damping_ratio") if k in table}
+    ring = prep.ringing
+    heard = (f"the record rings at {ring.frequency / 1e3:.4g} kHz after the first impact "
+             f"(decay {ring.decay:.4g} 1/s, ζ ≈ {ring.damping_ratio:.3g}, amplitude "
+             f"{ring.amplitude:.3g} N, Δχ² = {ring.delta_chi2:.4g})" if ring and ring.found
+             else "no ringing after the first impact")
+    if model == "ideal":
+        use, why = False, f"sensor.model = \"ideal\" ({heard})"
+    elif model == "mass-spring":
+        use, why = True, f"sensor.model = \"mass-spring\" ({heard})"
+    elif len(given) == 3:
+        use, why = True, f"auto: [sensor] describes the sensor ({heard})"
+    else:
+        use = bool(ring and ring.found)
+        why = (f"auto: {heard}: the plate rings on its sensor, so the mass-spring model is "
+               "fitted" if use else f"auto: {heard}: the ideal sensor")
+    f_n = ring.natural_frequency if ring and ring.found else SENSOR_FREQUENCY_GUESS
+    if "plate_mass" in given and "stiffness" in given and not (ring and ring.found):
+        f_n = math.sqrt(given["stiffness"] / given["plate_mass"]) / (2 * math.pi)
+    zeta = given.get("damping_ratio",
+                     ring.damping_ratio if ring and ring.found else DAMPING_RATIO_GUESS)
+    w2 = (2 * math.pi * f_n) ** 2
+    m = given.get("plate_mass", given["stiffness"] / w2 if "stiffness" in given
+                  else PLATE_MASS_GUESS)
+    k = given.get("stiffness", m * w2)
+    free = tuple(0.0 if n in given else 1.0 for n in ("plate_mass", "stiffness", "damping_ratio"))
+    prior = use and "plate_mass" not in given and "stiffness" not in given
+    if prior:
+        why += (f"; neither sensor.plate_mass nor sensor.stiffness is given: the plate mass is "
+                f"fitted with a prior of {PLATE_MASS_GUESS:g} kg ×/÷ {MASS_PRIOR_FACTOR:g}, and "
+                "e_n's error bar carries it (give sensor.plate_mass to tighten it)")
+    return use, why, (float(m), float(k), float(max(zeta, 1e-4))), free, prior
 
 
 def expected_first_impact(params: DropParams, tolerance: float, tension: str):
@@ -123,8 +196,14 @@ def plan_record(cfg: DropConfig, record: Record, setup: DropSetup, start: float,
     else:
         fit_e = mode == "yes"
         reason = f"fit.fit_modulus = '{mode}' (a contact spans {per_contact:.1f} samples)"
-    opts = options_for(setup.impacts, setup.tension, iters, steps)
-    return Plan(cfg, record, prep, opts, float(start), float(tol), bool(fit_e), reason)
+    use, why, s_start, s_free, prior = sensor_choice(cfg, prep)
+    opts = replace(options_for(setup.impacts, setup.tension, iters, steps), sensor=use,
+                   law=setup.restitution_law)
+    slope = (slope_from_flights(prep, float(cfg.params.gravity)) if opts.law == "linear"
+             else 0.0)
+    return Plan(cfg, record, prep, opts, float(start), float(tol), bool(fit_e), reason,
+                sensor_reason=why, sensor_start=s_start, sensor_free=s_free, mass_prior=prior,
+                slope_start=slope)
 
 
 def run_plans(plans: list[Plan], batch: bool = True) -> tuple[list[FitOutput], float]:
@@ -169,6 +248,64 @@ def _iterations(losses: np.ndarray, opts: FitOptions) -> int:
     return n
 
 
+def per_impact_restitution(p: Plan, out: FitOutput, sd: dict) -> list[dict]:
+    """Each impact's restitution from its own rebound: the flight times around it.
+
+    The ball's onsets in the record are the measured force centroids less the fitted pulses'
+    centroids; a flight lasts from the ball's return to the plate's rest level to the next
+    onset, so v_out,k = g T_k / 2 = v_in,k+1. The first impact's v_in comes from the fitted
+    release height. That is the ball's rebound ratio; the material's e at that impact is it
+    times the fitted model's ratio of the two (1 for an ideal sensor up to the contact grid's
+    error; below 1 where the plate keeps some energy). An impact with no later one in the record
+    has no rebound flight: its value is the fitted law's at its v_in, marked so.
+    """
+    prep, g = p.prep, float(p.config.params.gravity)
+    theta = np.asarray(out.theta, float)
+    cen = np.asarray(out.sim_pulse_centroid, float)
+    dur = np.asarray(out.sim_duration, float)
+    onset = np.asarray(prep.centroid, float) - cen
+    onset_s = np.asarray(prep.centroid_sigma, float)
+    K = len(onset)
+    if prep.next_peak_time is not None:  # the next impact, by its peak (no window around it)
+        onset = np.append(onset, prep.next_peak_time - cen[-1])
+        onset_s = np.append(onset_s, 0.5 * dur[-1] + prep.sample_interval)
+    flight = onset[1:] - onset[:-1] - dur[:len(onset) - 1]
+    flight_s = np.hypot(onset_s[1:], onset_s[:-1])
+    h, h_s = theta[1], float(sd["total"][1])
+    v_in = [math.sqrt(2 * g * h)] + [0.5 * g * t for t in flight[:K - 1]]
+    v_in_rel = [0.5 * h_s / h] + [s / t for s, t in zip(flight_s[:K - 1], flight[:K - 1],
+                                                       strict=True)]
+    ratio = np.asarray(out.sim_material_restitution) / np.asarray(out.sim_restitution)
+    rows = []
+    for k in range(K):
+        row = {"v_in_m_s": v_in[k], "v_in_std_m_s": v_in[k] * v_in_rel[k]}
+        if k < len(flight):
+            e_ball = 0.5 * g * flight[k] / v_in[k]
+            rel = math.hypot(flight_s[k] / flight[k], v_in_rel[k])
+            row.update(restitution=float(e_ball * ratio[k]),
+                       restitution_std=float(e_ball * ratio[k] * rel),
+                       ball_rebound_ratio=float(e_ball), source="flight times")
+        else:
+            row.update(restitution=float(out.sim_material_restitution[k]),
+                       restitution_std=float(sd["total"][0]), ball_rebound_ratio=None,
+                       source="fitted law (no later impact in the record)")
+        rows.append(row)
+    return rows
+
+
+def _inconsistent_impacts(rows: list[dict], law_e: np.ndarray) -> list[str]:
+    """Impacts whose own restitution is further than PER_IMPACT_SIGMAS from the fitted law."""
+    bad = []
+    for k, (row, e) in enumerate(zip(rows, law_e, strict=True)):
+        if row["source"] != "flight times" or not row["restitution_std"] > 0:
+            continue
+        z = (row["restitution"] - e) / row["restitution_std"]
+        if abs(z) > PER_IMPACT_SIGMAS:
+            bad.append(f"impact {k + 1}: {row['restitution']:.5f} ± {row['restitution_std']:.2g}"
+                       f" at {row['v_in_m_s']:.3g} m/s against {float(e):.5f}")
+    return bad
+
+
 def summary(p: Plan, out: FitOutput) -> dict:
     """The JSON-ready report of one fit."""
     prep = p.prep
@@ -176,6 +313,15 @@ def summary(p: Plan, out: FitOutput) -> dict:
     theta = np.asarray(out.theta, float)
     e = float(theta[0])
     lo = min_restitution(p.opts.tension)
+    keys = names(p.opts)
+    per_impact = per_impact_restitution(p, out, sd)
+    off_law = _inconsistent_impacts(per_impact, np.asarray(out.sim_material_restitution))
+    ring = prep.ringing
+    ring_ignored = bool(ring and ring.found and not p.opts.sensor)
+    law_hint = ("one e_n does not describe all impacts (" + "; ".join(off_law) + "): the "
+                "restitution depends on the impact speed; set contact.restitution_law = "
+                "\"linear\"" if p.opts.law == "constant" else
+                "the linear law does not describe every impact (" + "; ".join(off_law) + ")")
     # the same conditions as fit_core's device-side flag, plus the chi^2 gate, each with a reason
     why = verdict_reasons(
         finite=bool(np.all(np.isfinite(theta)) and np.all(np.isfinite(np.asarray(out.cov)))),
@@ -187,7 +333,12 @@ def summary(p: Plan, out: FitOutput) -> dict:
         extra={"a simulated impact does not line up with the measured one":
                not np.asarray(out.matched).all(),
                "a simulated contact did not end": not np.asarray(out.separated).all(),
-               "e_n ran to the edge of (0, 1)": not (lo + 1e-6 < e < 1 - 1e-6)})
+               "e_n ran to the edge of (0, 1)": not (lo + 1e-6 < e < 1 - 1e-6),
+               law_hint: bool(off_law),
+               (f"the record rings at {ring.frequency / 1e3:.4g} kHz after the impacts (a "
+                "sensor resonance: the plate rings on the sensor), which sensor.model = "
+                "\"ideal\" cannot describe; use \"auto\" or \"mass-spring\"" if ring_ignored
+                else "ringing"): ring_ignored and sd["chi2_red"] > 2.0})
     converged = not why
     free = np.asarray(out.free) > 0
     sim_samples = np.asarray(out.sim_samples)
@@ -208,15 +359,41 @@ def summary(p: Plan, out: FitOutput) -> dict:
             "measured_impulse_Ns": float(prep.impulse[k]),
             "simulated_contact_duration_s": float(out.sim_duration[k]),
             "matched": bool(out.matched[k]),
+            **per_impact[k],
+            "simulated_ball_rebound_ratio": float(out.sim_restitution[k]),
         })
     nuisance = {}
-    for i, name in enumerate(THETA[1:], 1):
+    for i, name in enumerate(keys[1:], 1):
         nuisance[name] = {"value": float(theta[i]), "std": float(sd["total"][i]),
                           "fitted": bool(free[i])}
     nuisance["drop_height"]["tolerance"] = p.height_tolerance
     nuisance["drop_height"]["config"] = p.config.params.drop_height
     nuisance["first_impact_time"]["value"] += prep.t_ref
     nuisance["modulus_factor"]["why"] = p.modulus_reason
+    law = None
+    if "restitution_slope" in nuisance:
+        law = {"law": "linear", "e_0": e if converged else None,
+               "e_0_std": float(sd["total"][0]) if converged else None,
+               "e_1_s_per_m": nuisance["restitution_slope"]["value"] if converged else None,
+               "e_1_std_s_per_m": nuisance["restitution_slope"]["std"] if converged else None}
+    sensor = {"model": "mass-spring" if p.opts.sensor else "ideal", "why": p.sensor_reason,
+              "ringing": None if ring is None else {
+                  "found": ring.found, "frequency_Hz": ring.frequency, "decay_per_s": ring.decay,
+                  "damping_ratio": ring.damping_ratio if ring.found else None,
+                  "amplitude_N": ring.amplitude, "delta_chi2": ring.delta_chi2}}
+    if p.opts.sensor:
+        for n in ("plate_mass", "sensor_stiffness", "sensor_damping_ratio"):
+            sensor[n] = nuisance.pop(n)
+        sensor["plate_mass"]["prior"] = (f"{PLATE_MASS_GUESS:g} kg ×/÷ {MASS_PRIOR_FACTOR:g}"
+                                         if p.mass_prior else None)
+        m, k = sensor["plate_mass"]["value"], sensor["sensor_stiffness"]["value"]
+        sensor["resonance_Hz"] = math.sqrt(k / m) / (2 * math.pi)
+    bm = prep.baseline_model
+    baseline_model = None if bm is None else {
+        "drift_N_per_s": bm.drift, "drift_std_N_per_s": bm.drift_std,
+        "hum_frequency_Hz": bm.hum_frequency or None,
+        "hum_amplitudes_N": list(bm.hum_amplitudes),
+        "delta_chi2": bm.delta_chi2, "removed": bool(bm.drift or bm.hum_amplitudes)}
     warnings = []
     if free[1] and abs(theta[1] - p.config.params.drop_height) > 0.99 * p.height_tolerance:
         warnings.append("the release height sits at its tolerance bound (fit.height_tolerance): "
@@ -224,6 +401,8 @@ def summary(p: Plan, out: FitOutput) -> dict:
     if 2.0 < sd["chi2_red"] <= p.max_chi2_red:
         warnings.append(f"reduced chi^2 = {sd['chi2_red']:.3g}: the model does not describe the "
                         "record to its noise level; e_n_std is inflated by sqrt(chi^2_red)")
+    if off_law and converged:
+        warnings.append(law_hint)
     if not converged:
         warnings.append("NOT CONVERGED: " + "; ".join(why) + ": no e_n is reported")
     return {
@@ -244,8 +423,11 @@ def summary(p: Plan, out: FitOutput) -> dict:
         "impacts_found": prep.found,
         "impacts": impacts,
         "nuisance": nuisance,
+        "restitution_law": law or {"law": "constant"},
+        "sensor": sensor,
         "noise_sigma_N": prep.sigma,
         "baseline_N": prep.baseline,
+        "baseline_model": baseline_model,
         "sample_rate_Hz": 1.0 / prep.sample_interval,
         "chi2_red": sd["chi2_red"],
         "birge_ratio": sd["birge"],
@@ -263,18 +445,16 @@ def summary(p: Plan, out: FitOutput) -> dict:
 
 def sample_force_curve(p: Plan, out: FitOutput, k: int, points: int = 400):
     """(times in the record clock, force incl. offset) of the fitted model around impact k."""
+    from diffdem.calibrate.drop.fit import params_of_theta
     from diffdem.scenes.drop import sample_force, simulate_drop
 
     theta = np.asarray(out.theta, float)
-    e, h, t1, off, ef = theta
-    params = p.config.params
-    params = params.replace(restitution=e, drop_height=h,
-                            youngs_modulus=params.youngs_modulus * ef,
-                            plate_youngs_modulus=params.plate_youngs_modulus * ef)
-    res = simulate_drop(params, p.opts.setup(p.opts.steps))
+    t1, off = theta[2], theta[3]
+    res = simulate_drop(params_of_theta(theta, p.data(), p.opts), p.opts.setup(p.opts.steps))
     w = float(p.prep.half_width[k])
     centre = float(p.prep.impacts[k].peak_time)
-    t = np.linspace(centre - w, centre + w, points)
+    tail = 0.0 if p.prep.tail is None else float(p.prep.tail[k])
+    t = np.linspace(centre - w, centre + w + tail, points)
     t_sim = t - (p.prep.t_ref + t1) + float(res.impact_time[0])
     return t, np.asarray(sample_force(res, t_sim)) + off
 
