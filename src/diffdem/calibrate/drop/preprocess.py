@@ -148,6 +148,8 @@ def detect_impacts(time, signal, sigma, contact_time) -> list[Impact]:
 MAINS = (50.0, 60.0)
 MAINS_SEARCH = 1.0
 HUM_HARMONICS = 3
+SEARCH_RATE = 5e3  # Hz, sampling of the hum's frequency search
+FREQUENCY_STEP = 0.05  # Hz, its grid
 #: a baseline term (or the ringing) is kept when it lowers chi^2 by more than this
 SIGNIFICANT = 50.0
 
@@ -179,15 +181,35 @@ def fit_baseline(time: np.ndarray, force: np.ndarray, quiet: np.ndarray, sigma: 
     keep_drift = d_chi2["drift"] > SIGNIFICANT
     base = np.hstack([one, ramp]) if keep_drift else one
     rss_b = rss_d if keep_drift else rss0
-    best = (rss_b, 0.0)
+    f_best = 0.0
     if t[-1] - t[0] > 2.0 / min(MAINS):  # at least two cycles to tell hum from drift
+        # the frequency is searched on block means of the quiet samples (a few kHz is plenty
+        # for mains harmonics, and averaging keeps their information), then refined on all of
+        # them by a parabola through three neighbouring frequencies
+        n = max(1, int(t.size / (SEARCH_RATE * (t[-1] - t[0]))))
+        m = t.size // n
+        ts, ys = (a[: m * n].reshape(m, n).mean(axis=1) for a in (t, y))
+        bs = base[: m * n].reshape(m, n, -1).mean(axis=1)
+        best = (math.inf, 0.0)
         for f0 in MAINS:
-            for f in np.arange(f0 - MAINS_SEARCH, f0 + MAINS_SEARCH + 1e-9, 0.05):
-                rss, _ = _rss(np.hstack([base, _hum_columns(t, f, HUM_HARMONICS)]), y)
+            for f in np.arange(f0 - MAINS_SEARCH, f0 + MAINS_SEARCH + 1e-9, FREQUENCY_STEP):
+                rss, _ = _rss(np.hstack([bs, _hum_columns(ts, f, HUM_HARMONICS)]), ys)
                 best = min(best, (rss, float(f)))
-    d_chi2["hum"] = (rss_b - best[0]) / sigma**2
-    keep_hum = best[1] > 0 and d_chi2["hum"] > SIGNIFICANT
-    f_hum = best[1] if keep_hum else 0.0
+        f_best = best[1]
+
+    def rss_at(f):
+        return _rss(np.hstack([base, _hum_columns(t, f, HUM_HARMONICS)]), y)[0]
+
+    rss_h = rss_b
+    if f_best:
+        r = [rss_at(f_best + k * FREQUENCY_STEP) for k in (-1, 0, 1)]
+        curv = r[0] - 2 * r[1] + r[2]
+        if curv > 0:
+            f_best += FREQUENCY_STEP * float(np.clip(0.5 * (r[0] - r[2]) / curv, -1.0, 1.0))
+        rss_h = rss_at(f_best)
+    d_chi2["hum"] = (rss_b - rss_h) / sigma**2
+    keep_hum = f_best > 0 and d_chi2["hum"] > SIGNIFICANT
+    f_hum = f_best if keep_hum else 0.0
     x = np.hstack([base, _hum_columns(t, f_hum, HUM_HARMONICS if keep_hum else 0)])
     rss, coef = _rss(x, y)
     drift = float(coef[1]) if keep_drift else 0.0
