@@ -19,7 +19,7 @@ LAYERS = [
     ("diffdem.forces",),
     ("diffdem.neighbors", "diffdem.integrate"),
     ("diffdem.engine", "diffdem.verification", "diffdem.scenes", "diffdem.config"),
-    ("diffdem.calibrate",),
+    ("diffdem.calibrate", "diffdem.sensitivity"),
     ("diffdem.commands", "diffdem.cli"),
 ]
 
