@@ -38,6 +38,7 @@ import os
 import subprocess
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
@@ -46,7 +47,7 @@ STATE = HERE / "results" / "bowl_speed_state.npz"
 
 
 def _setup(state_npz, list_walls=True, model_kw=None):
-    """The engine at a saved state of the bowl: (params, sim, state, model)."""
+    """The engine at a saved state of the bowl: (params, run, state, model)."""
     import numpy as np
 
     from diffdem import engine
@@ -74,16 +75,16 @@ def _timer(state_npz, steps, list_walls=True, model_kw=None, options=None):
     params, sim, state, model = _setup(state_npz, list_walls, model_kw)
     records = max(1, steps // 100)
     opts = compilation.engine_options() if options is None else options
-    run = jax.jit(lambda s, n: engine.rollout(s, n, params, sim.layout, model, sim.spec,
-                                              records, steps // records, False, False),
+    run = jax.jit(lambda s, n: engine.rollout(replace(sim, state=s, nbrs=n), params, records,
+                                              steps // records, False, False)[0],
                   compiler_options=opts or None)
     jax.block_until_ready(run(state, sim.nbrs))  # compile
 
     def timed():
         t0 = time.perf_counter()
-        s, n, _ = run(state, sim.nbrs)
-        jax.block_until_ready(s.position)
-        if bool(n.overflow):
+        end = run(state, sim.nbrs)
+        jax.block_until_ready(end.state.position)
+        if engine.overflowed(end):
             raise RuntimeError("the lists overflowed during a timed run")
         return time.perf_counter() - t0
 

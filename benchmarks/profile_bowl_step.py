@@ -23,6 +23,7 @@ import shutil
 import sys
 import tempfile
 import time
+from dataclasses import replace
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
@@ -56,10 +57,10 @@ def main(argv=None):
 
     if not STATE.is_file():
         sys.exit(f"{STATE} is missing: run benchmarks/bowl_speed.py first")
-    params, sim, state, model = _setup(STATE)
+    params, sim, state, _ = _setup(STATE)
     records = max(1, args.steps // 100)
-    run = jax.jit(lambda s, n: engine.rollout(s, n, params, sim.layout, model, sim.spec,
-                                              records, args.steps // records, False, False),
+    run = jax.jit(lambda s, n: engine.rollout(replace(sim, state=s, nbrs=n), params, records,
+                                              args.steps // records, False, False)[0],
                   compiler_options=compilation.engine_options() or None)
     jax.block_until_ready(run(state, sim.nbrs))
     t0 = time.perf_counter()
@@ -67,8 +68,7 @@ def main(argv=None):
     plain_s = time.perf_counter() - t0
     logdir = Path(tempfile.mkdtemp())
     jax.profiler.start_trace(str(logdir))
-    s, n, _ = run(state, sim.nbrs)
-    jax.block_until_ready(s.position)
+    jax.block_until_ready(run(state, sim.nbrs).state.position)
     jax.profiler.stop_trace()
     trace = next(logdir.rglob("*.trace.json.gz"))
     events = json.load(gzip.open(trace))["traceEvents"]
@@ -87,8 +87,8 @@ def main(argv=None):
     total = sum(us for _, us in per.values()) / steps
     n_part = len(params.radius)
     doc = {"provenance": provenance(argv if argv is not None else sys.argv), "steps": steps,
-           "particles": n_part, "pair_capacity": sim.spec.pair_capacity,
-           "wall_capacities": list(sim.spec.facet_capacity),
+           "particles": n_part, "pair_capacity": sim.spec.lists.pair_capacity,
+           "wall_capacities": list(sim.spec.lists.facet_capacity),
            "us_per_step_unprofiled": plain_s / steps * 1e6,
            "us_per_step_in_thunks": total, "note": "the trace records a bounded number of "
            "events: calls < steps means the later steps were not recorded (per-step times "
@@ -99,8 +99,8 @@ def main(argv=None):
     lines = ["# Bowl step profile (written by benchmarks/profile_bowl_step.py; do not edit)", "",
              f"`{doc['provenance']['command']}`, {doc['provenance']['utc']}, "
              f"{doc['provenance']['machine']['cpu']}, jax {doc['provenance']['versions']['jax']}",
-             "", f"{n_part} spheres, {sim.spec.pair_capacity} pair slots, wall lists "
-             f"{list(sim.spec.facet_capacity)}; {doc['us_per_step_unprofiled']:.0f} us/step "
+             "", f"{n_part} spheres, {sim.spec.lists.pair_capacity} pair slots, wall lists "
+             f"{list(sim.spec.lists.facet_capacity)}; {doc['us_per_step_unprofiled']:.0f} us/step "
              "without the profiler.", "",
              "| thunk | us/step | calls | shape | HLO ops | most frequent |",
              "|---|---|---|---|---|---|"]

@@ -77,14 +77,14 @@ def bench(n: int, steps: int, grad_steps: int, budget: float, log) -> dict:
     sim = engine.setup(x, params, np.zeros(n, int), [1] * 5, model, velocity=v, domain=domain,
                        skin=0.3 * R)
     out["setup_s"] = time.perf_counter() - t0
-    out["pair_capacity"] = sim.spec.pair_capacity
-    fwd = compilation.jit(engine.rollout, static_argnames=("model", "spec", "n_records",
-                                                           "record_every", "checkpoint"))
+    out["pair_capacity"] = sim.spec.lists.pair_capacity
+    fwd = compilation.jit(engine.rollout, static_argnames=("n_records", "record_every",
+                                                           "checkpoint"))
 
     def run(k, state, nbrs):
-        res = fwd(state, nbrs, params, sim.layout, model, sim.spec, 1, k, checkpoint=False)
-        _block(res)
-        return res
+        end, rec = fwd(replace(sim, state=state, nbrs=nbrs), params, 1, k, checkpoint=False)
+        _block((end, rec))
+        return end.state, end.nbrs, rec
 
     # probe: compile + a short run to extrapolate
     t0 = time.perf_counter()
@@ -109,10 +109,10 @@ def bench(n: int, steps: int, grad_steps: int, budget: float, log) -> dict:
         f"compile {out['compile_s']:.1f} s, {out['rebuilds']} rebuilds)")
     # one list build (cell list + Verlet list), timed alone: the runs above rarely rebuild
     t0 = time.perf_counter()
-    _block(nb._jit_build(sim.spec, s2.position, params.radius, params.walls, 0.0))
+    _block(nb._jit_build(sim.spec.lists, s2.position, params.radius, params.walls, 0.0))
     out["build_compile_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    _block(nb._jit_build(sim.spec, s2.position, params.radius, params.walls, 0.0))
+    _block(nb._jit_build(sim.spec.lists, s2.position, params.radius, params.walls, 0.0))
     out["build_s"] = time.perf_counter() - t0
     log(f"N={n}: one list build {out['build_s']:.3g} s ({out['build_s'] / per_step:.1f} steps)")
     # forward + gradient
@@ -128,9 +128,9 @@ def bench(n: int, steps: int, grad_steps: int, budget: float, log) -> dict:
         p = replace(params, youngs_modulus=params.youngs_modulus.at[0].set(young),
                     restitution=params.restitution.at[0, 0].set(e),
                     friction=params.friction.at[0, 0].set(mu))
-        st, _, _ = engine.rollout(s, nbrs, p, sim.layout, model, sim.spec, recs, seg,
-                                  checkpoint=True)
-        return jnp.mean(st.position[:, 2])
+        end, _ = engine.rollout(replace(sim, state=s, nbrs=nbrs), p, recs, seg,
+                                checkpoint=True)
+        return jnp.mean(end.state.position[:, 2])
 
     g = compilation.jit(jax.value_and_grad(loss, argnums=(0, 1, 2)))
     a = (7.7e8, 0.86, 0.34)

@@ -122,9 +122,9 @@ def _one_step_wall_forces(model_name, x, r):
 
     cfg = load_bowl_config(None, {("walls", "model"): model_name})
     params, wall_material, _, rod_wall = bowl.build(cfg, x, r)
-    sim = engine.setup(x, params, np.zeros(len(x), int), list(wall_material),
+    run = engine.setup(x, params, np.zeros(len(x), int), list(wall_material),
                        Model(dt=1e-7), domain=bowl.domain(cfg, r), overlap_tolerance=0.05)
-    _, _, rec, _ = engine.simulate(sim, params, 1, 1)
+    _, rec = engine.simulate(run, params, 1, 1)
     return rec.wall_force[0], rod_wall
 
 

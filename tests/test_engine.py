@@ -1,5 +1,6 @@
 """Chunked rollouts: chunking and restarts do not change results; gradients vs finite
-differences through a multi-particle collision with list rebuilds."""
+differences through a multi-particle collision with list rebuilds; the pure rollout under a
+fixed spec differentiated and vmapped, with the overflow of one batch member caught."""
 
 from dataclasses import replace
 
@@ -8,8 +9,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from diffdem import engine
+from diffdem import engine, integrate
 from diffdem import neighbors as nb
+from diffdem.errors import SimulationError
 from diffdem.integrate import Model, Params
 from diffdem.materials import Material
 from diffdem.walls import Cylinder, Moving, Plane, SolidCylinder, Translation
@@ -38,14 +40,16 @@ def _scene(n=10, seed=0, walls=None, gap=8e-6, speed=0.3):
 @pytest.mark.slow  # ~15 s; chunking invariance is also covered by the fast overflow test
 def test_chunking_and_restart_do_not_change_the_result():
     sim, params = _chunk_scene()
-    s1, n1, r1, _ = engine.simulate(sim, params, 12, 50, chunk_records=12)
+    end1, r1 = engine.simulate(sim, params, 12, 50, chunk_records=12)
+    s1, n1 = end1.state, end1.nbrs
     saved = {}
 
-    def save(state, nbrs, s):
+    def save(run, rec):
         if len(saved) == 0:
-            saved["state"], saved["nbrs"], saved["sim"] = state, nbrs, s
+            saved["run"] = run
 
-    s2, n2, r2, _ = engine.simulate(sim, params, 12, 50, chunk_records=4, on_chunk=save)
+    end2, r2 = engine.simulate(sim, params, 12, 50, chunk_records=4, on_chunk=save)
+    s2, n2 = end2.state, end2.nbrs
     assert int(n1.builds) > 3
     np.testing.assert_array_equal(np.asarray(s2.position), np.asarray(s1.position))
     # (a chunk that overflowed may have been regrown to another capacity: compare by pair)
@@ -57,9 +61,8 @@ def test_chunking_and_restart_do_not_change_the_result():
     assert springs(s2, n2) == springs(s1, n1)
     np.testing.assert_array_equal(r2.wall_force_mean, r1.wall_force_mean)
     # restart from the state saved after the first chunk (4 records)
-    s3, _, r3, _ = engine.simulate(saved["sim"], params, 8, 50, chunk_records=4,
-                                   state=saved["state"], nbrs=saved["nbrs"])
-    np.testing.assert_array_equal(np.asarray(s3.position), np.asarray(s1.position))
+    end3, r3 = engine.simulate(saved["run"], params, 8, 50, chunk_records=4)
+    np.testing.assert_array_equal(np.asarray(end3.state.position), np.asarray(s1.position))
     np.testing.assert_array_equal(r3.wall_torque, r1.wall_torque[4:])
 
 
@@ -74,11 +77,11 @@ def _chunk_scene():
 def test_changing_traced_parameters_does_not_recompile():
     sim, params = _chunk_scene()
     engine.simulate(sim, params, 4, 50, chunk_records=4)
-    before = engine._chunk._cache_size()
+    before = engine._rollout._cache_size()
     p2 = replace(params, youngs_modulus=params.youngs_modulus * 1.1,
                  friction=params.friction * 0.9, restitution=params.restitution * 0.95)
     engine.simulate(sim, p2, 4, 50, chunk_records=4)
-    assert engine._chunk._cache_size() == before
+    assert engine._rollout._cache_size() == before
 
 
 def test_gradients_through_a_ten_sphere_collision_match_finite_differences():
@@ -95,7 +98,8 @@ def test_gradients_through_a_ten_sphere_collision_match_finite_differences():
                     friction=params.friction.at[0, 0].set(mu_cc),
                     youngs_modulus=params.youngs_modulus.at[0].set(young))
         s0 = replace(sim.state, position=sim.state.position.at[0, 0].add(x0))
-        s, nbrs, rec = engine.rollout(s0, sim.nbrs, p, sim.layout, model, sim.spec, 12, 20)
+        end, rec = engine.rollout(replace(sim, state=s0), p, 12, 20)
+        s, nbrs = end.state, end.nbrs
         summary = jnp.sum(weights * s.velocity) + 1e-3 * jnp.sum(rec.wall_force_mean[:, 0, 2])
         return summary, (nbrs.builds, nbrs.overflow, s.pair_spring)
 
@@ -124,15 +128,17 @@ def test_gradients_through_a_ten_sphere_collision_match_finite_differences():
 
 def test_overflowing_start_lists_are_rebuilt_not_trusted():
     sim, params = _chunk_scene()
-    ref, _, _, _ = engine.simulate(sim, params, 4, 50, chunk_records=4)
-    tight = replace(sim.spec, pair_capacity=1)
+    ref, _ = engine.simulate(sim, params, 4, 50, chunk_records=4)
+    tight = replace(sim.spec.lists, pair_capacity=1)
     nbrs = nb._jit_build(tight, sim.state.position, params.radius, params.walls, 0.0)
     assert nb.did_overflow(nbrs) and int(nbrs.max_pairs) > 1
     start = nb.empty_history(tight, sim.state)
-    s, n2, _, grown = engine.simulate(replace(sim, spec=tight, nbrs=nbrs, state=start), params,
-                                      4, 50, chunk_records=4)
-    assert not nb.did_overflow(n2) and grown.spec.pair_capacity >= int(nbrs.max_pairs)
-    np.testing.assert_allclose(np.asarray(s.position), np.asarray(ref.position), rtol=0, atol=1e-15)
+    grown, _ = engine.simulate(replace(sim, spec=replace(sim.spec, lists=tight), nbrs=nbrs,
+                                       state=start), params, 4, 50, chunk_records=4)
+    s, n2 = grown.state, grown.nbrs
+    assert not nb.did_overflow(n2) and grown.spec.lists.pair_capacity >= int(nbrs.max_pairs)
+    np.testing.assert_allclose(np.asarray(s.position), np.asarray(ref.state.position), rtol=0,
+                               atol=1e-15)
 
 
 def test_listed_analytic_walls_give_the_forces_of_walls_that_see_every_sphere():
@@ -147,12 +153,82 @@ def test_listed_analytic_walls_give_the_forces_of_walls_that_see_every_sphere():
     for listed in (False, True):
         sim = engine.setup(x, params, np.zeros(len(x), int), [1, 1, 1], Model(dt=2e-6),
                            velocity=v, skin=2e-5, list_walls=listed)
-        assert (sim.spec.facet_capacity == (0, 0, 0)) != listed
-        runs.append(engine.simulate(sim, params, 8, 50, chunk_records=8))
-    (s0, n0, r0, _), (s1, n1, r1, _) = runs
+        assert (sim.spec.lists.facet_capacity == (0, 0, 0)) != listed
+        end, rec = engine.simulate(sim, params, 8, 50, chunk_records=8)
+        runs.append((end.state, end.nbrs, rec))
+    (s0, n0, r0), (s1, n1, r1) = runs
     assert int(n1.builds) > 5 and np.abs(r1.wall_force_mean[:, 2]).max() > 1e-3  # rod hit
     assert all(w is not None for w in n1.wall_pairs) and not nb.did_overflow(n1)
     np.testing.assert_allclose(np.asarray(s1.position), np.asarray(s0.position), rtol=0,
                                atol=1e-14)
     np.testing.assert_allclose(r1.wall_force_mean, r0.wall_force_mean, rtol=1e-9,
                                atol=1e-9 * np.abs(r0.wall_force_mean).max())
+
+
+def _bounce(e_cs=0.68):
+    """Sphere A (index 0) falls onto the floor at 0.3 m/s (no gravity); B and C rest above it,
+    apart, just out of list range of A and of each other. The higher A rebounds (the larger
+    e_cs), the sooner both pairs (A, B) and (A, C) enter the lists."""
+    s, dz = 3.6e-3, 6.235e-3
+    x = np.array([[0.0, 0.0, R + 5e-6], [-s, 0.0, R + 5e-6 + dz], [s, 0.0, R + 5e-6 + dz]])
+    v = np.array([[0.0, 0.0, -0.3], [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]])
+    params = Params.of(np.full(3, R), SOFT, [[0.86, e_cs], [e_cs, 0.68]],
+                       [[0.34, 0.28], [0.28, 0.28]], gravity=(0.0, 0.0, 0.0),
+                       walls=(Plane.make(),))
+    # the floor against every sphere (list_walls=False): a smaller program, compiled faster
+    run = engine.setup(x, params, np.zeros(3, int), [1], Model(dt=4e-6), velocity=v,
+                       list_walls=False)
+    return run, params
+
+
+def _with_e_cs(params, e):
+    return replace(params, restitution=params.restitution.at[0, 1].set(e).at[1, 0].set(e))
+
+
+def test_pure_rollout_under_a_fixed_spec_is_differentiable():
+    """d(final kinetic energy)/d(e_cs) through a bounce on the floor, the lists rebuilt inside
+    the differentiated rollout, vs central finite differences and the rebound's e v0."""
+    run, params = _bounce()
+
+    def energy(e):
+        end, rec = engine.rollout(run, _with_e_cs(params, e), 11, 50)
+        ke = integrate.kinetic_energy(end.state, params, end.layout)
+        return ke, (end.nbrs.overflow, end.nbrs.builds, rec.wall_force_mean)
+
+    vg = jax.jit(jax.value_and_grad(energy, has_aux=True))
+    (ke, (overflow, builds, wall)), g = vg(0.8)
+    assert not bool(overflow) and int(builds) >= 2 and float(jnp.min(wall[:, 0, 2])) < 0
+    m = float(integrate.particle_mass(params, run.layout)[0])
+    assert float(ke) == pytest.approx(0.5 * m * (0.8 * 0.3) ** 2, rel=0.02)  # e v0 rebound
+    h = 1e-6
+    fd = (vg(0.8 + h)[0][0] - vg(0.8 - h)[0][0]) / (2 * h)
+    assert float(g) == pytest.approx(float(fd), rel=1e-5)
+    assert float(g) == pytest.approx(m * 0.8 * 0.3**2, rel=0.03)  # d(m (e v0)^2 / 2)/de
+
+
+def test_vmapped_rollout_catches_the_overflow_of_one_member():
+    """Three restitutions in one vmapped rollout whose pair list holds one pair: only the member
+    that rebounds fastest brings two pairs into range. The pure rollout flags that member;
+    advance redoes the whole batch with room, and every member then equals its own run."""
+    run, params = _bounce()
+    tight = replace(run.spec.lists, pair_capacity=1)
+    nbrs, state = nb.rebuild_into(tight, run.nbrs, run.state, params)
+    small = replace(run, spec=replace(run.spec, lists=tight), nbrs=nbrs, state=state)
+    es = (0.4, 0.6, 0.9)
+    batch = engine.stack([_with_e_cs(params, e) for e in es])
+    start = engine.broadcast(small, len(es))
+    # engine._rollout_batched is jit(vmap(rollout)), the function advance runs (one compile)
+    out, _ = engine._rollout_batched(start, batch, 11, 50, False, True)
+    assert np.asarray(out.nbrs.overflow).tolist() == [False, False, True]
+    assert engine.overflowed(out)  # any member
+    with pytest.raises(SimulationError, match="overflow"):
+        engine.advance(start, batch, 11, 50, batched=True, max_redo=0)
+    end, rec, redone = engine.advance(start, batch, 11, 50, batched=True)
+    assert redone == 1 and not engine.overflowed(end) and end.spec.lists.pair_capacity >= 2
+    assert rec.wall_force_mean.shape == (3, 11, 1, 3)
+    for k, e in enumerate(es):
+        ref, ref_rec = engine.simulate(run, _with_e_cs(params, e), 11, 50)
+        np.testing.assert_allclose(np.asarray(end.state.position[k]),
+                                   np.asarray(ref.state.position), rtol=0, atol=1e-15)
+        np.testing.assert_allclose(np.asarray(rec.wall_force_mean[k]), ref_rec.wall_force_mean,
+                                   rtol=1e-12, atol=1e-12)

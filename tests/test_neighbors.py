@@ -124,8 +124,9 @@ def test_history_through_rebuilds_equals_all_pairs_reference():
     x, params = _cup(gravity=(2.0, 0.0, -9.81))
     n = len(x)
     model = Model(dt=4e-6)
-    sim = engine.setup(x, params, np.zeros(n, int), [1, 1], model, skin=1e-9)
-    s_nl, n_nl, rec, _ = engine.simulate(sim, params, 15, 200, chunk_records=5)
+    run = engine.setup(x, params, np.zeros(n, int), [1, 1], model, skin=1e-9)
+    run, rec = engine.simulate(run, params, 15, 200, chunk_records=5)
+    s_nl, n_nl = run.state, run.nbrs
     assert int(n_nl.builds) > 2000  # rebuilt at most steps
     layout = make_layout(np.zeros(n, int), [1, 1])
     s0 = initial_state(x, n_pairs=len(layout.pair_i), n_walls=2)
@@ -153,20 +154,22 @@ def test_overflow_detected_and_recovered_equal_to_ample_capacity():
     model = Model(dt=4e-6)
     ample = engine.setup(x, params, np.zeros(n, int), [1, 1], model, skin=3e-4,
                          capacity_factor=4.0)
-    s_a, n_a, rec_a, _ = engine.simulate(ample, params, 8, 250, chunk_records=8)  # one chunk
+    end_a, rec_a = engine.simulate(ample, params, 8, 250, chunk_records=8)  # one chunk
+    s_a = end_a.state
     small = engine.setup(x, params, np.zeros(n, int), [1, 1], model, skin=3e-4,
                          capacity_factor=1.0)
     # lists exactly full at the start: the settling bed needs more room during the run
-    spec = replace(small.spec, pair_capacity=int(small.nbrs.max_pairs),
+    spec = replace(small.spec.lists, pair_capacity=int(small.nbrs.max_pairs),
                    cell_capacity=int(small.nbrs.max_occupancy))
     nbrs = nb._jit_build(spec, small.state.position, params.radius, params.walls, 0.0)
     assert not nb.did_overflow(nbrs)
-    small = replace(small, spec=spec, nbrs=nbrs, state=nb.empty_history(spec, small.state))
+    small = replace(small, spec=replace(small.spec, lists=spec), nbrs=nbrs,
+                    state=nb.empty_history(spec, small.state))
     seen = []
-    s_s, n_s, rec_s, grown = engine.simulate(small, params, 8, 250, chunk_records=4,
-                                             progress=seen.append)
+    grown, rec_s = engine.simulate(small, params, 8, 250, chunk_records=4, progress=seen.append)
+    s_s, n_s = grown.state, grown.nbrs
     assert seen[-1].redone >= 1 and not nb.did_overflow(n_s)  # detected and redone
-    assert grown.spec.pair_capacity > 4
+    assert grown.spec.lists.pair_capacity > 4
     np.testing.assert_allclose(np.asarray(s_s.position), np.asarray(s_a.position), rtol=0,
                                atol=1e-13)
     np.testing.assert_allclose(rec_s.wall_force, rec_a.wall_force, rtol=1e-11, atol=1e-12)
@@ -175,8 +178,9 @@ def test_overflow_detected_and_recovered_equal_to_ample_capacity():
 def test_capacity_limit_that_cannot_be_met_is_an_input_error():
     x, params = _cup(seed=2)
     sim = engine.setup(x, params, np.zeros(len(x), int), [1, 1], Model(dt=4e-6), skin=3e-4)
-    sim = replace(sim, spec=replace(sim.spec, pair_capacity=3))
-    sim = replace(sim, state=nb.empty_history(sim.spec, sim.state),
+    lists = replace(sim.spec.lists, pair_capacity=3)
+    sim = replace(sim, spec=replace(sim.spec, lists=lists))
+    sim = replace(sim, state=nb.empty_history(lists, sim.state),
                   nbrs=replace(sim.nbrs, pair_i=sim.nbrs.pair_i[:3],
                                pair_j=sim.nbrs.pair_j[:3], overflow=jnp.asarray(True)))
     with pytest.raises(InputError, match="max_pair_capacity"):

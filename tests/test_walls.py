@@ -269,10 +269,10 @@ def _settled_on(walls, gravity, n_steps, dt=2e-6, skin=1e-4, x0=(0.0, 0.0), reco
     g_n = -gravity[2]
     d_eq = (m * g_n / float(hertz_stiffness(e_eq, R))) ** (2 / 3)
     x = np.array([[x0[0], x0[1], R - d_eq]])
-    sim = engine.setup(x, params, mats, [1] * len(walls), Model(dt=dt), skin=skin,
+    run = engine.setup(x, params, mats, [1] * len(walls), Model(dt=dt), skin=skin,
                        velocity=np.array([velocity]))
-    s, nbrs, rec, _ = engine.simulate(sim, params, records, n_steps // records)
-    return s, nbrs, rec, m
+    run, rec = engine.simulate(run, params, records, n_steps // records)
+    return run.state, run.nbrs, rec, m
 
 
 def test_sphere_on_translating_plate_is_carried_by_friction():

@@ -1,11 +1,26 @@
-"""The many-particle engine: neighbour lists inside the time step, and chunked rollouts.
+"""The many-particle engine: a host sizing pass, a pure rollout under a fixed spec, a host driver.
 
-A run is a sequence of jitted chunks, each a ``lax.scan`` over records of ``record_every``
-steps. Between chunks the host checks the neighbour-list overflow flag (a chunk that overflowed
-is redone from its start with larger capacities: never a silently missed contact), reports
-progress and may save the state. The chunking does not change the result: the carried state
-(particles, springs, lists and their reference positions) is the same whether the steps run in
-one scan or many.
+* :func:`setup` (host, once) measures the packing and fixes every capacity (the cell grid and
+  its particles per cell, the pair list, each wall's contact list) in a static, hashable
+  :class:`Spec`, builds the start state and lists and checks them (InputError on bad input).
+  It returns a :class:`Run`: the spec, the layout, and the state and lists a rollout carries.
+  They travel together because the lists' shapes are the spec's capacities.
+* :func:`rollout` (pure) runs ``n_records * record_every`` steps of a Run under its fixed spec,
+  rebuilding the lists inside the scan whenever a particle has moved half the skin, and returns
+  the Run after them and what it recorded (:class:`Recorded`). It can be jitted (compile it
+  with :func:`diffdem.compilation.jit`, as the engine does), differentiated (with
+  ``checkpoint=True`` each record segment is rematerialised in reverse mode), and vmapped over
+  a batch of parameters or start states (:func:`stack`, :func:`broadcast`); the batch axis can
+  be sharded over devices like any leading axis. Nothing raises inside jit: a list that did not
+  fit sets a sticky flag in the Run, which :func:`overflowed` reads on the host for one run or
+  for any member of a batch. A Run that overflowed must not be trusted.
+* :func:`advance` (host) is the rollout jitted (vmapped with ``batched=True``), redone from its
+  start with larger capacities while any member overflowed: a contact is never missed
+  silently. :func:`simulate` runs :func:`advance` chunk after chunk, with progress reports, an
+  on-chunk hook (to save: the Run it is given resumes the run) and the records as NumPy arrays.
+
+Chunking does not change the result: the carried state (particles, springs, lists and their
+reference positions) is the same whether the steps run in one scan or many.
 
 Typical use (a bowl scene assembled from these pieces)::
 
@@ -15,36 +30,49 @@ Typical use (a bowl scene assembled from these pieces)::
              Moving(rod, Rotation.make(omega=20.0, start_time=0.25)))  # rod about the z axis
     # (or facets: Moving(load_stl("rod.stl", scale=1e-3), Rotation.make(...)))
     params = Params.of(radius, (CERAMIC, STEEL), e_table, mu_table, walls=walls)
-    sim = setup(position, params, particle_material, wall_material=[1, 1, 1],
+    run = setup(position, params, particle_material, wall_material=[1, 1, 1],
                 model=Model(dt), domain=((-0.06, -0.06, -0.01), (0.06, 0.06, 0.12)))
-    state, nbrs, rec, sim = simulate(sim, params, n_records=1000, record_every=100,
-                                     chunk_records=50, progress=print)
+    run, rec = simulate(run, params, n_records=1000, record_every=100, chunk_records=50,
+                        progress=print)
     rec.wall_force_mean[:, 2]  # (records, 3) force of the media on the rod
     rec.wall_torque_mean[:, 2]  # (records, 3) its torque about the lab origin
+
+    # differentiable: d(final kinetic energy)/d(restitution table) under run's fixed spec
+    def energy(e):
+        end, _ = rollout(run, replace(params, restitution=e), n_records=10, record_every=20)
+        return kinetic_energy(end.state, params, end.layout), end.nbrs.overflow
+    g, overflow = jax.grad(energy, has_aux=True)(params.restitution)  # trust g if not overflow
+
+    # a batch: three restitution tables in one vmapped run, overflow of any member redone
+    batch = stack([replace(params, restitution=e) for e in tables])
+    runs, recs, redone = advance(broadcast(run, 3), batch, 10, 20, batched=True)
 """
 
 from __future__ import annotations
 
 import time as _time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from diffdem import compilation
+from diffdem import compilation, integrate
 from diffdem import neighbors as nb
 from diffdem.errors import InputError, SimulationError
-from diffdem.integrate import Layout, Model, Params, State, initial_state, make_layout, step
+from diffdem.integrate import Forces, Layout, Model, Params, State, initial_state, make_layout
 
 #: default largest initial overlap accepted, as a fraction of the smaller radius
 OVERLAP_TOLERANCE = 0.01
 
 
-class Record(NamedTuple):
+class Recorded(NamedTuple):
+    """What a rollout records every ``record_every`` steps: one row per record (a leading batch
+    axis before it for a vmapped run)."""
+
     time: jnp.ndarray
-    position: jnp.ndarray
+    position: jnp.ndarray  # (N, 3); (0, 3) with particles=False
     velocity: jnp.ndarray
     spin: jnp.ndarray
     wall_force: jnp.ndarray  # (W, 3) force of the particles on each wall at the record step
@@ -55,59 +83,151 @@ class Record(NamedTuple):
 
 
 @dataclass(frozen=True)
-class Simulation:
-    """Everything static or integer about a run: the model, the layout and the list spec."""
+class Spec:
+    """Everything static about a run (hashable): a rollout compiles once per Spec."""
 
     model: Model
-    layout: Layout
-    spec: nb.NeighborSpec
+    lists: nb.NeighborSpec  # the grid and every list capacity
+
+
+@jax.tree_util.register_dataclass
+@dataclass(frozen=True)
+class Run:
+    """A run at one instant: the carried state and lists and the integer layout (traced) under
+    a static spec. What :func:`setup` returns and :func:`rollout`, :func:`advance` and
+    :func:`simulate` take and give back; saved (as host arrays) it resumes a run."""
+
     state: State
     nbrs: nb.Neighbors
+    layout: Layout  # material of every body; its pairs are replaced by the lists at each step
+    spec: Spec = field(metadata=dict(static=True))
 
 
-def engine_step(state: State, nbrs: nb.Neighbors, params: Params, layout: Layout, model: Model,
-                spec: nb.NeighborSpec):
-    """Update the lists if needed, then one integrate.step on them: (state, nbrs, forces)."""
-    nbrs, state = nb.update(spec, nbrs, state, params)
-    state, f = step(state, params, nb.layout_with(layout, nbrs), model)
-    return state, nbrs, f
+def step(run: Run, params: Params) -> tuple[Run, Forces]:
+    """Update the lists if needed, then one integrate.step on them."""
+    nbrs, state = nb.update(run.spec.lists, run.nbrs, run.state, params)
+    state, f = integrate.step(state, params, nb.layout_with(run.layout, nbrs), run.spec.model)
+    return replace(run, state=state, nbrs=nbrs), f
 
 
-def rollout(state: State, nbrs: nb.Neighbors, params: Params, layout: Layout, model: Model,
-            spec: nb.NeighborSpec, n_records: int, record_every: int = 1,
-            checkpoint: bool = True, particles: bool = True):
-    """``n_records * record_every`` steps in one scan (differentiable; jit with static model,
-    spec, n_records, record_every). Check ``did_overflow(nbrs)`` on the result before trusting
-    it. With ``checkpoint`` each record segment is rematerialised in reverse mode. With
-    ``particles=False`` the records keep the walls' forces only (positions, velocities and
-    spins are (0, 3) per record): a long run then stores kilobytes, not gigabytes."""
+def rollout(run: Run, params: Params, n_records: int, record_every: int = 1,
+            checkpoint: bool = True, particles: bool = True) -> tuple[Run, Recorded]:
+    """``n_records * record_every`` steps in one scan under ``run.spec`` (pure; jit with
+    ``n_records``, ``record_every``, ``checkpoint`` and ``particles`` static). Check
+    :func:`overflowed` on the result before trusting it. With ``checkpoint`` each record
+    segment is rematerialised in reverse mode. With ``particles=False`` the records keep the
+    walls' forces only (positions, velocities and spins are (0, 3) per record): a long run then
+    stores kilobytes, not gigabytes."""
 
     def segment(carry, _):
         def body(c, _):
-            s, n = c
-            s, n, f = engine_step(s, n, params, layout, model, spec)
-            return (s, n), (f.wall_force, f.wall_torque)
+            r, f = step(replace(run, state=c[0], nbrs=c[1]), params)
+            return (r.state, r.nbrs), (f.wall_force, f.wall_torque)
 
         (s, n), (wf, wt) = jax.lax.scan(body, carry, None, length=record_every)
         x, v, w = ((s.position, s.velocity, s.spin) if particles
                    else (jnp.zeros((0, 3)),) * 3)
-        rec = Record(s.time, x, v, w, wf[-1], jnp.mean(wf, 0), wt[-1], jnp.mean(wt, 0),
-                     n.builds)
+        rec = Recorded(s.time, x, v, w, wf[-1], jnp.mean(wf, 0), wt[-1], jnp.mean(wt, 0),
+                       n.builds)
         return (s, n), rec
 
     seg = jax.checkpoint(segment) if checkpoint else segment
-    (state, nbrs), recs = jax.lax.scan(seg, (state, nbrs), None, length=n_records)
-    return state, nbrs, recs
+    (state, nbrs), recs = jax.lax.scan(seg, (run.state, run.nbrs), None, length=n_records)
+    return replace(run, state=state, nbrs=nbrs), recs
 
 
-_chunk = compilation.jit(rollout, static_argnames=("model", "spec", "n_records", "record_every",
-                                                   "checkpoint", "particles"))
+def _rollout_batch(run: Run, params: Params, n_records: int, record_every: int,
+                   checkpoint: bool, particles: bool):
+    """:func:`rollout` vmapped over the leading axis of ``run`` and ``params``."""
+    return jax.vmap(lambda r, p: rollout(r, p, n_records, record_every, checkpoint, particles)
+                    )(run, params)
 
 
-def check_initial(state: State, params: Params, nbrs: nb.Neighbors,
-                  layout: Layout | None = None, tolerance: float = OVERLAP_TOLERANCE):
+_STATIC = ("n_records", "record_every", "checkpoint", "particles")
+_rollout = compilation.jit(rollout, static_argnames=_STATIC)
+_rollout_batched = compilation.jit(_rollout_batch, static_argnames=_STATIC)
+
+
+def overflowed(run: Run) -> bool:
+    """Host check: True if a list of the run (of any member of a batch) did not fit since its
+    lists were sized: its results are not to be trusted."""
+    return nb.did_overflow(run.nbrs)
+
+
+def stack(trees):
+    """One pytree with a leading batch axis from a sequence of pytrees of one structure (Params
+    of different restitutions, Runs from different start states)."""
+    return jax.tree_util.tree_map(lambda *a: jnp.stack(a), *trees)
+
+
+def broadcast(tree, size: int):
+    """``tree`` repeated ``size`` times along a new leading batch axis."""
+    return jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (size,) + jnp.shape(a)), tree)
+
+
+def _map(fun, batched: bool):
+    return jax.vmap(fun) if batched else fun
+
+
+def _resized(run: Run, seen: nb.Neighbors, lists: nb.NeighborSpec, batched: bool) -> Run:
+    """``run``'s lists and springs re-padded to the larger ``lists``, keeping the counters the
+    overflowed attempt ``seen`` (so a further growth starts from them)."""
+
+    def one(state, nbrs, seen):
+        nbrs = replace(nbrs, max_occupancy=seen.max_occupancy, max_pairs=seen.max_pairs,
+                       max_facets=seen.max_facets)
+        nbrs, state = nb.resize(lists, nbrs, state)
+        return state, nbrs
+
+    state, nbrs = _map(one, batched)(run.state, run.nbrs, seen)
+    return Run(state, nbrs, run.layout, replace(run.spec, lists=lists))
+
+
+def _rebuilt(run: Run, params: Params, lists: nb.NeighborSpec, batched: bool) -> Run:
+    """Fresh lists sized ``lists`` at ``run``'s positions, springs carried over."""
+
+    def one(state, nbrs, p):
+        nbrs, state = nb.rebuild_into(lists, nbrs, state, p)
+        return state, nbrs
+
+    state, nbrs = _map(one, batched)(run.state, run.nbrs, params)
+    return Run(state, nbrs, run.layout, replace(run.spec, lists=lists))
+
+
+def advance(run: Run, params: Params, n_records: int, record_every: int = 1, *,
+            batched: bool = False, particles: bool = True, grow_factor: float = 1.5,
+            max_redo: int = 8, max_pair_capacity: int | None = None
+            ) -> tuple[Run, Recorded, int]:
+    """The rollout on the host, trusted: jitted (with ``batched``, vmapped over the leading axis
+    of ``run`` and ``params``), and while the lists of any member overflowed, redone from
+    ``run`` with capacities grown to ``grow_factor`` times the largest counts any member saw (at
+    most ``max_redo`` times, then SimulationError; more than ``max_pair_capacity`` pairs:
+    InputError). Start lists that themselves overflowed are rebuilt first. Returns the Run after
+    the steps (its spec grown if needed), the records (device arrays) and the number of redos."""
+    redone = 0
+    if overflowed(run):  # the start lists are themselves incomplete: rebuild them
+        lists = nb.grow(run.spec.lists, nb.worst(run.nbrs), grow_factor, max_pair_capacity)
+        run = _rebuilt(run, params, lists, batched)
+        redone += 1
+    go = _rollout_batched if batched else _rollout
+    out, rec = go(run, params, n_records, record_every, False, particles)
+    enlarged = 0
+    while overflowed(out):
+        if enlarged == max_redo:
+            raise SimulationError(f"neighbour lists still overflow after {max_redo} "
+                                  "enlargements")
+        lists = nb.grow(run.spec.lists, nb.worst(out.nbrs), grow_factor, max_pair_capacity)
+        run = _resized(run, out.nbrs, lists, batched)
+        redone += 1
+        enlarged += 1
+        out, rec = go(run, params, n_records, record_every, False, particles)
+    return out, rec, redone
+
+
+def check_initial(run: Run, params: Params, tolerance: float = OVERLAP_TOLERANCE):
     """Raise InputError (one line) for non-finite positions/velocities or initial overlaps
     (sphere-sphere or sphere-wall) deeper than ``tolerance`` times the smaller radius."""
+    state, nbrs = run.state, run.nbrs
     x = np.asarray(state.position)
     for name, arr in (("position", x), ("velocity", np.asarray(state.velocity))):
         bad = ~np.all(np.isfinite(arr), axis=1)
@@ -144,27 +264,31 @@ def check_initial(state: State, params: Params, nbrs: nb.Neighbors,
 def setup(position, params: Params, particle_material, wall_material, model: Model,
           velocity=None, spin=None, skin: float | None = None, capacity_factor: float = 1.5,
           domain=None, overlap_tolerance: float = OVERLAP_TOLERANCE,
-          list_walls: bool = True, time: float = 0.0) -> Simulation:
-    """Allocate lists (host), build the initial state and check it (InputError on bad input).
-    ``list_walls``: see :func:`diffdem.neighbors.allocate`; ``time``: the time of the start
-    state (moving walls stand where they are then)."""
+          list_walls: bool = True, time: float = 0.0) -> Run:
+    """The host sizing pass: allocate the lists (every capacity fixed in the Run's spec), build
+    the initial state and check it (InputError on bad input). ``list_walls``: see
+    :func:`diffdem.neighbors.allocate`; ``time``: the time of the start state (moving walls
+    stand where they are then)."""
     x = np.asarray(position, dtype=float)
     if x.ndim != 2 or x.shape[1] != 3:
         raise InputError(f"positions must be an (N, 3) array, got shape {x.shape}")
     if len(params.walls) != len(np.atleast_1d(wall_material)) and len(params.walls):
         raise InputError(f"{len(params.walls)} walls but {len(wall_material)} wall materials")
-    spec, nbrs = nb.allocate(x, params.radius, params.walls, time, skin, capacity_factor, domain,
-                             list_walls)
-    state = initial_state(x, velocity, spin, n_pairs=spec.pair_capacity,
+    lists, nbrs = nb.allocate(x, params.radius, params.walls, time, skin, capacity_factor,
+                              domain, list_walls)
+    state = initial_state(x, velocity, spin, n_pairs=lists.pair_capacity,
                           n_walls=len(params.walls))
     state = replace(state, time=jnp.asarray(float(time)))
-    state = nb.empty_history(spec, state)
+    state = nb.empty_history(lists, state)
     layout = make_layout(particle_material, wall_material, pairs=(np.zeros(0, np.int32),) * 2)
-    check_initial(state, params, nbrs, layout, overlap_tolerance)
-    return Simulation(model, layout, spec, state, nbrs)
+    run = Run(state, nbrs, layout, Spec(model, lists))
+    check_initial(run, params, overlap_tolerance)
+    return run
 
 
 class Progress(NamedTuple):
+    """What :func:`simulate` reports after each chunk."""
+
     chunk: int
     steps_done: int
     steps_total: int
@@ -174,57 +298,37 @@ class Progress(NamedTuple):
     rebuilds: int
 
 
-def simulate(sim: Simulation, params: Params, n_records: int, record_every: int = 1,
+def simulate(run: Run, params: Params, n_records: int, record_every: int = 1,
              chunk_records: int | None = None, progress=None, on_chunk=None,
              grow_factor: float = 1.5, max_redo: int = 8, max_pair_capacity: int | None = None,
-             state: State | None = None, nbrs: nb.Neighbors | None = None,
-             particles: bool = True):
-    """Run ``n_records * record_every`` steps in chunks of ``chunk_records`` records.
+             particles: bool = True, batched: bool = False) -> tuple[Run, Recorded]:
+    """Run ``n_records * record_every`` steps in chunks of ``chunk_records`` records, each an
+    :func:`advance` (overflow: grown and redone, see there).
 
-    After each chunk: overflow -> grow capacities and redo the chunk from its start (at most
-    ``max_redo`` times, then SimulationError); ``progress(Progress)`` and
-    ``on_chunk(state, nbrs, sim)`` (e.g. to save) are called if given. Returns
-    (state, nbrs, records as numpy arrays, the possibly grown Simulation).
+    After each chunk ``progress(Progress)`` and ``on_chunk(run, records)`` (the Run after the
+    chunk, e.g. to save: ``simulate`` on it continues the run; the chunk's records as NumPy)
+    are called if given. Returns the Run at the end (its spec grown if a list outgrew it) and
+    all records as NumPy arrays (with ``batched``, the batch axis first).
     """
-    state = sim.state if state is None else state
-    nbrs = sim.nbrs if nbrs is None else nbrs
     chunk_records = n_records if chunk_records is None else max(1, min(chunk_records, n_records))
-    spec = sim.spec
-    if nbrs.pair_i.shape[0] != spec.pair_capacity:
-        raise ValueError(f"the lists ({nbrs.pair_i.shape[0]} pairs) do not belong to this "
-                         f"Simulation's spec ({spec.pair_capacity}); pass the Simulation that "
-                         "on_chunk received with them")
-    out, done, t0, redone = [], 0, _time.perf_counter(), 0
-    k = 0
+    out, done, t0, redone, k = [], 0, _time.perf_counter(), 0, 0
     while done < n_records:
         m = min(chunk_records, n_records - done)
-        if nb.did_overflow(nbrs):  # the start lists are themselves incomplete: rebuild them
-            spec = nb.grow(spec, nbrs, grow_factor, max_pair_capacity)
-            nbrs, state = nb.rebuild_into(spec, nbrs, state, params)
-            redone += 1
-        for attempt in range(max_redo + 1):
-            s1, n1, rec = _chunk(state, nbrs, params, sim.layout, sim.model, spec, m,
-                                 record_every, False, particles)
-            if not nb.did_overflow(n1):
-                break
-            if attempt == max_redo:
-                raise SimulationError(f"neighbour lists still overflow after {max_redo} "
-                                      "enlargements")
-            spec = nb.grow(spec, n1, grow_factor, max_pair_capacity)
-            nbrs, state = nb.resize(spec, replace(nbrs, max_occupancy=n1.max_occupancy,
-                                                  max_pairs=n1.max_pairs,
-                                                  max_facets=n1.max_facets), state)
-            redone += 1
-        state, nbrs = s1, n1
-        out.append(jax.tree_util.tree_map(np.asarray, rec))
+        run, rec, r = advance(run, params, m, record_every, batched=batched, particles=particles,
+                              grow_factor=grow_factor, max_redo=max_redo,
+                              max_pair_capacity=max_pair_capacity)
+        rec = jax.tree_util.tree_map(np.asarray, rec)
+        out.append(rec)
+        redone += r
         done += m
         k += 1
-        sim = replace(sim, spec=spec)
         if progress is not None:
             progress(Progress(k, done * record_every, n_records * record_every,
-                              float(state.time), _time.perf_counter() - t0, redone,
-                              int(nbrs.builds)))
+                              float(np.max(run.state.time)), _time.perf_counter() - t0, redone,
+                              int(np.max(run.nbrs.builds))))
         if on_chunk is not None:
-            on_chunk(state, nbrs, sim)
-    recs = Record(*(np.concatenate([getattr(r, f) for r in out]) for f in Record._fields))
-    return state, nbrs, recs, sim
+            on_chunk(run, rec)
+    axis = 1 if batched else 0
+    recs = Recorded(*(np.concatenate([getattr(r, f) for r in out], axis=axis)
+                      for f in Recorded._fields))
+    return run, recs

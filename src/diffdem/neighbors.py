@@ -16,7 +16,8 @@ overflow flag on the host), with the bookkeeping DEM needs on top:
   have triangle 0.
 * A list that does not fit sets ``Neighbors.overflow`` (sticky): the results of that chunk are
   wrong and the host must redo it with :func:`grow` and :func:`resize` (``diffdem.engine`` does
-  this); nothing is ever dropped silently.
+  this, for a vmapped batch too: :func:`worst` gives the largest counts of any member); nothing
+  is ever dropped silently.
 
 How the cell list is built (LIGGGHTS/LAMMPS bin particles into a linked list of bins; a linked
 list is sequential, so here, as on GPUs): particles are sorted by cell id, each cell is a slice
@@ -312,8 +313,21 @@ def update(spec: NeighborSpec, nbrs: Neighbors, state, params):
 
 
 def did_overflow(nbrs: Neighbors) -> bool:
-    """Host check: True if some list did not fit since allocation (results untrustworthy)."""
-    return bool(nbrs.overflow)
+    """Host check: True if some list did not fit since allocation (results untrustworthy); for
+    a batch of lists (any leading axes), if a list of any member did not."""
+    return bool(np.any(np.asarray(nbrs.overflow)))
+
+
+def worst(nbrs: Neighbors) -> Neighbors:
+    """The counters of a batch of lists (any leading axes) reduced to the largest of any member:
+    what :func:`grow` needs to size lists that fit them all (one member: the same values)."""
+
+    def most(a):
+        return np.max(np.asarray(a))
+
+    return replace(nbrs, overflow=np.any(np.asarray(nbrs.overflow)),
+                   max_occupancy=most(nbrs.max_occupancy), max_pairs=most(nbrs.max_pairs),
+                   max_facets=tuple(most(m) for m in nbrs.max_facets))
 
 
 def layout_with(layout, nbrs: Neighbors):

@@ -23,6 +23,8 @@ OVERRIDES = {"stiffness_scale": ("run", "stiffness_scale"), "revolutions": ("run
              "walls": ("walls", "model")}
 #: simulated seconds per chunk: progress, overflow check and a resumable save after each
 CHUNK_SECONDS = 0.005
+#: what a resume file holds (a file of another layout is ignored, as one of another scene)
+RESUME_FORMAT = 2
 
 
 def add_arguments(p):
@@ -81,60 +83,61 @@ def run_scene(cfg, *, progress=None, resume_file: Path | None = None, stop_after
     bowl.check_geometry(cfg, x, r)
     dt, steps_per_contact = bowl.time_step(cfg, r)
     params, wall_material, omega, rod_wall = bowl.build(cfg, x, r)
-    run = cfg["run"]
-    t_end = run["settle_time"] + run["revolutions"] * 2 * math.pi / omega
-    record_every = max(1, round(run["record_interval"] / dt))
+    timing = cfg["run"]
+    t_end = timing["settle_time"] + timing["revolutions"] * 2 * math.pi / omega
+    record_every = max(1, round(timing["record_interval"] / dt))
     n_records = math.ceil(t_end / (dt * record_every))
     chunk = max(1, round(CHUNK_SECONDS / (dt * record_every)))
     model = Model(dt=dt, tension=cfg["contact"]["tension"])
-    sim = engine.setup(x, params, np.zeros(len(x), int), list(wall_material), model,
+    run = engine.setup(x, params, np.zeros(len(x), int), list(wall_material), model,
                        domain=bowl.domain(cfg, r))
     fingerprint = _fingerprint(cfg, x, r)
-    done, parts, state, nbrs = 0, [], None, None
-    tunnelled = set()
+    done, parts, tunnelled = 0, [], set()
     enlarged = 0  # list enlargements (each redoes a chunk and compiles the step again)
     saved = None if resume_file is None else load_checkpoint(resume_file)
-    if saved is not None and saved.get("fingerprint") == fingerprint:
-        sim = saved["sim"]
-        state = jax.tree_util.tree_map(jax.numpy.asarray, saved["state"])
-        nbrs = jax.tree_util.tree_map(jax.numpy.asarray, saved["nbrs"])
+    if (saved is not None and saved.get("fingerprint") == fingerprint
+            and saved.get("format") == RESUME_FORMAT):
+        run = jax.tree_util.tree_map(jax.numpy.asarray, saved["run"])
         done, parts, tunnelled = saved["done"], saved["parts"], set(saved["tunnelled"])
-        enlarged = saved.get("enlarged", 0)
-    t0 = time.perf_counter()
-    chunks = 0
-    while done < n_records:
-        m = min(chunk, n_records - done)
-        before = np.asarray((state if state is not None else sim.state).position)
-        caps = _capacities(sim.spec)
-        state, nbrs, rec, sim = engine.simulate(sim, params, m, record_every, state=state,
-                                                nbrs=nbrs, particles=particles)
-        enlarged += _capacities(sim.spec) != caps
-        after = np.asarray(state.position)
-        tunnelled |= set(bowl.escaped_through_wall(cfg, before, after).tolist())
+        enlarged = saved["enlarged"]
+    start = {"done": done, "position": np.asarray(run.state.position),
+             "caps": _capacities(run.spec.lists), "chunks": 0}
+
+    def on_chunk(now, rec):  # census, resume file, the interruption a test asks for
+        nonlocal done, enlarged
+        after = np.asarray(now.state.position)
+        tunnelled.update(bowl.escaped_through_wall(cfg, start["position"], after).tolist())
         parts.append(rec)
-        done += m
-        chunks += 1
-        if progress is not None:
-            progress(engine.Progress(chunks, done * record_every, n_records * record_every,
-                                     float(state.time), time.perf_counter() - t0, enlarged,
-                                     int(nbrs.builds)))
+        done += len(rec.time)
+        caps = _capacities(now.spec.lists)
+        enlarged += caps != start["caps"]
+        start.update(position=after, caps=caps, chunks=start["chunks"] + 1)
         if resume_file is not None:
-            save_checkpoint(resume_file, {"fingerprint": fingerprint, "sim": sim, "done": done,
-                                          "parts": parts, "tunnelled": sorted(tunnelled),
-                                          "enlarged": enlarged,
-                                          "state": jax.tree_util.tree_map(np.asarray, state),
-                                          "nbrs": jax.tree_util.tree_map(np.asarray, nbrs)})
-        if stop_after is not None and chunks >= stop_after and done < n_records:
+            save_checkpoint(resume_file, {"format": RESUME_FORMAT, "fingerprint": fingerprint,
+                                          "run": jax.tree_util.tree_map(np.asarray, now),
+                                          "done": done, "parts": parts,
+                                          "tunnelled": sorted(tunnelled), "enlarged": enlarged})
+        if stop_after is not None and start["chunks"] >= stop_after and done < n_records:
             raise KeyboardInterrupt
-    recs = engine.Record(*(np.concatenate([getattr(p, f) for p in parts])
-                           for f in engine.Record._fields))
+
+    def report(p):  # the whole run's steps, not only those since a resume
+        progress(p._replace(steps_done=p.steps_done + start["done"] * record_every,
+                            steps_total=n_records * record_every))
+
+    if done < n_records:
+        run, _ = engine.simulate(run, params, n_records - done, record_every,
+                                 chunk_records=chunk, on_chunk=on_chunk, particles=particles,
+                                 progress=None if progress is None else report)
+    recs = engine.Recorded(*(np.concatenate([getattr(p, f) for p in parts])
+                             for f in engine.Recorded._fields))
+    state = run.state
     if not np.all(np.isfinite(recs.wall_force_mean)):
         raise SimulationError("the force on the walls became non-finite (unstable time step?)")
     return {"records": recs, "state": state, "x": x, "r": r, "dt": dt, "omega": omega,
             "steps": n_records * record_every, "record_every": record_every,
             "steps_per_contact": steps_per_contact, "tunnelled": sorted(tunnelled),
             "wall_material": wall_material, "rod_wall": rod_wall, "list_enlargements": enlarged,
-            "list_builds": int(nbrs.builds)}
+            "list_builds": int(run.nbrs.builds)}
 
 
 def _capacities(spec) -> tuple:
