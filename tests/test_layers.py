@@ -9,7 +9,7 @@ SRC = Path(__file__).parents[1] / "src"
 #: layers from the bottom; a module belongs to the first prefix that matches its name
 LAYERS = [
     ("diffdem.errors", "diffdem.provenance", "diffdem.compilation", "diffdem.schema",
-     "diffdem.frozen", "diffdem.calibrate.lm"),
+     "diffdem.frozen", "diffdem.sweep", "diffdem.calibrate.lm"),
     ("diffdem.materials", "diffdem.restitution", "diffdem.scales", "diffdem.contact",
      "diffdem.statistics",
      "diffdem.records", "diffdem.io", "diffdem.calibrate.least_squares",
