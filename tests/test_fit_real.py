@@ -25,14 +25,16 @@ SENSOR_GIVEN = {"model": "mass-spring", "plate_mass": 0.02, "stiffness": K_S,
                 "damping_ratio": 0.03}
 
 
-def _fit(syn: SyntheticDrop, seed: int, sensor=None, law="constant", steps=2000):
+def _fit(syn: SyntheticDrop, seed: int, sensor=None, law="constant", steps=2000,
+         defaults=False):
     t, f, truth = make_record(syn, seed=seed)
     doc = {"test": {"impacts": 3}, "contact": {"restitution_law": law}}
     if sensor is not None:
         doc["sensor"] = sensor
     cfg = parse_drop_config(doc, "<test>")
     p = plan_record(cfg, Record(t, f, f"seed {seed}"), cfg.setup, 0.6, 1e-3)
-    p = replace(p, opts=replace(p.opts, steps=steps, feature_steps=500))
+    if not defaults:  # a coarser grid than the command's, for speed
+        p = replace(p, opts=replace(p.opts, steps=steps, feature_steps=500))
     (out,), _ = run_plans([p])
     return summary(p, out), truth
 
@@ -43,7 +45,7 @@ def ringing_record():
 
 
 def test_with_the_sensor_given_e_n_is_within_0_005_and_2_sigma(ringing_record):
-    r, truth = _fit(ringing_record, 11, SENSOR_GIVEN)
+    r, truth = _fit(ringing_record, 11, SENSOR_GIVEN, defaults=True)  # what the command does
     assert r["converged"] and r["sensor"]["model"] == "mass-spring"
     assert abs(r["e_n"] - 0.68) < 0.005
     assert abs(r["e_n"] - 0.68) < 2 * r["e_n_std"]

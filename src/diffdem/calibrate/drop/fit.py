@@ -343,10 +343,60 @@ def _free(d: FitData, opts: FitOptions):
     return jnp.concatenate(parts)
 
 
+#: shifts of the matched filter per pass (a coarse pass over the window, a fine one around it)
+MATCH_SHIFTS = 161
+
+
+def _matched_centroids(d: FitData, opts: FitOptions, e0):
+    """Pulse centroids (record clock) from onsets found by a matched filter, for sensor fits.
+
+    Under a ringing sensor the measured centroid is taken over the whole ringing, where the
+    noise of the long tail scatters it by microseconds; the flight times the feature stage reads
+    from it are then off by enough to put a later simulated pulse a whole ringing period (25 µs
+    at 40 kHz) from its measured one, a false minimum of the sample stage. Instead each window
+    is matched against the simulated sensor pulse of its impact (at e0, the nominal height):
+    the onset that maximises the normalised correlation, first over the window, then around
+    the best coarse shift, locates each pulse to a small fraction of a sample; onset plus the
+    simulated pulse's centroid replaces the measured centroid.
+    """
+    res = simulate_drop(_sim_params(d, e0, d.params.drop_height, 1.0),
+                        opts.setup(opts.feature_steps))
+    cen, _ = _pulse_features(res)
+    K = d.times.shape[0]
+    dt = d.times[0, 1] - d.times[0, 0]
+
+    def onset(k):
+        meas = (d.values[k] - d.baseline) * d.mask[k]
+        peak = d.times[k, jnp.argmax(meas - 1e30 * (1.0 - d.mask[k]))]
+        to_peak = res.grid_time[k, jnp.argmax(res.force[k])]
+
+        def score(s):  # positive correlation of the simulated pulse k put at onset s, squared
+            pulse = sample_force(res, d.times[k] - s + res.impact_time[k]) * d.mask[k]
+            c = jnp.dot(meas, pulse)
+            return c * jnp.abs(c) / jnp.maximum(jnp.dot(pulse, pulse), 1e-300)
+
+        def best(centre, half):
+            shifts = centre + jnp.linspace(-half, half, MATCH_SHIFTS)
+            return shifts[jnp.argmax(jax.vmap(score)(shifts))]
+
+        half = d.half_width[k]
+        coarse = best(peak - to_peak, half)
+        return best(coarse, 4.0 * half / (MATCH_SHIFTS - 1))
+
+    onsets = jnp.stack([onset(k) for k in range(K)])
+    return onsets + cen, jnp.full((K,), 0.1) * dt
+
+
 def fit_core(d: FitData, opts: FitOptions) -> FitOutput:
     """Fit one record. Pure and jittable with ``opts`` static; vmap over ``d`` batches."""
     lo = _e_min(opts)
     setup = opts.setup(opts.steps)
+    if opts.sensor:  # pulse timings from a matched filter (see _matched_centroids)
+        v0_ = jnp.sqrt(2.0 * d.params.gravity * d.params.drop_height)
+        e0 = (d.params.gravity * (d.centroid[1] - d.centroid[0]) / (2.0 * v0_)
+              if d.centroid.shape[0] > 1 else d.start)
+        cen, cen_s = _matched_centroids(d, opts, jnp.clip(e0, lo + 1e-3, 1.0 - 1e-3))
+        d = d._replace(centroid=cen, centroid_sigma=cen_s)
 
     # stage 1: features, from the requested start
     z_e0 = _z_of_e(jnp.clip(d.start, lo + 1e-6, 1.0 - 1e-6), lo)
