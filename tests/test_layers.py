@@ -18,7 +18,7 @@ LAYERS = [
     ("diffdem.mesh",),
     ("diffdem.forces",),
     ("diffdem.neighbors", "diffdem.integrate"),
-    ("diffdem.engine", "diffdem.verification", "diffdem.scenes", "diffdem.config"),
+    ("diffdem.engine", "diffdem.health", "diffdem.verification", "diffdem.scenes", "diffdem.config"),
     ("diffdem.calibrate", "diffdem.sensitivity"),
     ("diffdem.commands", "diffdem.cli"),
 ]

@@ -1,0 +1,131 @@
+"""The health of a run: what tells a state a method has failed on from one to trust.
+
+A DEM integrator fails in a few known ways, and none of them may pass silently:
+
+* **time step above the critical one**: the explicit step blows up. A contact taken in one or
+  two steps throws the sphere off with more energy than it came in with (at dt = t_c a 1 m/s
+  impact leaves at 9 m/s); later the state turns non-finite;
+* **contacts too soft for the speeds** (or a time step too long to see a contact begin):
+  spheres overlap by a large fraction of their radius, and may pass through a wall
+  ("tunnelling") or through each other;
+* **a list too small**: caught by the engine itself (a sticky overflow flag, the chunk redone).
+
+:func:`health` measures a Run on the host (finite state, the largest overlap as a fraction
+of the smaller radius and where it is, the kinetic and the mechanical energy, the largest
+speed); :func:`check` raises a SimulationError (exit 3 from the command line) naming what
+failed, the time and the likely cause. Given the health of an earlier state (``reference``),
+it also refuses energy the run cannot have: with only static walls the mechanical energy
+(kinetic plus gravitational) cannot grow beyond the elastic energy a start state can hold
+(ENERGY_SLACK of it); with moving walls, no sphere may move faster than SPEED_FACTOR times the
+fastest of its start speed, the wall speed the caller states and the free fall across the
+packing. Mesh walls are not measured (their contacts live in the lists; the analytic walls and
+the sphere pairs are).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax.numpy as jnp
+import numpy as np
+
+from diffdem.errors import SimulationError
+from diffdem.walls import Moving
+
+#: the default largest overlap accepted, as a fraction of the smaller radius: Hertz contacts of
+#: stiff media overlap ~1e-3 r; at 5 % the contact law is far outside its range of validity
+MAX_OVERLAP = 0.05
+
+
+#: energy growth accepted without moving walls (relative to the reference's mechanical energy)
+ENERGY_SLACK = 0.05
+#: speed accepted with moving walls, in units of the run's own speed scale
+SPEED_FACTOR = 10.0
+
+
+class Health(NamedTuple):
+    time: float
+    finite: bool
+    max_overlap: float  # largest overlap / smaller radius (0: none)
+    where: str  # "pair (i, j)" or "wall k, sphere i"
+    kinetic_energy: float  # J, translational
+    mechanical_energy: float  # J, kinetic plus gravitational (zero at the lab origin)
+    max_speed: float  # m/s
+    extent: float  # m, the largest extent of the packing
+
+
+def health(run, params) -> Health:
+    """Measure a Run (host side)."""
+    s = run.state
+    x, v = np.asarray(s.position), np.asarray(s.velocity)
+    r = np.asarray(params.radius, float) * np.ones(len(x))
+    finite = bool(np.all(np.isfinite(x)) and np.all(np.isfinite(v))
+                  and np.all(np.isfinite(np.asarray(s.spin))))
+    worst, where = 0.0, "none"
+    if finite:
+        i, j = np.asarray(run.nbrs.pair_i), np.asarray(run.nbrs.pair_j)
+        real = i != j
+        if real.any():
+            i, j = i[real], j[real]
+            gap = np.linalg.norm(x[i] - x[j], axis=1) - r[i] - r[j]
+            frac = -gap / np.minimum(r[i], r[j])
+            k = int(np.argmax(frac))
+            if frac[k] > worst:
+                worst, where = float(frac[k]), f"pair ({int(i[k])}, {int(j[k])})"
+        t = jnp.asarray(s.time)
+        for w, wall in enumerate(params.walls):
+            if getattr(wall, "is_mesh", False):
+                continue
+            delta = np.asarray(wall.contact(jnp.asarray(x), jnp.asarray(r), t).delta)
+            frac = delta / r
+            k = int(np.argmax(frac))
+            if frac[k] > worst:
+                worst, where = float(frac[k]), f"wall {w}, sphere {k}"
+    if not finite:
+        nan = float("nan")
+        return Health(float(np.asarray(s.time)), False, worst, where, nan, nan, nan, nan)
+    mass = np.asarray(params.density)[np.asarray(run.layout.particle_material)] * (
+        4.0 / 3.0 * np.pi * r**3)
+    ke = float(0.5 * np.sum(mass * np.sum(v**2, axis=1)))
+    pe = float(-np.sum(mass * (x @ np.asarray(params.gravity, float))))
+    speed = float(np.max(np.linalg.norm(v, axis=1))) if len(v) else 0.0
+    extent = float(np.max(np.ptp(x, axis=0)) + 2 * np.max(r)) if len(x) else 0.0
+    return Health(float(np.asarray(s.time)), True, worst, where, ke, ke + pe, speed, extent)
+
+
+def check(run, params, max_overlap: float = MAX_OVERLAP, reference: Health | None = None,
+          wall_speed: float = 0.0) -> Health:
+    """:func:`health`, raising SimulationError when the run cannot be trusted (``reference``:
+    the health of an earlier state of the same run; ``wall_speed``: the fastest wall surface,
+    m/s)."""
+    h = health(run, params)
+    dt = run.spec.model.dt
+    if not h.finite:
+        raise SimulationError(f"the state became non-finite by t = {h.time:.6g} s: the time "
+                              f"step dt = {dt:.4g} s is above the critical one (unstable); "
+                              "choose a smaller dt (a tenth of the contact time or less)")
+    if h.max_overlap > max_overlap:
+        raise SimulationError(f"an overlap of {100 * h.max_overlap:.3g} % of a radius "
+                              f"({h.where}) at t = {h.time:.6g} s exceeds "
+                              f"{100 * max_overlap:.3g} %: the contacts are too soft for "
+                              f"these speeds, or dt = {dt:.4g} s too long to resolve them "
+                              "(spheres may pass through walls or each other)")
+    if reference is not None and reference.finite:
+        blow_up = (f"dt = {dt:.4g} s is above the critical time step (a contact taken in a "
+                   "step or two throws the spheres off): choose a tenth of the contact time "
+                   "or less")
+        moving = any(isinstance(w, Moving) for w in params.walls)
+        if not moving:
+            allowed = reference.mechanical_energy + ENERGY_SLACK * max(
+                abs(reference.mechanical_energy), reference.kinetic_energy, 1e-300)
+            if h.mechanical_energy > allowed:
+                raise SimulationError(f"the energy grew from {reference.mechanical_energy:.4g} J "
+                                      f"to {h.mechanical_energy:.4g} J by t = {h.time:.6g} s with "
+                                      f"no moving wall to supply it: {blow_up}")
+        g = float(np.linalg.norm(np.asarray(params.gravity, float)))
+        scale = max(reference.max_speed, wall_speed, np.sqrt(2 * g * reference.extent))
+        if scale > 0 and h.max_speed > SPEED_FACTOR * scale:
+            raise SimulationError(f"a sphere moves at {h.max_speed:.4g} m/s at t = {h.time:.6g} s,"
+                                  f" more than {SPEED_FACTOR:g} x the run's speed scale "
+                                  f"({scale:.3g} m/s): {blow_up}")
+    return h

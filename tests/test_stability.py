@@ -1,0 +1,76 @@
+"""Where methods fail, and that each failure is reported, not silent (diffdem.health)."""
+
+import numpy as np
+import pytest
+
+from diffdem import engine, health
+from diffdem.errors import SimulationError
+from diffdem.integrate import Model, Params
+from diffdem.materials import CERAMIC, STEEL, Material
+from diffdem.walls import Plane
+
+R = 3e-3
+
+
+def _drop(dt, speed=1.0, materials=(CERAMIC, STEEL), steps=400, start=False):
+    """One sphere 0.2 mm above a plane, moving down at ``speed``; ``steps`` steps of ``dt``."""
+    params = Params.of([R], materials, [[0.68, 0.68], [0.68, 0.68]], [[0.3, 0.3], [0.3, 0.3]],
+                       walls=(Plane.make(),))
+    run = engine.setup(np.array([[0.0, 0.0, R + 2e-4]]), params, [0], [1], Model(dt=dt),
+                       velocity=np.array([[0.0, 0.0, -speed]]))
+    end, _ = engine.simulate(run, params, steps, 1, chunk_records=steps)
+    return (end, params, health.health(run, params)) if start else (end, params)
+
+
+def _contact_time(speed=1.0):
+    from diffdem.contact import hertz_stiffness
+    from diffdem.materials import effective_modulus, sphere_mass
+    from diffdem.scales import hertz_impact
+
+    m = sphere_mass(R, CERAMIC.density)
+    kn = hertz_stiffness(effective_modulus(CERAMIC.youngs_modulus, CERAMIC.poisson_ratio,
+                                           STEEL.youngs_modulus, STEEL.poisson_ratio), R)
+    return float(hertz_impact(m, kn, speed).duration)
+
+
+def test_a_resolved_contact_passes_the_check():
+    tc = _contact_time()
+    end, params = _drop(tc / 50, steps=int(3e-4 / (tc / 50)))  # through the whole contact
+    h = health.check(end, params)
+    assert h.finite and h.max_overlap < 0.01
+
+
+@pytest.mark.parametrize("steps_per_contact", [1.0, 0.33, 0.1])
+def test_a_time_step_above_the_critical_one_is_reported(steps_per_contact):
+    """dt >= t_c: the contact is taken in a step or two and throws the sphere off faster than
+    it came (9 m/s from 1 m/s at dt = t_c): the energy check sees it."""
+    tc = _contact_time()
+    end, params, start = _drop(tc / steps_per_contact, steps=200, start=True)
+    with pytest.raises(SimulationError, match="above the critical time step"):
+        health.check(end, params, reference=start)
+
+
+def test_a_resolved_bounce_passes_the_energy_check():
+    tc = _contact_time()
+    end, params, start = _drop(tc / 50, steps=int(3e-4 / (tc / 50)), start=True)
+    h = health.check(end, params, reference=start)
+    assert h.mechanical_energy < start.mechanical_energy  # damping took some
+
+
+def test_contacts_too_soft_for_the_speed_are_reported():
+    soft = (Material(2e4, 0.3, CERAMIC.density, name="jelly"), STEEL)
+    end, params = _drop(2e-6, speed=1.0, materials=soft, steps=1500)
+    h = health.health(end, params)
+    assert h.finite and h.max_overlap > 0.05
+    with pytest.raises(SimulationError, match="too soft"):
+        health.check(end, params)
+
+
+def test_a_non_finite_state_is_reported_as_an_unstable_time_step():
+    from dataclasses import replace
+
+    tc = _contact_time()
+    end, params = _drop(tc / 50, steps=10)
+    bad = replace(end, state=replace(end.state, velocity=end.state.velocity * np.nan))
+    with pytest.raises(SimulationError, match="non-finite .* above the critical"):
+        health.check(bad, params)
