@@ -23,3 +23,17 @@ def test_nothing_points_outside_the_repository():
 def test_readme_links_to_docs_resolve():
     for target in re.findall(r"\]\((docs/[^)#]+)", (ROOT / "README.md").read_text()):
         assert (ROOT / target).is_file(), target
+
+
+def test_readme_results_blocks_are_the_ones_the_results_files_give():
+    """The README's measured numbers are written from the results files (docs/write_results.py),
+    never typed: a block that differs means a study was re-run and the README not rewritten."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("write_results", ROOT / "docs" /
+                                                  "write_results.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    text = (ROOT / "README.md").read_text()
+    assert "<!-- results: drop_study -->" in text
+    assert mod.rewrite(text) == text, "run: python docs/write_results.py"

@@ -1,0 +1,59 @@
+"""Rewrite the README's measured-results blocks from the results files that hold them.
+
+Usage: python docs/write_results.py   (tests/test_docs.py fails while the README differs)
+
+A block sits between ``<!-- results: NAME -->`` and ``<!-- /results -->``; its text is written
+here from the JSON a study script wrote, never typed, so the README cannot drift from the
+measurements (re-run the study, then this script).
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _pct(x: float) -> str:
+    return f"{100 * x:.1f} %"
+
+
+def drop_study(root: Path = ROOT) -> str:
+    """The drop-test study's last run (calibration/drop_test/summary.json)."""
+    s = json.loads((root / "calibration/drop_test/summary.json").read_text())["sensors"]
+    a, b = s["1MHz"], s["250kHz"]
+    fits = sum(x[f"{k}_fits" if k != "coverage" else "coverage_trials"]
+               for x in (a, b) for k in ("grid", "coverage", "clamp", "start"))
+    conv = sum(x[f"{k}_converged"] for x in (a, b) for k in ("grid", "coverage", "clamp",
+                                                             "start"))
+    return (f"Its last run (`calibration/drop_test/summary.json`): {conv} of {fits} fits "
+            f"converged; largest grid error {a['grid_max_abs_error']:.2g} at 1 MHz and "
+            f"{b['grid_max_abs_error']:.2g} at 250 kHz (floors {a['floor']:g} and "
+            f"{b['floor']:g}); the 2σ interval covered the truth in "
+            f"{_pct(a['coverage_2sigma'])} and {_pct(b['coverage_2sigma'])} of the "
+            f"{a['coverage_trials']} + {b['coverage_trials']} trials (1σ: "
+            f"{_pct(a['coverage_1sigma'])} and {_pct(b['coverage_1sigma'])}; median σ "
+            f"{a['median_std']:.2g} and {b['median_std']:.2g}); from different starts the same "
+            f"record gave the same e to {a['start_max_spread_e']:.2g} (1 MHz) and "
+            f"{b['start_max_spread_over_sigma']:.2g}σ (250 kHz); the clamped variant came "
+            f"within {a['clamp_max_abs_error']:.2g} (1 MHz) and {b['clamp_max_abs_error']:.2g} "
+            "(250 kHz) of its own e_n.")
+
+
+BLOCKS = {"drop_study": drop_study}
+PATTERN = re.compile(r"(<!-- results: (\w+) -->\n)(.*?)(\n<!-- /results -->)", re.S)
+
+
+def rewrite(text: str, root: Path = ROOT) -> str:
+    def fill(m):
+        return m.group(1) + BLOCKS[m.group(2)](root) + m.group(4)
+
+    return PATTERN.sub(fill, text)
+
+
+if __name__ == "__main__":
+    path = ROOT / "README.md"
+    path.write_text(rewrite(path.read_text()))
+    print(f"wrote the results blocks of {path}")
