@@ -73,6 +73,7 @@ def main() -> None:
                          text=True, check=True)
     r = json.loads(out.stdout.strip().splitlines()[-1])
     r["provenance"] = provenance()
+    r["load_average_at_end"] = os.getloadavg()
     r["command"] = " ".join([Path(sys.executable).name, *sys.argv])
     RESULTS.mkdir(exist_ok=True)
     stem = RESULTS / f"sweep_devices_{r['platform']}"
@@ -85,7 +86,8 @@ def main() -> None:
           f"| {n} | {r['seconds'][n]:.4g} | {r['throughput_drops_per_s'][n]:.4g} |", "",
           f"Speed-up {r['speedup']:.3g}; largest difference between the two results "
           f"{r['max_abs_difference_N']:.3g} N (the same numbers).", "",
-          f"Machine: {r['provenance']['machine']}", "",
+          f"Machine: {r['provenance']['machine']}; load average at the end "
+          f"{tuple(round(x, 2) for x in r['load_average_at_end'])}.", "",
           f"Versions: {r['provenance']['versions']}", ""]
     stem.with_suffix(".md").write_text("\n".join(md))
     print("\n".join(md))
