@@ -58,17 +58,23 @@ def test_with_the_sensor_given_e_n_is_within_0_005_and_2_sigma(ringing_record):
     assert r["impacts"][0]["ball_rebound_ratio"] < 0.678
 
 
-def test_auto_finds_the_ringing_and_fits_the_sensor_or_refuses(ringing_record):
+def test_auto_finds_the_ringing_and_refuses_without_the_plate_mass(ringing_record):
+    """The ringing gives stiffness / mass only; the plate mass moves e_n by ~3e-3 per factor 2
+    and the record does not resolve it: no e_n, and the warning says what to give."""
     r, _ = _fit(ringing_record, 12)
-    assert "rings at" in r["sensor"]["why"]
+    assert "rings at" in r["sensor"]["why"] and r["sensor"]["model"] == "mass-spring"
     freq = r["sensor"]["ringing"]["frequency_Hz"]
     assert freq == pytest.approx(40e3 * np.sqrt(1 - 0.03**2), rel=5e-3)
-    if r["converged"]:
-        assert r["sensor"]["model"] == "mass-spring"
-        assert abs(r["e_n"] - 0.68) < 0.01
-        assert abs(r["e_n"] - 0.68) < 3 * r["e_n_std"]
-    else:
-        assert r["e_n"] is None
+    assert not r["converged"] and r["e_n"] is None
+    assert any("sensor.plate_mass" in w and "rings at" in w for w in r["warnings"])
+
+
+def test_auto_with_the_plate_mass_given_fits_stiffness_and_damping(ringing_record):
+    r, _ = _fit(ringing_record, 16, {"plate_mass": 0.02})
+    assert r["converged"] and r["sensor"]["model"] == "mass-spring"
+    assert abs(r["e_n"] - 0.68) < 0.005 and abs(r["e_n"] - 0.68) < 3 * r["e_n_std"]
+    assert r["sensor"]["resonance_Hz"] == pytest.approx(40e3, rel=1e-3)
+    assert r["sensor"]["sensor_damping_ratio"]["value"] == pytest.approx(0.03, rel=0.05)
 
 
 @pytest.mark.slow  # a CLI run of its own (~45 s); the refusal's reason is checked by name

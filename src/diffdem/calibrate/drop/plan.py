@@ -51,6 +51,16 @@ PLATE_MASS_GUESS = 0.02
 #: the resonance and damping a mass-spring fit starts from when the record shows no ringing
 SENSOR_FREQUENCY_GUESS = 40e3
 DAMPING_RATIO_GUESS = 0.03
+#: why a sensor fit with neither the plate mass nor the stiffness given reports no e_n: the
+#: ringing fixes k_s / m_p and the record does not tell m_p itself. Measured over the study's
+#: sensor grid (real_setups.py, no [sensor] table, before this rule): true plates of 10 and 50 g
+#: were fitted near the 20 g start with chi^2_red ~ 1, e_n off by 1.7e-3 to 2.8e-3 (40 kHz) with
+#: sigma ~ 5e-5: confident wrong numbers
+UNRESOLVED_MASS = ("the record rings at {f:.4g} kHz after the impacts (the plate rings on its "
+                   "sensor): the material's e_n then depends on the plate's mass, which the "
+                   "record does not resolve (the ringing gives only stiffness / mass); give "
+                   "sensor.plate_mass (weigh the plate with the sensor's moving part) or "
+                   "sensor.stiffness")
 #: a per-impact restitution further than this many sigma from the fitted law is inconsistent
 PER_IMPACT_SIGMAS = 4.0
 
@@ -138,9 +148,8 @@ def sensor_choice(cfg: DropConfig, prep: Prepared):
     free = tuple(0.0 if n in given else 1.0 for n in ("plate_mass", "stiffness", "damping_ratio"))
     prior = use and "plate_mass" not in given and "stiffness" not in given
     if prior:
-        why += (f"; neither sensor.plate_mass nor sensor.stiffness is given: the plate mass is "
-                f"fitted with a prior of {PLATE_MASS_GUESS:g} kg ×/÷ {MASS_PRIOR_FACTOR:g}, and "
-                "e_n's error bar carries it (give sensor.plate_mass to tighten it)")
+        why += ("; neither sensor.plate_mass nor sensor.stiffness is given, so no e_n is "
+                "reported (see the warnings)")
     return use, why, (float(m), float(k), float(max(zeta, 1e-4))), free, prior
 
 
@@ -335,6 +344,8 @@ def summary(p: Plan, out: FitOutput) -> dict:
                "a simulated contact did not end": not np.asarray(out.separated).all(),
                "e_n ran to the edge of (0, 1)": not (lo + 1e-6 < e < 1 - 1e-6),
                law_hint: bool(off_law),
+               UNRESOLVED_MASS.format(f=(ring.natural_frequency if ring and ring.found
+                                         else float("nan")) / 1e3): p.mass_prior,
                (f"the record rings at {ring.frequency / 1e3:.4g} kHz after the impacts (a "
                 "sensor resonance: the plate rings on the sensor), which sensor.model = "
                 "\"ideal\" cannot describe; use \"auto\" or \"mass-spring\"" if ring_ignored
