@@ -54,7 +54,7 @@ def test_with_the_sensor_given_e_n_is_within_0_005_and_2_sigma(ringing_record):
     for imp, ball in zip(r["impacts"], truth["restitution_ball"], strict=False):
         assert abs(imp["restitution"] - 0.68) < 0.005
         if imp["ball_rebound_ratio"] is not None:
-            assert abs(imp["ball_rebound_ratio"] - ball) < 4 * imp["restitution_std"]
+            assert abs(imp["ball_rebound_ratio"] - ball) < 3 * imp["restitution_std"]
     assert r["impacts"][0]["ball_rebound_ratio"] < 0.678
 
 

@@ -155,6 +155,8 @@ class FitOutput(NamedTuple):
     sim_restitution: jnp.ndarray  # (K,) the ball's rebound ratios at the fitted parameters
     sim_material_restitution: jnp.ndarray  # (K,) the contact law's e at each impact
     sim_pulse_centroid: jnp.ndarray  # (K,) s, centroid of each contact force after its onset
+    pulse_onset: jnp.ndarray  # (K,) s rel. t_ref: each measured pulse's onset (see fit_core)
+    pulse_onset_sigma: jnp.ndarray  # (K,) s
 
 
 def fit_data(prep: Prepared, params: DropParams, start: float, height_tolerance: float,
@@ -363,28 +365,43 @@ def _matched_centroids(d: FitData, opts: FitOptions, e0):
                         opts.setup(opts.feature_steps))
     cen, _ = _pulse_features(res)
     K = d.times.shape[0]
-    dt = d.times[0, 1] - d.times[0, 0]
+    peaks = jnp.stack([d.times[k, jnp.argmax((d.values[k] - d.baseline) * d.mask[k]
+                                              - 1e30 * (1.0 - d.mask[k]))] for k in range(K)])
+    to_peak = jnp.take_along_axis(res.grid_time, jnp.argmax(res.force, axis=1)[:, None],
+                                  axis=1)[:, 0]
+    onsets, sigma = matched_onsets(res, d, d.baseline, peaks - to_peak, d.half_width)
+    return onsets + cen, sigma
 
-    def onset(k):
-        meas = (d.values[k] - d.baseline) * d.mask[k]
-        peak = d.times[k, jnp.argmax(meas - 1e30 * (1.0 - d.mask[k]))]
-        to_peak = res.grid_time[k, jnp.argmax(res.force[k])]
 
-        def score(s):  # positive correlation of the simulated pulse k put at onset s, squared
-            pulse = sample_force(res, d.times[k] - s + res.impact_time[k]) * d.mask[k]
-            c = jnp.dot(meas, pulse)
-            return c * jnp.abs(c) / jnp.maximum(jnp.dot(pulse, pulse), 1e-300)
+def matched_onsets(res, d: FitData, offset, centres, half):
+    """Onset of each measured pulse (record clock) by a matched filter against the simulated
+    pulse of its impact, searched over ``centres +- half`` then around the best shift; and its
+    1-sigma from the noise (the Cramér-Rao bound of a known pulse's time shift,
+    sigma / sqrt(sum f'(t_i)^2))."""
 
-        def best(centre, half):
-            shifts = centre + jnp.linspace(-half, half, MATCH_SHIFTS)
+    def one(k):
+        meas = (d.values[k] - offset) * d.mask[k]
+
+        def pulse(s):
+            return sample_force(res, d.times[k] - s + res.impact_time[k]) * d.mask[k]
+
+        def score(s):  # positive correlation of the simulated pulse put at onset s, squared
+            p = pulse(s)
+            c = jnp.dot(meas, p)
+            return c * jnp.abs(c) / jnp.maximum(jnp.dot(p, p), 1e-300)
+
+        def best(centre, width):
+            shifts = centre + jnp.linspace(-width, width, MATCH_SHIFTS)
             return shifts[jnp.argmax(jax.vmap(score)(shifts))]
 
-        half = d.half_width[k]
-        coarse = best(peak - to_peak, half)
-        return best(coarse, 4.0 * half / (MATCH_SHIFTS - 1))
+        coarse = best(centres[k], half[k])
+        s = best(coarse, 4.0 * half[k] / (MATCH_SHIFTS - 1))
+        eps = 1e-3 * half[k] / MATCH_SHIFTS
+        slope = (pulse(s + eps) - pulse(s - eps)) / (2.0 * eps)
+        return s, d.sigma / jnp.sqrt(jnp.maximum(jnp.sum(slope**2), 1e-300))
 
-    onsets = jnp.stack([onset(k) for k in range(K)])
-    return onsets + cen, jnp.full((K,), 0.1) * dt
+    out = [one(k) for k in range(d.times.shape[0])]
+    return jnp.stack([o[0] for o in out]), jnp.stack([o[1] for o in out])
 
 
 def fit_core(d: FitData, opts: FitOptions) -> FitOutput:
@@ -471,6 +488,14 @@ def fit_core(d: FitData, opts: FitOptions) -> FitOutput:
     K = d.times.shape[0]
     onset = res.impact_time - res.impact_time[0] + theta[2]
     centroid = onset + cen
+    # each measured pulse's own onset, for its own restitution (the flights around it): the
+    # measured centroid less the fitted pulse's, or under a sensor (whose measured centroid
+    # the ringing's noise scatters) a matched filter against the fitted sensor pulse
+    if opts.sensor:
+        pulse_onset, pulse_onset_sigma = matched_onsets(res, d, theta[3], onset,
+                                                        0.1 * d.half_width)
+    else:
+        pulse_onset, pulse_onset_sigma = d.centroid - cen, d.centroid_sigma
     # the simulated peak must fall where the measured one is (a centroid would do too, but the
     # tensile lobe of strongly damped contacts makes it a poor marker)
     k_peak = jnp.argmax(res.force, axis=1)
@@ -487,7 +512,8 @@ def fit_core(d: FitData, opts: FitOptions) -> FitOutput:
     return FitOutput(theta, theta_c, cov, free, chi2, dof, decrement, shift,
                      jnp.concatenate(losses), matched, res.separated, res.peak_force, onset,
                      centroid, res.contact_duration, fitted * d.mask, converged,
-                     loss2s[:, -1], res.v_in, res.restitution, res.material_restitution, cen)
+                     loss2s[:, -1], res.v_in, res.restitution, res.material_restitution, cen,
+                     pulse_onset, pulse_onset_sigma)
 
 
 fit_one = jax.jit(fit_core, static_argnums=1)

@@ -261,19 +261,22 @@ def per_impact_restitution(p: Plan, out: FitOutput, sd: dict) -> list[dict]:
     """Each impact's restitution from its own rebound: the flight times around it.
 
     The ball's onsets in the record are the measured force centroids less the fitted pulses'
-    centroids; a flight lasts from the ball's return to the plate's rest level to the next
-    onset, so v_out,k = g T_k / 2 = v_in,k+1. The first impact's v_in comes from the fitted
-    release height. That is the ball's rebound ratio; the material's e at that impact is it
-    times the fitted model's ratio of the two (1 for an ideal sensor up to the contact grid's
-    error; below 1 where the plate keeps some energy). An impact with no later one in the record
-    has no rebound flight: its value is the fitted law's at its v_in, marked so.
+    centroids (under a sensor: a matched filter against the fitted sensor pulse,
+    :func:`~diffdem.calibrate.drop.fit.matched_onsets`). A flight lasts from the ball's return
+    to the plate's rest level to the next onset, so v_out,k = g T_k / 2 = v_in,k+1; the first
+    impact's v_in comes from the fitted release height. That is the ball's rebound ratio; the
+    material's e at that impact is it times the fitted model's ratio of the two (1 for an ideal
+    sensor up to the contact grid's error; below 1 where the plate keeps some energy). An
+    impact with no later one in the record has no rebound flight: its value is the fitted
+    law's at its v_in, marked so. Each value's 1-sigma is its timings' noise combined with the
+    fit's error bar on e.
     """
     prep, g = p.prep, float(p.config.params.gravity)
     theta = np.asarray(out.theta, float)
     cen = np.asarray(out.sim_pulse_centroid, float)
     dur = np.asarray(out.sim_duration, float)
-    onset = np.asarray(prep.centroid, float) - cen
-    onset_s = np.asarray(prep.centroid_sigma, float)
+    onset = np.asarray(out.pulse_onset, float)
+    onset_s = np.asarray(out.pulse_onset_sigma, float)
     K = len(onset)
     if prep.next_peak_time is not None:  # the next impact, by its peak (no window around it)
         onset = np.append(onset, prep.next_peak_time - cen[-1])
@@ -291,8 +294,10 @@ def per_impact_restitution(p: Plan, out: FitOutput, sd: dict) -> list[dict]:
         if k < len(flight):
             e_ball = 0.5 * g * flight[k] / v_in[k]
             rel = math.hypot(flight_s[k] / flight[k], v_in_rel[k])
-            row.update(restitution=float(e_ball * ratio[k]),
-                       restitution_std=float(e_ball * ratio[k] * rel),
+            # the timings' own noise, and at least the fit's error bar on e (its numerical and
+            # model parts reach the flight-time corrections and the sensor's ratio too)
+            std = math.hypot(e_ball * ratio[k] * rel, float(sd["total"][0]))
+            row.update(restitution=float(e_ball * ratio[k]), restitution_std=std,
                        ball_rebound_ratio=float(e_ball), source="flight times")
         else:
             row.update(restitution=float(out.sim_material_restitution[k]),
