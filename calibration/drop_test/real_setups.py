@@ -441,7 +441,9 @@ def write_outputs(partial: dict, quick: bool):
     from diffdem.calibrate.drop.synthetic import SyntheticDrop
     from diffdem.provenance import provenance
 
-    units = partial["units"]
+    order = [f"{g}:{m}" for g, ms in GROUPS.items() for m in ms]
+    units = dict(sorted(partial["units"].items(),
+                        key=lambda kv: order.index(kv[0]) if kv[0] in order else len(order)))
     for key, u in units.items():  # the floors as this script states them (also on --redraw)
         for r in u["rows"]:
             r["floor_ok"], r["floor"] = floor_of(*key.split(":"), r)
