@@ -69,6 +69,7 @@ def test_auto_finds_the_ringing_and_refuses_without_the_plate_mass(ringing_recor
     assert any("sensor.plate_mass" in w and "rings at" in w for w in r["warnings"])
 
 
+@pytest.mark.slow  # a third sensor fit (~40 s); the study covers the case on 27 set-ups
 def test_auto_with_the_plate_mass_given_fits_stiffness_and_damping(ringing_record):
     r, _ = _fit(ringing_record, 16, {"plate_mass": 0.02})
     assert r["converged"] and r["sensor"]["model"] == "mass-spring"
