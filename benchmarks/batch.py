@@ -37,7 +37,7 @@ def drop_fits(sizes, save):
     from diffdem.calibrate.drop.plan import plan_record
     from diffdem.calibrate.drop.synthetic import SyntheticDrop, make_record
     from diffdem.config import parse_drop_config
-    from diffdem.records import Record
+    from diffdem.io.records import Record
 
     cfg = parse_drop_config({"test": {"impacts": 3}}, "<batch>")
     plans = []

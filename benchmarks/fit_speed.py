@@ -41,8 +41,8 @@ def main(argv=None):
     from diffdem.calibrate.drop.plan import plan_record
     from diffdem.calibrate.drop.synthetic import SyntheticDrop, make_record
     from diffdem.config import parse_drop_config
+    from diffdem.io.records import Record
     from diffdem.provenance import provenance
-    from diffdem.records import Record
     from diffdem.scenes.drop import DropSetup
 
     info = provenance()

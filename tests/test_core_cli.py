@@ -84,7 +84,7 @@ def test_console_script_runs_without_traceback():
 
 @pytest.mark.parametrize("name", ["force.csv", "force.csv.gz", "force.h5"])
 def test_drop_force_record_reads_back_in_every_format(tmp_path, capsys, name):
-    from diffdem.records import read_record
+    from diffdem.io.records import read_record
 
     code, _, err = run_cli(capsys, "drop", "--impacts", "1", "--out", str(tmp_path / name))
     assert code == 0, err

@@ -15,7 +15,7 @@ from diffdem.calibrate.drop.synthetic import SyntheticDrop, make_record
 from diffdem.calibrate.experiment import Experiment, fit, joint
 from diffdem.calibrate.least_squares import Around, Interval, Log, Shifted
 from diffdem.config import parse_drop_config
-from diffdem.records import Record
+from diffdem.io.records import Record
 from diffdem.scenes.drop import DropSetup
 
 

@@ -19,7 +19,7 @@ from diffdem.calibrate.drop.synthetic import SyntheticDrop, make_record, write_c
 from diffdem.cli import main
 from diffdem.config import parse_drop_config
 from diffdem.errors import InputError
-from diffdem.records import Record
+from diffdem.io.records import Record
 from diffdem.scenes.drop import DropParams, DropSetup
 
 OPTS = FitOptions(impacts=3, steps=1000, feature_steps=500)

@@ -17,7 +17,7 @@ from diffdem.calibrate.drop.synthetic import SyntheticDrop, make_record, write_c
 from diffdem.cli import main
 from diffdem.config import parse_drop_config
 from diffdem.errors import InputError
-from diffdem.records import Record
+from diffdem.io.records import Record
 
 RING = dict(plate_mass=0.02, sensor_frequency=40e3, sensor_damping_ratio=0.03)
 K_S = 0.02 * (2 * np.pi * 40e3) ** 2

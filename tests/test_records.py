@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from diffdem.errors import InputError
-from diffdem.records import DataSpec, read_record
+from diffdem.io.records import DataSpec, read_record
 
 T = np.arange(40) * 1e-6
 F = np.sin(T * 1e5)

@@ -172,7 +172,7 @@ def build(group: str, model: str, quick: bool):
     from diffdem.calibrate.drop.plan import plan_record
     from diffdem.calibrate.drop.synthetic import SyntheticDrop
     from diffdem.config import parse_drop_config
-    from diffdem.records import Record
+    from diffdem.io.records import Record
 
     sps, plans, truths = [], [], []
     for sp in specs(group, quick):

@@ -53,7 +53,7 @@ def build(specs, sensor: str):
     from diffdem.calibrate.drop.plan import plan_record
     from diffdem.calibrate.drop.synthetic import SyntheticDrop, make_record
     from diffdem.config import parse_drop_config
-    from diffdem.records import Record
+    from diffdem.io.records import Record
     from diffdem.scenes.drop import DropSetup
 
     rate, noise, _ = SENSORS[sensor]

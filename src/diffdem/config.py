@@ -15,7 +15,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from diffdem.errors import InputError
-from diffdem.records import DATA_TABLE, DataSpec
+from diffdem.io.records import DATA_TABLE, DataSpec
 from diffdem.scenes.bowl import BOWL_TABLES, BowlConfig
 from diffdem.scenes.drop import DROP_FIELDS, DROP_TABLES, DropParams, DropSetup
 from diffdem.schema import INTEGER, NUMBER, STRING, Key, validate

@@ -41,8 +41,8 @@ def run(args) -> int:
     from dataclasses import replace
 
     from diffdem.config import load_drop_config
+    from diffdem.io.records import write_record
     from diffdem.materials import check_restitution
-    from diffdem.records import write_record
     from diffdem.scenes.drop import check_result, sample_force, simulate_drop_jit
 
     cfg = load_drop_config(args.config)

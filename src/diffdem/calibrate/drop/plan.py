@@ -33,8 +33,8 @@ from diffdem.calibrate.drop.preprocess import Prepared, prepare
 from diffdem.calibrate.least_squares import verdict_reasons
 from diffdem.config import FIT_TABLE, DropConfig
 from diffdem.errors import InputError
+from diffdem.io.records import Record, read_record
 from diffdem.materials import check_nonnegative, check_range
-from diffdem.records import Record, read_record
 from diffdem.restitution import min_restitution
 from diffdem.scenes.drop import DropParams, DropSetup, simulate_drop_jit
 

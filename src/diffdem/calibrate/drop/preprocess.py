@@ -29,7 +29,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from diffdem.errors import InputError
-from diffdem.records import Record
+from diffdem.io.records import Record
 
 #: detection threshold in units of the smoothed signal's noise
 DETECT_SIGMA = 6.0

@@ -468,6 +468,6 @@ def make_record(s: SyntheticDrop, seed: int = 0):
 
 def write_csv(path, time, force, digits: int = 6):
     """Write a record as CSV (``.csv.gz`` compresses); time to 1 ns, force to ``digits``."""
-    from diffdem.records import write_record  # I/O only: nothing of the integrator
+    from diffdem.io.records import write_record  # I/O only: nothing of the integrator
 
     write_record(path, time, force, time_format=".9f", force_digits=digits)
