@@ -408,21 +408,21 @@ def fit_core(d: FitData, opts: FitOptions) -> FitOutput:
     """Fit one record. Pure and jittable with ``opts`` static; vmap over ``d`` batches."""
     lo = _e_min(opts)
     setup = opts.setup(opts.steps)
+
+    def e_flight(d):  # the e that the time to the second impact gives in free flight, 2 e v0/g
+        v0 = jnp.sqrt(2.0 * d.params.gravity * d.params.drop_height)
+        e = (d.params.gravity * (d.centroid[1] - d.centroid[0]) / (2.0 * v0)
+             if d.centroid.shape[0] > 1 else d.start)
+        return jnp.clip(e, lo + 1e-3, 1.0 - 1e-3)
+
     if opts.sensor:  # pulse timings from a matched filter (see _matched_centroids)
-        v0_ = jnp.sqrt(2.0 * d.params.gravity * d.params.drop_height)
-        e0 = (d.params.gravity * (d.centroid[1] - d.centroid[0]) / (2.0 * v0_)
-              if d.centroid.shape[0] > 1 else d.start)
-        cen, cen_s = _matched_centroids(d, opts, jnp.clip(e0, lo + 1e-3, 1.0 - 1e-3))
+        cen, cen_s = _matched_centroids(d, opts, e_flight(d))
         d = d._replace(centroid=cen, centroid_sigma=cen_s)
 
-    # stage 1: features, from the requested start
+    # stage 1: features, from the requested start and from the first flight's e (the better
+    # of the two is kept: a far start costs iterations, not the answer)
     z_e0 = _z_of_e(jnp.clip(d.start, lo + 1e-6, 1.0 - 1e-6), lo)
-    # ... and from the e that the time to the second impact gives in free flight, 2 e v0 / g
-    # (the better of the two is kept: a far start costs iterations, not the answer)
-    v0 = jnp.sqrt(2.0 * d.params.gravity * d.params.drop_height)
-    e_flight = (d.params.gravity * (d.centroid[1] - d.centroid[0]) / (2.0 * v0)
-                if d.centroid.shape[0] > 1 else d.start)
-    z_f = _z_of_e(jnp.clip(e_flight, lo + 1e-3, 1.0 - 1e-3), lo)
+    z_f = _z_of_e(e_flight(d), lo)
     free1 = jnp.stack([1.0, (d.height_tolerance > 0).astype(float)])
     z1s, loss1s = jax.vmap(lambda z: lm.minimize(lambda y: feature_residuals(y, d, opts)[0], z,
                                                  opts.feature_iterations, free1))(
