@@ -8,8 +8,14 @@ a test failure on every version, instead of a failure on some versions only.
 """
 
 import os
+import tempfile
 
 os.environ.setdefault("DIFFDEM_PRECISION", "float64")
+# `fit-restitution` keeps compiled fits in $XDG_CACHE_HOME/diffdem/jax; once a test has run it,
+# every later compile in the process reads that cache. A cache shared with other processes
+# (another test run, a study running beside it) once handed this suite an entry that crashed
+# the process in JAX's cache read: the suite keeps a cache of its own
+os.environ["XDG_CACHE_HOME"] = tempfile.mkdtemp(prefix="diffdem-test-cache-")
 
 import jax  # noqa: E402
 import numpy.testing  # noqa: E402
