@@ -12,9 +12,11 @@ import tempfile
 
 os.environ.setdefault("DIFFDEM_PRECISION", "float64")
 # `fit-restitution` keeps compiled fits in $XDG_CACHE_HOME/diffdem/jax; once a test has run it,
-# every later compile in the process reads that cache. A cache shared with other processes
-# (another test run, a study running beside it) once handed this suite an entry that crashed
-# the process in JAX's cache read: the suite keeps a cache of its own
+# every later compile in the process reads and writes that cache. In fresh-clone runs of the
+# suite JAX 0.10.2 then crashed (SIGSEGV) in the cache's read and, with a private cache, in its
+# write, while compiling test_walls' mesh forces: the suite runs without the persistent cache
+# (and, should anything still enable it, with a cache of its own)
+os.environ["DIFFDEM_COMPILE_CACHE"] = "0"
 os.environ["XDG_CACHE_HOME"] = tempfile.mkdtemp(prefix="diffdem-test-cache-")
 
 import jax  # noqa: E402
@@ -56,6 +58,19 @@ def _guarded_assert(fn, name):
         return fn(actual, desired, *args, **kwargs)
 
     return guarded
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _release_compiled_programs():
+    """Drop JAX's compiled programs after each test module (its own tests still share them).
+
+    Every program XLA compiles for the CPU keeps a few hundred memory mappings while JAX caches
+    it (~500 for an engine rollout), and the kernel allows a process 65530
+    (``vm.max_map_count``): the whole suite in one process reached 64661 and crashed in XLA
+    with SIGSEGV, inside whichever compile came next (measured from /proc/PID/maps).
+    """
+    yield
+    jax.clear_caches()
 
 
 pytest.approx = _guarded_approx(pytest.approx)

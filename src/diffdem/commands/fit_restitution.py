@@ -41,8 +41,12 @@ def add_arguments(p):
 
 
 def _enable_compile_cache():
-    """Keep compiled fits between runs: the first fit compiles for ~20 s, later ones do not."""
+    """Keep compiled fits between runs: the first fit compiles for ~20 s, later ones do not.
+    ``DIFFDEM_COMPILE_CACHE=0`` turns it off (the test suite does: see tests/conftest.py)."""
     import jax
+
+    if os.environ.get("DIFFDEM_COMPILE_CACHE", "1") == "0":
+        return
 
     base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
     path = os.path.join(base, "diffdem", "jax")
