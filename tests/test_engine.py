@@ -232,3 +232,21 @@ def test_vmapped_rollout_catches_the_overflow_of_one_member():
                                    np.asarray(ref.state.position), rtol=0, atol=1e-15)
         np.testing.assert_allclose(np.asarray(rec.wall_force_mean[k]), ref_rec.wall_force_mean,
                                    rtol=1e-12, atol=1e-12)
+
+
+def test_vmapped_rollout_rebuilds_as_one_branch():
+    """Under vmap a per-member rebuild decision turns the list update's ``cond`` into a select
+    that builds the lists at every step (measured: 16x slower on a 300-sphere bowl). The
+    batched rollout decides for the whole batch (a psum over its named axis): its program
+    keeps a ``cond``, and the batch's build counts are one count for all."""
+    run, params = _bounce()
+    batch = engine.stack([_with_e_cs(params, e) for e in (0.4, 0.9)])
+    start = engine.broadcast(run, 2)
+    jaxpr = jax.make_jaxpr(lambda r, p: engine._rollout_batch(r, p, 11, 50, False, False)
+                           )(start, batch)
+    assert "cond[" in str(jaxpr)
+    end, _rec, _ = engine.advance(start, batch, 11, 50, batched=True)
+    builds = np.asarray(end.nbrs.builds)
+    alone = [int(engine.advance(run, _with_e_cs(params, e), 11, 50)[0].nbrs.builds)
+             for e in (0.4, 0.9)]
+    assert builds[0] == builds[1] >= max(alone) >= 2

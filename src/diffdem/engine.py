@@ -103,25 +103,29 @@ class Run:
     spec: Spec = field(metadata=dict(static=True))
 
 
-def step(run: Run, params: Params) -> tuple[Run, Forces]:
-    """Update the lists if needed, then one integrate.step on them."""
-    nbrs, state = nb.update(run.spec.lists, run.nbrs, run.state, params)
+def step(run: Run, params: Params, axis_name=None) -> tuple[Run, Forces]:
+    """Update the lists if needed, then one integrate.step on them (``axis_name``: see
+    :func:`diffdem.neighbors.update`)."""
+    nbrs, state = nb.update(run.spec.lists, run.nbrs, run.state, params, axis_name)
     state, f = integrate.step(state, params, nb.layout_with(run.layout, nbrs), run.spec.model)
     return replace(run, state=state, nbrs=nbrs), f
 
 
 def rollout(run: Run, params: Params, n_records: int, record_every: int = 1,
-            checkpoint: bool = True, particles: bool = True) -> tuple[Run, Recorded]:
+            checkpoint: bool = True, particles: bool = True, axis_name=None
+            ) -> tuple[Run, Recorded]:
     """``n_records * record_every`` steps in one scan under ``run.spec`` (pure; jit with
     ``n_records``, ``record_every``, ``checkpoint`` and ``particles`` static). Check
     :func:`overflowed` on the result before trusting it. With ``checkpoint`` each record
     segment is rematerialised in reverse mode. With ``particles=False`` the records keep the
     walls' forces only (positions, velocities and spins are (0, 3) per record): a long run then
-    stores kilobytes, not gigabytes."""
+    stores kilobytes, not gigabytes. Vmapped, give the vmap an ``axis_name`` and pass it here:
+    the batch then rebuilds its lists together, as one branch (see
+    :func:`diffdem.neighbors.update`; without it every step rebuilds every member's lists)."""
 
     def segment(carry, _):
         def body(c, _):
-            r, f = step(replace(run, state=c[0], nbrs=c[1]), params)
+            r, f = step(replace(run, state=c[0], nbrs=c[1]), params, axis_name)
             return (r.state, r.nbrs), (f.wall_force, f.wall_torque)
 
         (s, n), (wf, wt) = jax.lax.scan(body, carry, None, length=record_every)
@@ -139,10 +143,12 @@ def rollout(run: Run, params: Params, n_records: int, record_every: int = 1,
 def _rollout_batch(run: Run, params: Params, n_records: int, record_every: int,
                    checkpoint: bool, particles: bool):
     """:func:`rollout` vmapped over the leading axis of ``run`` and ``params``."""
-    return jax.vmap(lambda r, p: rollout(r, p, n_records, record_every, checkpoint, particles)
-                    )(run, params)
+    return jax.vmap(lambda r, p: rollout(r, p, n_records, record_every, checkpoint, particles,
+                                         BATCH_AXIS), axis_name=BATCH_AXIS)(run, params)
 
 
+#: the vmap axis of a batched rollout (the batch rebuilds its lists together)
+BATCH_AXIS = "batch"
 _STATIC = ("n_records", "record_every", "checkpoint", "particles")
 _rollout = compilation.jit(rollout, static_argnames=_STATIC)
 _rollout_batched = compilation.jit(_rollout_batch, static_argnames=_STATIC)

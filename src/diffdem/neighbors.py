@@ -290,10 +290,18 @@ def max_displacement(nbrs: Neighbors, position, walls=(), t=0.0):
     return jnp.sqrt(d)
 
 
-def update(spec: NeighborSpec, nbrs: Neighbors, state, params):
-    """Rebuild the lists if needed and carry the springs over: returns (nbrs, state)."""
+def update(spec: NeighborSpec, nbrs: Neighbors, state, params, axis_name=None):
+    """Rebuild the lists if needed and carry the springs over: returns (nbrs, state).
+
+    ``axis_name``: the name of an enclosing ``vmap`` axis (a batch of runs). The decision is
+    then taken for the whole batch (every member rebuilds when any needs to), so it stays one
+    predicate and the ``cond`` stays a branch: under ``vmap`` a batched predicate turns ``cond``
+    into a select that builds the lists at every step (16x slower on a 300-sphere bowl, batch
+    1). An early rebuild changes no contact: a list holds every pair within the skin."""
     walls = params.walls
     need = max_displacement(nbrs, state.position, walls, state.time) > 0.5 * spec.skin
+    if axis_name is not None:
+        need = jax.lax.psum(need.astype(jnp.int32), axis_name) > 0
 
     def rebuild(_):
         new = build(spec, state.position, params.radius, walls, state.time)

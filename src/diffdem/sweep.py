@@ -29,9 +29,12 @@ def _batch_size(batch) -> int:
     return sizes.pop()
 
 
-def sweep(fn, batch, devices=None):
+def sweep(fn, batch, devices=None, axis_name: str = "batch"):
     """``fn`` over the leading axis of ``batch`` on ``devices`` (default: all, on every host);
-    numpy results, the whole batch in every process."""
+    numpy results, the whole batch in every process. The vmap's axis is named ``axis_name``: a
+    ``fn`` that runs the engine passes it to ``diffdem.engine.rollout`` (``axis_name=``) so the
+    batch rebuilds its neighbour lists together, one branch rather than a rebuild at every step
+    (a scalar reduction over the batch per step, across devices too)."""
     devices = list(jax.devices() if devices is None else devices)
     size = _batch_size(batch)
     pad = (-size) % len(devices)
@@ -47,7 +50,7 @@ def sweep(fn, batch, devices=None):
         return jax.make_array_from_callback(x.shape, shard, lambda index: x[index])
 
     placed = jax.tree_util.tree_map(lambda x: place(padded(x)), batch)
-    out = jax.jit(jax.vmap(fn), out_shardings=shard)(placed)
+    out = jax.jit(jax.vmap(fn, axis_name=axis_name), out_shardings=shard)(placed)
 
     def gather(x):
         if not x.is_fully_addressable:  # several hosts: every process gets the whole batch
