@@ -82,15 +82,17 @@ class PeerError(RuntimeError):
 # the scene, from diffdem
 
 
-def scene(stiffness_scale: float, revolutions: float, steps: int | None) -> dict:
+def scene(stiffness_scale: float, revolutions: float, steps: int | None,
+          rod_speed: float | None = None) -> dict:
     """Every number the peers need, taken from diffdem's bowl scene; ``steps`` (speed-only
-    runs) cuts the run to that many steps in total."""
+    runs) cuts the run to that many steps in total; ``rod_speed`` (m/s) replaces rod.speed."""
     from diffdem.config import load_bowl_config
     from diffdem.scenes import bowl
 
     cfg = load_bowl_config(None, {("run", "stiffness_scale"): stiffness_scale,
                                   ("run", "revolutions"): revolutions,
-                                  ("run", "window_end"): revolutions})
+                                  ("run", "window_end"): revolutions,
+                                  **({} if rod_speed is None else {("rod", "speed"): rod_speed})})
     x, r = bowl.read_packing(bowl.packaged_packing(), None)
     bowl.check_geometry(cfg, x, r)
     dt, _ = bowl.time_step(cfg, r)
@@ -417,6 +419,8 @@ def main(argv=None) -> int:
     ap.add_argument("--codes", nargs="+", choices=CODES, default=list(CODES))
     ap.add_argument("--revolutions", type=float, default=1.25)
     ap.add_argument("--stiffness-scale", type=float, default=0.01)
+    ap.add_argument("--rod-speed", type=float, default=None,
+                    help="speed of the rod's axis, m/s (default: the scene's 0.5)")
     ap.add_argument("--steps", type=int, default=None,
                     help="run only this many steps in all (speed only: no window statistics)")
     args = ap.parse_args(argv)
@@ -429,19 +433,22 @@ def main(argv=None) -> int:
     try:
         for code in args.codes:  # fail before any long run if one is missing
             require(code)
-        sc = scene(args.stiffness_scale, args.revolutions, args.steps)
-        label = (f"s{args.stiffness_scale:g}_" + (f"steps{args.steps}" if args.steps
-                                                  else f"rev{args.revolutions:g}"))
+        sc = scene(args.stiffness_scale, args.revolutions, args.steps, args.rod_speed)
+        speed = sc["cfg"]["rod"]["speed"]
+        label = (f"s{args.stiffness_scale:g}_" + ("" if speed == 0.5 else f"v{speed:g}_")
+                 + (f"steps{args.steps}" if args.steps else f"rev{args.revolutions:g}"))
         RESULTS.mkdir(exist_ok=True)
         out_json = RESULTS / "peers_cpu.json"
-        results = json.loads(out_json.read_text()) if out_json.is_file() else {"runs": {}}
         for code in args.codes:
-            work = RUNS / code
+            work = RUNS / code / label  # runs of different cases may go on side by side
             work.mkdir(parents=True, exist_ok=True)
             print(f"{code}: {sc['steps']} steps of {sc['dt']:.4g} s (settle "
                   f"{sc['settle_steps']}, drag {sc['drag_steps']}) in {work}", flush=True)
             summary = summarise(code, sc, runners[code](sc, work))
             summary["provenance"] = provenance(argv if argv is not None else sys.argv)
+            # read now, not at the start: another invocation may have added runs meanwhile
+            results = (json.loads(out_json.read_text()) if out_json.is_file()
+                       else {"runs": {}})
             results["runs"][f"{code}_{label}"] = summary
             results["provenance"] = summary["provenance"]  # of the last invocation
             out_json.write_text(json.dumps(results, indent=2))
