@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from diffdem.cli import main
-from diffdem.commands.bowl import analyse, run_scene
+from diffdem.commands.bowl import analyse, replica, replica_velocities, run_scene
 from diffdem.config import load_bowl_config
 from diffdem.scenes import bowl
 
@@ -19,16 +19,21 @@ SMALL = {("media", "count"): 150, ("rod", "bottom"): 0.004, ("run", "settle_time
 
 @pytest.fixture(scope="module")
 def small():
-    cfg = load_bowl_config(None, SMALL)
+    """The small bowl as an ensemble of two replicas (one vmapped batch; the command's test
+    runs the same scene as one run)."""
+    cfg = load_bowl_config(None, {**SMALL, ("run", "replicas"): 2})
     res = run_scene(cfg, particles=True)
     return cfg, res, analyse(cfg, res)
 
 
-def test_momentum_balance_of_the_media_closes_and_the_rod_is_resisted(small):
+@pytest.mark.parametrize("k", [0, 1])
+def test_momentum_balance_of_the_media_closes_and_the_rod_is_resisted(small, k):
     """The media's momentum changes only by the walls' forces and gravity (pair forces cancel):
     P(t2) - P(t1) = -sum(wall forces) dt - M g dt. The leapfrog satisfies it exactly, so it
-    checks the recorded wall forces (every contact counted once, with the right sign)."""
-    cfg, res, out = small
+    checks the recorded wall forces (every contact counted once, with the right sign), for
+    each replica of the batch."""
+    cfg, ens, summary = small
+    res, out = replica(ens, k), summary["replicas"][k]
     rec, dt = res["records"], res["dt"] * res["record_every"]
     mass = 4 / 3 * math.pi * res["r"] ** 3 * cfg["ceramic"]["density"]
     momentum = np.einsum("i,tij->tj", mass, rec.velocity)
@@ -42,6 +47,27 @@ def test_momentum_balance_of_the_media_closes_and_the_rod_is_resisted(small):
     assert out["F_n_std_lowpass_N"] < out["F_n_std_N"]
     assert out["in_bowl"] == 150 and out["under_floor"] == 0 and out["through_wall"] == 0
     assert 0.005 < out["bed_height_m"] < 0.03
+
+
+def test_replicas_start_apart_and_combine_into_one_error(small):
+    """Replica 0 starts at rest, replica 1 at the stated rms speed, so the beds differ; the
+    ensemble's mean is the mean of the replicas' means and its error the larger of their
+    combined block errors and their scatter."""
+    cfg, ens, out = small
+    v = replica_velocities(cfg, len(ens["r"]))
+    assert not v[0].any()
+    assert np.sqrt(np.mean(np.sum(v[1] ** 2, axis=1))) == pytest.approx(0.01, rel=0.15)
+    x = np.asarray(ens["state"].position)
+    assert x.shape == (2, 150, 3) and np.abs(x[0] - x[1]).max() > 1e-4
+    means = [r["F_n_mean_N"] for r in out["replicas"]]
+    sems = [r["F_n_sem_N"] for r in out["replicas"]]
+    assert means[0] != means[1]
+    assert out["F_n_mean_N"] == pytest.approx(np.mean(means), rel=1e-12)
+    block = np.sqrt(np.sum(np.square(sems))) / 2
+    scatter = np.std(means, ddof=1) / np.sqrt(2)
+    assert out["F_n_sem_N"] == pytest.approx(max(block, scatter), rel=1e-12)
+    assert out["in_bowl"] == 300 and -1 <= out["replica_correlation"] <= 1
+    assert 0 <= out["F_n_replica_chi2_p"] <= 1
 
 
 def test_workpiece_frame_follows_the_rod():
@@ -73,7 +99,9 @@ def test_command_writes_json_and_hdf5(tmp_path, capsys):
     cfg.write_text("[media]\ncount = 150\n[rod]\nbottom = 0.004\n[run]\nsettle_time = 0.02\n"
                    "revolutions = 0.08\nwindow_start = 0.02\nwindow_end = 0.08\n")
     out = tmp_path / "out" / "run.h5"
-    assert main(["bowl", str(cfg), "--json", "--quiet", "--out", str(out)]) == 0
+    vtk = tmp_path / "vtk"
+    assert main(["bowl", str(cfg), "--json", "--quiet", "--out", str(out), "--vtk",
+                 str(vtk)]) == 0
     doc = json.loads(capsys.readouterr().out)
     for key in ("F_n_mean_N", "F_n_sem_N", "F_n_std_N", "F_t_mean_N", "F_z_mean_N",
                 "bed_height_m", "steps", "dt_s", "wall_time_s", "particle_steps_per_s"):
@@ -83,6 +111,12 @@ def test_command_writes_json_and_hdf5(tmp_path, capsys):
         assert fh["parameters"].attrs["run.stiffness_scale"] == 0.01
         assert json.loads(fh.attrs["summary_json"])["F_n_mean_N"] == doc["F_n_mean_N"]
     assert out.with_suffix(".png").is_file() and not (out.parent / "run.h5.resume").exists()
+    assert (out.parent / "run_network.png").is_file()
+    # a frame at the start and after each chunk of 5 ms; the bowl once
+    frames = len(list(vtk.glob("particles_*.vtu")))
+    assert frames == math.ceil(doc["steps"] * doc["dt_s"] / 0.005 - 1e-9) + 1
+    assert len(list(vtk.glob("network_*.vtu"))) == len(list(vtk.glob("rod_*.vtu"))) == frames
+    assert (vtk / "bowl.vtu").is_file()
 
 
 def _packing(tmp_path, rows, header="x_m,y_m,z_m,radius_m"):

@@ -18,8 +18,8 @@ LAYERS = [
     ("diffdem.mesh",),
     ("diffdem.forces",),
     ("diffdem.neighbors", "diffdem.integrate"),
-    ("diffdem.engine", "diffdem.health", "diffdem.verification", "diffdem.scenes",
-     "diffdem.config"),
+    ("diffdem.engine", "diffdem.health", "diffdem.snapshot", "diffdem.verification",
+     "diffdem.scenes", "diffdem.config"),
     ("diffdem.calibrate", "diffdem.sensitivity"),
     ("diffdem.commands", "diffdem.cli"),
 ]

@@ -209,14 +209,19 @@ def _damping_velocity(state: State, model: Model):
             state.spin + half * state.angular_acceleration)
 
 
+def bodies_of(state: State, params: Params, layout: Layout, model: Model) -> Bodies:
+    """The particles as the contact laws see them at ``state``."""
+    vd, wd = _damping_velocity(state, model)
+    return Bodies(state.position, state.velocity, state.spin, vd, wd, params.radius,
+                  particle_mass(params, layout), layout.particle_material)
+
+
 def compute_forces(state: State, params: Params, layout: Layout, model: Model) -> Forces:
     """The contact forces and torques on every particle, and on every wall, at ``state``: the
     pairs of ``layout`` and each wall (its contact list where ``layout.wall_pairs`` has one,
     else every sphere) evaluated apart (:mod:`diffdem.forces`), their rows added up here."""
     x = state.position
-    vd, wd = _damping_velocity(state, model)
-    bodies = Bodies(x, state.velocity, state.spin, vd, wd, params.radius,
-                    particle_mass(params, layout), layout.particle_material)
+    bodies = bodies_of(state, params, layout, model)
     tables = material_tables(params, model)
     pairs = pair_forces(bodies, tables, layout.pair_i, layout.pair_j, state.pair_spring, model)
     # (particle, (F, 6) force and torque rows) of every listed contact, added by one scatter

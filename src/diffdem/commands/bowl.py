@@ -7,6 +7,7 @@ import json
 import math
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -20,11 +21,11 @@ HELP = ("simulate the drag-finishing bowl and report the force on the rod; with 
 OVERRIDES = {"stiffness_scale": ("run", "stiffness_scale"), "revolutions": ("run", "revolutions"),
              "settle_time": ("run", "settle_time"), "dt": ("run", "dt"),
              "rod_speed": ("rod", "speed"), "particles": ("media", "count"),
-             "walls": ("walls", "model")}
+             "walls": ("walls", "model"), "replicas": ("run", "replicas")}
 #: simulated seconds per chunk: progress, overflow check and a resumable save after each
 CHUNK_SECONDS = 0.005
 #: what a resume file holds (a file of another layout is ignored, as one of another scene)
-RESUME_FORMAT = 2
+RESUME_FORMAT = 3
 
 
 def add_arguments(p):
@@ -39,9 +40,16 @@ def add_arguments(p):
                    help="bowl and rod as analytic surfaces or as triangle facets (walls.model)")
     p.add_argument("--particles", type=int, metavar="N",
                    help="use the lowest N spheres of the packing (media.count)")
+    p.add_argument("--replicas", type=int, metavar="R",
+                   help="R independent replicas in one vmapped batch (run.replicas): the "
+                   "mean's standard error from their scatter too")
     p.add_argument("--out", metavar="FILE.h5", help="write the force series, parameters, "
                    "provenance and final state (HDF5), and FILE.png; a run killed before it "
                    "ended resumes from its last chunk when the same command is given again")
+    p.add_argument("--vtk", metavar="DIR", help="write VTK files for ParaView into DIR at the "
+                   "start and every 5 ms of simulated time (replica 0): particles (velocity, "
+                   "spin, contact force, contact number), the interaction network (normal force "
+                   "per contact), the bowl and the rod")
     p.add_argument("--json", action="store_true", help="print one JSON object to stdout")
     p.add_argument("--quiet", action="store_true", help="no progress line on stderr")
 
@@ -66,15 +74,38 @@ def _fingerprint(cfg, x, r) -> str:
     return hashlib.sha256(blob + x.tobytes() + r.tobytes() + __version__.encode()).hexdigest()
 
 
-def run_scene(cfg, *, progress=None, resume_file: Path | None = None, stop_after=None,
-              particles: bool = False):
-    """Settle and drag; returns a dict of the records (numpy), the final state and the run's
-    facts. ``resume_file``: saved after every chunk and continued from when it matches this
-    run; ``stop_after`` (chunks, for tests) interrupts the run as a kill would; ``particles``
-    also records every sphere's position, velocity and spin at every record."""
+def replica_velocities(cfg, n: int) -> np.ndarray:
+    """(replicas, n, 3) start velocities: zero for replica 0, for the others random directions
+    with root-mean-square speed ``run.replica_speed`` (seeded by ``run.seed``)."""
+    w = cfg["run"]
+    rng = np.random.default_rng(w["seed"])
+    v = rng.normal(0.0, w["replica_speed"] / math.sqrt(3.0), (w["replicas"], n, 3))
+    v[0] = 0.0
+    return v
+
+
+def member(tree, k: int):
+    """Replica ``k`` of a batched pytree (a Run, its state)."""
     import jax
 
-    from diffdem import engine
+    return jax.tree_util.tree_map(lambda a: a[k], tree)
+
+
+def run_scene(cfg, *, progress=None, resume_file: Path | None = None, stop_after=None,
+              particles: bool = False, vtk_dir: Path | None = None):
+    """Settle and drag; returns a dict of the records (numpy), the final state and the run's
+    facts. With ``run.replicas`` R > 1 the R replicas run as one vmapped batch and the records
+    and the state have a leading replica axis (``res["replicas"]`` says R). ``resume_file``:
+    saved after every chunk and continued from when it matches this run; ``stop_after``
+    (chunks, for tests) interrupts the run as a kill would; ``particles`` also records every
+    sphere's position, velocity and spin at every record; ``vtk_dir``: a VTK frame of replica
+    0 at the start and after every chunk (:func:`write_vtk_frame`). After every chunk the
+    health of each replica is checked (diffdem.health: a non-finite state, an overlap above
+    5 % of a radius, a sphere faster than the run can make it): SimulationError, the resume
+    file kept."""
+    import jax
+
+    from diffdem import engine, health
     from diffdem.integrate import Model
     from diffdem.io.checkpoint import load_checkpoint, save_checkpoint
     from diffdem.scenes import bowl
@@ -84,6 +115,8 @@ def run_scene(cfg, *, progress=None, resume_file: Path | None = None, stop_after
     dt, steps_per_contact = bowl.time_step(cfg, r)
     params, wall_material, omega, rod_wall = bowl.build(cfg, x, r)
     timing = cfg["run"]
+    replicas = timing["replicas"]
+    batched = replicas > 1
     t_end = timing["settle_time"] + timing["revolutions"] * 2 * math.pi / omega
     record_every = max(1, round(timing["record_interval"] / dt))
     n_records = math.ceil(t_end / (dt * record_every))
@@ -91,32 +124,56 @@ def run_scene(cfg, *, progress=None, resume_file: Path | None = None, stop_after
     model = Model(dt=dt, tension=cfg["contact"]["tension"])
     run = engine.setup(x, params, np.zeros(len(x), int), list(wall_material), model,
                        domain=bowl.domain(cfg, r))
+    run_params = params
+    if batched:
+        run = engine.broadcast(run, replicas)
+        run = replace(run, state=replace(run.state, velocity=jax.numpy.asarray(
+            replica_velocities(cfg, len(x)))))
+        run_params = engine.broadcast(params, replicas)
     fingerprint = _fingerprint(cfg, x, r)
-    done, parts, tunnelled = 0, [], set()
+    done, parts, tunnelled = 0, [], [set() for _ in range(replicas)]
     enlarged = 0  # list enlargements (each redoes a chunk and compiles the step again)
+    worst = 0.0  # largest overlap (fraction of a radius) any chunk's end showed
     saved = None if resume_file is None else load_checkpoint(resume_file)
     if (saved is not None and saved.get("fingerprint") == fingerprint
             and saved.get("format") == RESUME_FORMAT):
         run = jax.tree_util.tree_map(jax.numpy.asarray, saved["run"])
-        done, parts, tunnelled = saved["done"], saved["parts"], set(saved["tunnelled"])
-        enlarged = saved["enlarged"]
-    start = {"done": done, "position": np.asarray(run.state.position),
+        done, parts = saved["done"], saved["parts"]
+        tunnelled = [set(t) for t in saved["tunnelled"]]
+        enlarged, worst = saved["enlarged"], saved["max_overlap"]
+    members = [member(run, k) for k in range(replicas)] if batched else [run]
+    wall_speed = omega * (cfg["rod"]["axis_distance"] + cfg["rod"]["radius"])
+    start = {"done": done, "position": [np.asarray(m.state.position) for m in members],
+             "health": [health.health(m, params) for m in members],
              "caps": _capacities(run.spec.lists), "chunks": 0}
 
-    def on_chunk(now, rec):  # census, resume file, the interruption a test asks for
-        nonlocal done, enlarged
-        after = np.asarray(now.state.position)
-        tunnelled.update(bowl.escaped_through_wall(cfg, start["position"], after).tolist())
+    r_min = float(np.min(r))
+    if vtk_dir is not None and done == 0:
+        write_vtk_frame(vtk_dir, 0, members[0], params, cfg, r_min)
+
+    def on_chunk(now, rec):  # census, health, resume file, the interruption a test asks for
+        nonlocal done, enlarged, worst
+        now_members = [member(now, k) for k in range(replicas)] if batched else [now]
+        for k, m in enumerate(now_members):
+            h = health.check(m, params, reference=start["health"][k], wall_speed=wall_speed)
+            worst = max(worst, h.max_overlap)
+            after = np.asarray(m.state.position)
+            tunnelled[k].update(
+                bowl.escaped_through_wall(cfg, start["position"][k], after).tolist())
+            start["position"][k] = after
         parts.append(rec)
-        done += len(rec.time)
+        done += rec.time.shape[-1]
+        if vtk_dir is not None:
+            write_vtk_frame(vtk_dir, math.ceil(done / chunk), now_members[0], params, cfg, r_min)
         caps = _capacities(now.spec.lists)
         enlarged += caps != start["caps"]
-        start.update(position=after, caps=caps, chunks=start["chunks"] + 1)
+        start.update(caps=caps, chunks=start["chunks"] + 1)
         if resume_file is not None:
             save_checkpoint(resume_file, {"format": RESUME_FORMAT, "fingerprint": fingerprint,
                                           "run": jax.tree_util.tree_map(np.asarray, now),
                                           "done": done, "parts": parts,
-                                          "tunnelled": sorted(tunnelled), "enlarged": enlarged})
+                                          "tunnelled": [sorted(t) for t in tunnelled],
+                                          "enlarged": enlarged, "max_overlap": worst})
         if stop_after is not None and start["chunks"] >= stop_after and done < n_records:
             raise KeyboardInterrupt
 
@@ -125,26 +182,107 @@ def run_scene(cfg, *, progress=None, resume_file: Path | None = None, stop_after
                             steps_total=n_records * record_every))
 
     if done < n_records:
-        run, _ = engine.simulate(run, params, n_records - done, record_every,
+        run, _ = engine.simulate(run, run_params, n_records - done, record_every,
                                  chunk_records=chunk, on_chunk=on_chunk, particles=particles,
+                                 batched=batched,
                                  progress=None if progress is None else report)
-    recs = engine.Recorded(*(np.concatenate([getattr(p, f) for p in parts])
+    axis = 1 if batched else 0
+    recs = engine.Recorded(*(np.concatenate([getattr(p, f) for p in parts], axis=axis)
                              for f in engine.Recorded._fields))
-    state = run.state
     if not np.all(np.isfinite(recs.wall_force_mean)):
         raise SimulationError("the force on the walls became non-finite (unstable time step?)")
-    return {"records": recs, "state": state, "x": x, "r": r, "dt": dt, "omega": omega,
+    return {"records": recs, "state": run.state, "run": run, "params": params, "x": x, "r": r,
+            "dt": dt, "omega": omega, "replicas": replicas,
             "steps": n_records * record_every, "record_every": record_every,
-            "steps_per_contact": steps_per_contact, "tunnelled": sorted(tunnelled),
+            "steps_per_contact": steps_per_contact,
+            "tunnelled": [sorted(t) for t in tunnelled] if batched else sorted(tunnelled[0]),
             "wall_material": wall_material, "rod_wall": rod_wall, "list_enlargements": enlarged,
-            "list_builds": int(run.nbrs.builds)}
+            "list_builds": int(np.max(run.nbrs.builds)), "max_overlap": worst}
 
 
 def _capacities(spec) -> tuple:
     return spec.cell_capacity, spec.pair_capacity, spec.facet_capacity
 
 
+def replica(res: dict, k: int) -> dict:
+    """The result of replica ``k`` of an ensemble, as one run's result."""
+    if res.get("replicas", 1) == 1:
+        return res
+    one = dict(res, replicas=1, state=member(res["state"], k), run=member(res["run"], k),
+               tunnelled=res["tunnelled"][k])
+    one["records"] = type(res["records"])(*(a[k] for a in res["records"]))
+    return one
+
+
+#: replicas whose low-pass F_n series correlate more than this (mean over pairs) are not
+#: independent: their scatter then understates the error of the mean
+MAX_REPLICA_CORRELATION = 0.3
+
+
 def analyse(cfg, res) -> dict:
+    """Workpiece-frame forces over the window: means, raw and low-pass std, block-averaged
+    standard errors, the bed census. An ensemble (``run.replicas`` > 1): each replica's
+    summary under ``"replicas"``; on top the mean of the replicas' means with two standard
+    errors, ``*_sem_block_N`` (the replicas' block-averaged errors combined) and
+    ``*_sem_replicas_N`` (their scatter, std / sqrt(R)), and ``*_sem_N`` the larger of the two;
+    ``F_n_replica_chi2_p``: the probability of a scatter at least as large as the one seen if
+    the block errors were right; ``replica_correlation``: the mean correlation of the replicas'
+    low-pass F_n over the window about its linear trend (near 0: independent)."""
+    from scipy.signal import detrend
+    from scipy.stats import chi2
+
+    from diffdem.statistics import lowpass
+
+    n_rep = res.get("replicas", 1)
+    if n_rep == 1:
+        return _analyse_one(cfg, res)
+    each = [_analyse_one(cfg, replica(res, k)) for k in range(n_rep)]
+    series = {"time_s": each[0]["series"]["time_s"]}
+    for name in ("F_n_N", "F_t_N", "F_z_N"):
+        series[name] = np.stack([e["series"][name] for e in each])
+    out = {}
+    for name in ("F_n", "F_t", "F_z"):
+        means = np.array([e[f"{name}_mean_N"] for e in each])
+        sems = np.array([e[f"{name}_sem_N"] for e in each])
+        block = float(np.sqrt(np.sum(sems**2)) / n_rep)
+        scatter = float(np.std(means, ddof=1) / math.sqrt(n_rep))
+        out.update({f"{name}_mean_N": float(means.mean()),
+                    f"{name}_sem_N": max(block, scatter),
+                    f"{name}_sem_block_N": block, f"{name}_sem_replicas_N": scatter,
+                    f"{name}_std_N": float(np.sqrt(np.mean([e[f"{name}_std_N"] ** 2
+                                                             for e in each]))),
+                    f"{name}_std_lowpass_N": float(np.sqrt(np.mean(
+                        [e[f"{name}_std_lowpass_N"] ** 2 for e in each]))),
+                    f"{name}_max_abs_N": max(e[f"{name}_max_abs_N"] for e in each),
+                    f"{name}_sem_converged": all(e[f"{name}_sem_converged"] for e in each)})
+        if name == "F_n":
+            mean = means.mean()
+            stat = float(np.sum((means - mean) ** 2 / np.maximum(sems, 1e-300) ** 2))
+            out["F_n_replica_chi2_p"] = float(chi2.sf(stat, n_rep - 1))
+    lo, hi = each[0]["window_s"]
+    t = series["time_s"]
+    win = (t >= lo) & (t <= hi)
+    rate = 1.0 / (res["dt"] * res["record_every"])
+    # fluctuations about each replica's linear trend: a shared drift (the bed still settling
+    # into the drag) is the mean's business, not a sign of dependence
+    smooth = np.stack([detrend(lowpass(f, rate, each[0]["lowpass_hz"])[win])
+                       for f in series["F_n_N"]])
+    c = np.corrcoef(smooth)
+    out["replica_correlation"] = float(c[np.triu_indices(n_rep, 1)].mean())
+    out["sem_blocks"] = dict(each[0]["sem_blocks"], replicas=(
+        f"{n_rep} replicas: the standard error is the larger of the replicas' block errors "
+        "combined and their scatter"))
+    out["window_s"], out["lowpass_hz"] = each[0]["window_s"], each[0]["lowpass_hz"]
+    for key in ("in_bowl", "out_of_bowl", "under_floor", "through_wall"):
+        out[key] = sum(e[key] for e in each)
+    out["bed_height_m"] = float(np.mean([e["bed_height_m"] for e in each]))
+    out["replicas"] = [{k: v for k, v in e.items() if k not in ("series", "sem_blocks")}
+                       for e in each]
+    out["series"] = series
+    return out
+
+
+def _analyse_one(cfg, res) -> dict:
     """Workpiece-frame forces over the window: means, raw and low-pass std, block-averaged
     standard errors, the bed census."""
     from diffdem.scenes import bowl
@@ -188,15 +326,105 @@ def _write_h5(path: Path, cfg, res, summary: dict, series: dict):
     from diffdem.provenance import provenance
 
     force = {k: np.asarray(v) for k, v in series.items()}
-    force["lab_N"] = res["records"].wall_force_mean[:, res["rod_wall"]]
+    force["lab_N"] = res["records"].wall_force_mean[..., res["rod_wall"], :]
     parameters = {f"{table}.{k}": v for table, keys in cfg.values.items() for k, v in keys.items()}
     parameters["packing"] = str(cfg.packing or "packaged")
-    final = {"position_m": np.asarray(res["state"].position),
+    final = {"position_m": np.asarray(res["state"].position),  # (replicas,) N, 3
              "velocity_m_s": np.asarray(res["state"].velocity), "radius_m": res["r"]}
     write_hdf5(path, {"force": force, "parameters": {}, "final_state": final},
                group_attrs={"parameters": parameters},
                attrs={"summary_json": json.dumps(summary),
                       "provenance_json": json.dumps(provenance(), default=str)})
+
+
+def network(snap):
+    """(points (M, 3), segments (C + K, 2) into them, normal force (C + K,), wall (C + K,):
+    -1 for a sphere-sphere contact, else the wall's index) of a snapshot's contacts."""
+    n = len(snap.force)
+    points = np.concatenate([snap.position, snap.wall_point])
+    seg = np.concatenate([np.column_stack([snap.pair_i, snap.pair_j]),
+                          np.column_stack([snap.wall_sphere,
+                                           n + np.arange(len(snap.wall_sphere))])]).astype(int)
+    force = np.concatenate([snap.normal_force, snap.wall_normal_force])
+    wall = np.concatenate([np.full(len(snap.pair_i), -1), snap.wall_index])
+    return points, seg, force, wall
+
+
+def write_vtk_frame(directory: Path, index: int, run1, params, cfg, r_min: float):
+    """One frame of the VTK series (replica 0): particles_NNNN.vtu (radius, velocity, spin,
+    contact force, contact number), network_NNNN.vtu (a line per contact: sphere to sphere,
+    or sphere to its contact point on a wall; normal force and the wall, -1 for none),
+    rod_NNNN.vtu at its pose; bowl.vtu once."""
+    from diffdem import snapshot
+    from diffdem.io import vtk
+    from diffdem.scenes import bowl
+
+    snap = snapshot.contacts(run1, params)
+    s = run1.state
+    vtk.write_particles(directory / f"particles_{index:04d}.vtu", snap.position,
+                        np.asarray(params.radius),
+                        {"velocity_m_s": np.asarray(s.velocity), "spin_rad_s": np.asarray(s.spin),
+                         "contact_force_N": snap.force, "contacts": snap.contacts})
+    points, seg, force, wall = network(snap)
+    vtk.write_network(directory / f"network_{index:04d}.vtu", points, seg[:, 0], seg[:, 1],
+                      {"normal_force_N": force, "wall": wall})
+    surf = bowl.surfaces(cfg, r_min, snap.time)
+    vtk.write_surface(directory / f"rod_{index:04d}.vtu", surf["rod"])
+    if not (directory / "bowl.vtu").is_file():
+        vtk.write_surface(directory / "bowl.vtu", surf["bowl"])
+
+
+def plot_network(path: Path, run1, params, cfg):
+    """PNG of the interaction network at ``run1``'s state, drawn as the paper's Fig. 4b-c
+    (Uhlmann et al. 2015): every contact (sphere-sphere, and sphere-wall to the contact point)
+    a line coloured from green (no force) to red (the largest normal force) and as wide as its
+    force, seen from above and from the side, with the bowl and the rod."""
+    import matplotlib
+
+    from diffdem import snapshot
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.collections import LineCollection
+
+    snap = snapshot.contacts(run1, params)
+    points, seg, f, wall = network(snap)
+    f = np.clip(f, 0.0, None)
+    top = float(f.max()) if f.size and f.max() > 0 else 1.0
+    order = np.argsort(f)  # the strongest chains drawn last, on top
+    lines, f = points[seg[order]], f[order]
+    R, h = cfg["bowl"]["radius"], cfg["bowl"]["height"]
+    rod = cfg["rod"]
+    theta = (rod["speed"] / rod["axis_distance"]) * max(snap.time - cfg["run"]["settle_time"],
+                                                        0.0)
+    rx, ry = rod["axis_distance"] * math.cos(theta), rod["axis_distance"] * math.sin(theta)
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.6), gridspec_kw={"width_ratios": [1, 1.25]})
+    cmap = plt.get_cmap("RdYlGn_r")
+    for ax, (a, b), title in ((axes[0], (0, 1), "from above"),
+                              (axes[1], (0, 2), "from the side, all depths")):
+        ax.add_collection(LineCollection(1e3 * lines[:, :, [a, b]],
+                                         linewidths=0.2 + 3.0 * f / top, colors=cmap(f / top)))
+        ax.set_aspect("equal")
+        ax.set_title(title, fontsize=9)
+    axes[0].add_patch(plt.Circle((0, 0), 1e3 * R, fill=False, color="0.3"))
+    axes[0].add_patch(plt.Circle((1e3 * rx, 1e3 * ry), 1e3 * rod["radius"], color="C0",
+                                 alpha=0.5))
+    axes[0].set(xlim=(-1.05e3 * R, 1.05e3 * R), ylim=(-1.05e3 * R, 1.05e3 * R),
+                xlabel="x (mm)", ylabel="y (mm)")
+    axes[1].plot([-1e3 * R, -1e3 * R, 1e3 * R, 1e3 * R], [1e3 * h, 0, 0, 1e3 * h], color="0.3")
+    axes[1].add_patch(plt.Rectangle((1e3 * (rx - rod["radius"]), 1e3 * rod["bottom"]),
+                                    2e3 * rod["radius"], 1e3 * (rod["top"] - rod["bottom"]),
+                                    color="C0", alpha=0.3))
+    zmax = max(float(np.max(snap.position[:, 2])), rod["bottom"]) + 0.01
+    axes[1].set(xlim=(-1.05e3 * R, 1.05e3 * R), ylim=(-2, 1e3 * min(h, zmax)),
+                xlabel="x (mm)", ylabel="z (mm)")
+    sm = plt.cm.ScalarMappable(cmap=cmap, norm=plt.Normalize(0, top))
+    fig.colorbar(sm, ax=axes, shrink=0.8, label="normal force of the contact (N)")
+    n_walls = int((wall >= 0).sum())
+    fig.suptitle(f"interaction network at t = {snap.time:.4f} s: {len(f) - n_walls} "
+                 f"sphere-sphere and {n_walls} sphere-wall contacts", fontsize=10)
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
 
 
 def plot_force(path: Path, series: dict, summary: dict):
@@ -211,7 +439,11 @@ def plot_force(path: Path, series: dict, summary: dict):
 
     fig, ax = plt.subplots(figsize=(8, 4))
     t = series["time_s"]
-    ax.plot(t, series["F_n_N"], lw=0.4, color="0.6", label="F_n (record means)")
+    fn = np.atleast_2d(series["F_n_N"])
+    for k, f in enumerate(fn):
+        ax.plot(t, f, lw=0.4, color="0.6", alpha=1.0 if len(fn) == 1 else 0.5,
+                label=None if k else "F_n (record means)" + (
+                    f", {len(fn)} replicas" if len(fn) > 1 else ""))
     lo, hi = summary["window_s"]
     ax.axvspan(lo, hi, color="C0", alpha=0.06, label="averaging window")
     ax.axhline(summary["F_n_mean_N"], color="C0",
@@ -247,8 +479,13 @@ def run(args) -> int:
     if out is not None:
         out.parent.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
+    vtk_dir = Path(args.vtk) if args.vtk else None
+    if vtk_dir is not None:
+        if vtk_dir.exists() and not vtk_dir.is_dir():
+            raise InputError(f"--vtk {args.vtk}: exists and is not a folder")
+        vtk_dir.mkdir(parents=True, exist_ok=True)
     res = run_scene(cfg, progress=None if args.quiet else _progress(sys.stderr),
-                    resume_file=resume)
+                    resume_file=resume, vtk_dir=vtk_dir)
     wall = time.perf_counter() - t0
     summary = analyse(cfg, res)
     series = summary.pop("series")
@@ -260,7 +497,8 @@ def run(args) -> int:
                     "rod_speed_m_s": cfg["rod"]["speed"], "wall_time_s": wall,
                     "list_builds": res["list_builds"],
                     "list_enlargements": res["list_enlargements"],
-                    "particle_steps_per_s": n * res["steps"] / wall})
+                    "replicas_run": res["replicas"], "max_overlap_fraction": res["max_overlap"],
+                    "particle_steps_per_s": res["replicas"] * n * res["steps"] / wall})
     warnings = []
     if summary["under_floor"] or summary["through_wall"]:
         warnings.append(f"{summary['under_floor']} sphere(s) under the floor and "
@@ -271,22 +509,40 @@ def run(args) -> int:
     if not summary["F_n_sem_converged"]:
         warnings.append("the block-averaged standard error of F_n had not levelled off: the "
                         "window is short against the force's correlation time; run longer")
+    if res["replicas"] > 1:
+        if summary["replica_correlation"] > MAX_REPLICA_CORRELATION:
+            corr = summary["replica_correlation"]
+            warnings.append(f"the replicas' low-pass F_n correlate ({corr:.2f} on average): "
+                            "they are not independent, and their scatter "
+                            "understates the error; raise run.replica_speed or settle longer")
+        if summary["F_n_replica_chi2_p"] < 0.01:
+            warnings.append("the replicas' means scatter more than their block errors allow "
+                            f"(p = {summary['F_n_replica_chi2_p']:.2g}): the standard error "
+                            "given is their scatter")
     summary["warnings"] = warnings
     if out is not None:
         _write_h5(out, cfg, res, summary, series)
         plot_force(out.with_suffix(".png"), series, summary)
+        network = out.with_name(out.stem + "_network.png")
+        plot_network(network, replica(res, 0)["run"], res["params"], cfg)
         resume.unlink(missing_ok=True)
-        summary["outputs"] = [str(out), str(out.with_suffix(".png"))]
+        summary["outputs"] = [str(out), str(out.with_suffix(".png")), str(network)]
     if args.json:
         json.dump(summary, sys.stdout, indent=2)
         print()
         return 0
-    print(f"bowl: {cfg.source}, {n} spheres, stiffness x{plain(cfg['run']['stiffness_scale'])}, "
+    print(f"bowl: {cfg.source}, {n} spheres"
+          + (f" x {res['replicas']} replicas" if res["replicas"] > 1 else "")
+          + f", stiffness x{plain(cfg['run']['stiffness_scale'])}, "
           f"dt {res['dt']:.4g} s ({res['steps_per_contact']:.0f} steps per shortest contact), "
           f"{res['steps']} steps")
     print(f"  F_n = {summary['F_n_mean_N']:.3f} N (standard error {summary['F_n_sem_N']:.3f}; "
           f"std {summary['F_n_std_N']:.2f} raw, {summary['F_n_std_lowpass_N']:.2f} after a "
           f"{summary['lowpass_hz']:g} Hz low-pass)")
+    if res["replicas"] > 1:
+        print(f"  {res['replicas']} replicas: standard error {summary['F_n_sem_block_N']:.3f} "
+              f"from their block errors, {summary['F_n_sem_replicas_N']:.3f} from their scatter; "
+              f"low-pass correlation {summary['replica_correlation']:.2f}")
     m, sd = bowl.MEASURED_F_N
     print(f"  F_t = {summary['F_t_mean_N']:.3f} N, F_z = {summary['F_z_mean_N']:.3f} N; "
           f"measured F_n: {m} +/- {sd} N")
@@ -295,5 +551,7 @@ def run(args) -> int:
     for w in warnings:
         print(f"  warning: {w}")
     if out is not None:
-        print(f"  wrote {out} and {out.with_suffix('.png')}")
+        print(f"  wrote {', '.join(summary['outputs'])}")
+    if vtk_dir is not None:
+        print(f"  VTK series (ParaView) in {vtk_dir}")
     return 0

@@ -103,6 +103,13 @@ BOWL_TABLES = {
                           "Butterworth, zero phase) for the sensor-like standard deviation",
                           **_POS),
         "gravity": Key(NUMBER, 9.81, "m/s²", "gravitational acceleration (along -z)", lo=0.0),
+        "replicas": Key(INTEGER, 1, "–", "independent replicas of the run, one vmapped batch: "
+                        "replica 0 starts at rest, the others with random velocities, so they "
+                        "settle into different beds; the mean's standard error then comes from "
+                        "their scatter too", lo=1),
+        "replica_speed": Key(NUMBER, 0.01, "m/s", "root-mean-square start speed of the "
+                             "spheres of replicas 1, 2, ... (a random direction each)", **_POS),
+        "seed": Key(INTEGER, 0, "–", "seed of the replicas' random start velocities", lo=0),
     },
     "walls": {
         "model": Key(STRING, "analytic", "–", "`\"analytic\"`: floor plane, concave cylinder, "
@@ -261,6 +268,20 @@ def walls_of(cfg: BowlConfig, r_min: float):
             Cylinder.make(bowl["radius"], lower=0.0, upper=bowl["height"], inside=True),
             Moving(SolidCylinder.make(rod["radius"], rod["bottom"], rod["top"], center=centre),
                    turn)), 2
+
+
+def surfaces(cfg: BowlConfig, r_min: float, t: float) -> dict:
+    """{"bowl": (T, 3, 3), "rod": (T, 3, 3)}: floor and wall, and the rod where it stands at
+    time ``t``, as the facet model's triangles in the lab frame (for pictures and VTK files)."""
+    from dataclasses import replace
+
+    facets = replace(cfg, values={**cfg.values, "walls": {**cfg["walls"], "model": "facets"}})
+    (floor, wall, rod), _ = walls_of(facets, r_min)
+    rot, c = (np.asarray(a) for a in rod.motion.pose(t))
+    body = np.asarray(rod.mesh.triangle_corners)
+    return {"bowl": np.concatenate([np.asarray(floor.triangle_corners),
+                                    np.asarray(wall.triangle_corners)]),
+            "rod": body @ rot.T + c}
 
 
 def build(cfg: BowlConfig, x: np.ndarray, r: np.ndarray):
