@@ -150,11 +150,11 @@ def test_bad_input_is_one_line_and_exit_2(tmp_path, capsys, toml, packing, argv,
     assert not out.exists()
 
 
-def _one_step_wall_forces(model_name, x, r):
+def _one_step_wall_forces(model_name, x, r, config=None):
     from diffdem import engine
     from diffdem.integrate import Model
 
-    cfg = load_bowl_config(None, {("walls", "model"): model_name})
+    cfg = load_bowl_config(config, {("walls", "model"): model_name})
     params, wall_material, _, rod_wall = bowl.build(cfg, x, r)
     run = engine.setup(x, params, np.zeros(len(x), int), list(wall_material),
                        Model(dt=1e-7), domain=bowl.domain(cfg, r), overlap_tolerance=0.05)
@@ -186,3 +186,77 @@ def test_facet_bowl_matches_the_analytic_bowl_within_the_statistics(small):
     assert got["in_bowl"] == 150 and got["under_floor"] == 0 and got["through_wall"] == 0
     assert abs(got["F_n_mean_N"] - out["F_n_mean_N"]) < 3 * np.hypot(got["F_n_sem_N"],
                                                                      out["F_n_sem_N"])
+
+
+def _stl_scene(tmp_path, r_min=3.2e-3):
+    """The facet model's own bowl (floor and wall) and rod written as STL files in mm."""
+    from diffdem.io.stl import write_stl
+
+    surf = bowl.surfaces(load_bowl_config(None), r_min, 0.0)
+    write_stl(tmp_path / "bowl.stl", 1e3 * surf["bowl"])
+    write_stl(tmp_path / "rod.stl", 1e3 * surf["rod"], binary=False)
+    cfg = tmp_path / "stl.toml"
+    cfg.write_text('[walls]\nmodel = "stl"\nbowl_stl = "bowl.stl"\nrod_stl = "rod.stl"\n'
+                   "stl_scale = 0.001\n")
+    return cfg
+
+
+def test_stl_walls_are_the_surfaces_of_the_files(tmp_path):
+    """walls.model = "stl": the bowl and the rod are the files' triangles in metres (mm files,
+    stl_scale = 0.001), the rod turning about the z axis from where the file puts it; the
+    census and the grid follow the STL bowl's bounding cylinder."""
+    cfg = load_bowl_config(_stl_scene(tmp_path))
+    walls, rod_wall = bowl.walls_of(cfg, 3.2e-3)
+    surf = bowl.surfaces(load_bowl_config(None), 3.2e-3, 0.0)
+    assert rod_wall == 1 and len(walls) == 2
+
+    def same(a, b):  # the same triangles, in any order
+        key = (lambda c: np.round(np.sort(c.reshape(len(c), -1), axis=1), 9))
+        np.testing.assert_allclose(np.sort(key(a), axis=0), np.sort(key(b), axis=0), atol=1e-9)
+
+    same(np.asarray(walls[0].triangle_corners), surf["bowl"])
+    later = bowl.surfaces(cfg, 3.2e-3, cfg["run"]["settle_time"] + 0.01)
+    same(later["rod"], bowl.surfaces(load_bowl_config(None), 3.2e-3,
+                                     cfg["run"]["settle_time"] + 0.01)["rod"])
+    R, floor, rim = bowl.extent(cfg)
+    assert R == pytest.approx(0.05, rel=1e-6) and floor == 0.0 and rim == pytest.approx(0.1)
+    assert bowl.rod_reach(cfg) == pytest.approx(0.03, rel=1e-6)
+
+
+@pytest.mark.slow  # ~2 min on 2 cores: two mesh-contact programs compiled
+def test_stl_walls_give_the_facet_forces(tmp_path):
+    """User STL walls: the facet model's own triangles, written in mm and read back with
+    stl_scale = 0.001, push a sphere in the floor and one on the rod's cap as the facet model
+    does (one surface for floor and wall: the bowl is wall 0, the rod wall 1)."""
+    cfg = _stl_scene(tmp_path)
+    r = np.array([3.2e-3, 3.2e-3])
+    x = np.array([[-0.02, 0.01, 3.2e-3 - 2e-5], [0.0252, 0.0003, 0.015 - 3.2e-3 + 1e-5]])
+    facets, rod_f = _one_step_wall_forces("facets", x, r)
+    stl, rod_s = _one_step_wall_forces("stl", x, r, config=cfg)
+    assert rod_s == 1 and len(stl) == 2
+    np.testing.assert_allclose(stl[0], facets[0] + facets[1], rtol=1e-7, atol=1e-12)  # bowl
+    np.testing.assert_allclose(stl[rod_s], facets[rod_f], rtol=1e-7, atol=1e-12)  # rod
+    assert stl[0][2] < -1.0
+
+
+@pytest.mark.parametrize("walls, files, needle", [
+    ('model = "stl"\nrod_stl = "rod.stl"\n', {"rod.stl": None}, "needs walls.bowl_stl"),
+    ('model = "stl"\nbowl_stl = "bowl.stl"\nrod_stl = "rod.stl"\n',
+     {"bowl.stl": "solid x\nfacet normal 0 0 1\nouter loop\nvertex 0 0 0\nendloop\n",
+      "rod.stl": None}, "bowl.stl"),
+    ('model = "stl"\nbowl_stl = "bowl.stl"\nrod_stl = "none.stl"\n', {"bowl.stl": None},
+     "none.stl: cannot read"),
+])
+def test_bad_stl_is_one_line_and_exit_2(tmp_path, capsys, walls, files, needle):
+    good = _stl_scene(tmp_path)  # writes bowl.stl and rod.stl
+    for name, text in files.items():
+        if text is not None:
+            (tmp_path / name).write_text(text)
+    assert good.is_file()
+    cfg = tmp_path / "bad.toml"
+    cfg.write_text("[walls]\n" + walls)
+    out = tmp_path / "o" / "run.h5"
+    assert main(["bowl", str(cfg), "--quiet", "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert needle in err and len(err.strip().splitlines()) == 1, err
+    assert not out.exists()

@@ -117,6 +117,10 @@ def load_bowl_config(path: str | Path | None, overrides: dict | None = None) -> 
         packing = Path(packing)
         if not packing.is_absolute() and path is not None:
             packing = Path(path).parent / packing
+    for key in ("bowl_stl", "rod_stl"):  # files are relative to the TOML, like the packing
+        name = values["walls"].get(key)
+        if name is not None and not Path(name).is_absolute() and path is not None:
+            values["walls"][key] = str(Path(path).parent / name)
     return BowlConfig(values, packing, source)
 
 

@@ -36,8 +36,9 @@ def add_arguments(p):
     p.add_argument("--settle-time", type=float, metavar="T", help="settling time (s)")
     p.add_argument("--dt", type=float, metavar="DT", help="time step (s)")
     p.add_argument("--rod-speed", type=float, metavar="V", help="speed of the rod's axis (m/s)")
-    p.add_argument("--walls", choices=("analytic", "facets"),
-                   help="bowl and rod as analytic surfaces or as triangle facets (walls.model)")
+    p.add_argument("--walls", choices=("analytic", "facets", "stl"),
+                   help="bowl and rod as analytic surfaces, as triangle facets, or from the STL "
+                   "files walls.bowl_stl and walls.rod_stl (walls.model)")
     p.add_argument("--particles", type=int, metavar="N",
                    help="use the lowest N spheres of the packing (media.count)")
     p.add_argument("--replicas", type=int, metavar="R",
@@ -142,7 +143,7 @@ def run_scene(cfg, *, progress=None, resume_file: Path | None = None, stop_after
         tunnelled = [set(t) for t in saved["tunnelled"]]
         enlarged, worst = saved["enlarged"], saved["max_overlap"]
     members = [member(run, k) for k in range(replicas)] if batched else [run]
-    wall_speed = omega * (cfg["rod"]["axis_distance"] + cfg["rod"]["radius"])
+    wall_speed = omega * bowl.rod_reach(cfg)
     start = {"done": done, "position": [np.asarray(m.state.position) for m in members],
              "health": [health.health(m, params) for m in members],
              "caps": _capacities(run.spec.lists), "chunks": 0}
@@ -393,8 +394,11 @@ def plot_network(path: Path, run1, params, cfg):
     top = float(f.max()) if f.size and f.max() > 0 else 1.0
     order = np.argsort(f)  # the strongest chains drawn last, on top
     lines, f = points[seg[order]], f[order]
-    R, h = cfg["bowl"]["radius"], cfg["bowl"]["height"]
+    from diffdem.scenes.bowl import extent
+
+    R, _, h = extent(cfg)
     rod = cfg["rod"]
+    analytic_rod = cfg["walls"]["model"] != "stl"  # an STL rod is not drawn
     theta = (rod["speed"] / rod["axis_distance"]) * max(snap.time - cfg["run"]["settle_time"],
                                                         0.0)
     rx, ry = rod["axis_distance"] * math.cos(theta), rod["axis_distance"] * math.sin(theta)
@@ -407,14 +411,16 @@ def plot_network(path: Path, run1, params, cfg):
         ax.set_aspect("equal")
         ax.set_title(title, fontsize=9)
     axes[0].add_patch(plt.Circle((0, 0), 1e3 * R, fill=False, color="0.3"))
-    axes[0].add_patch(plt.Circle((1e3 * rx, 1e3 * ry), 1e3 * rod["radius"], color="C0",
-                                 alpha=0.5))
+    if analytic_rod:
+        axes[0].add_patch(plt.Circle((1e3 * rx, 1e3 * ry), 1e3 * rod["radius"], color="C0",
+                                     alpha=0.5))
     axes[0].set(xlim=(-1.05e3 * R, 1.05e3 * R), ylim=(-1.05e3 * R, 1.05e3 * R),
                 xlabel="x (mm)", ylabel="y (mm)")
     axes[1].plot([-1e3 * R, -1e3 * R, 1e3 * R, 1e3 * R], [1e3 * h, 0, 0, 1e3 * h], color="0.3")
-    axes[1].add_patch(plt.Rectangle((1e3 * (rx - rod["radius"]), 1e3 * rod["bottom"]),
-                                    2e3 * rod["radius"], 1e3 * (rod["top"] - rod["bottom"]),
-                                    color="C0", alpha=0.3))
+    if analytic_rod:
+        axes[1].add_patch(plt.Rectangle((1e3 * (rx - rod["radius"]), 1e3 * rod["bottom"]),
+                                        2e3 * rod["radius"], 1e3 * (rod["top"] - rod["bottom"]),
+                                        color="C0", alpha=0.3))
     zmax = max(float(np.max(snap.position[:, 2])), rod["bottom"]) + 0.01
     axes[1].set(xlim=(-1.05e3 * R, 1.05e3 * R), ylim=(-2, 1e3 * min(h, zmax)),
                 xlabel="x (mm)", ylabel="z (mm)")

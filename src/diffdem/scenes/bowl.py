@@ -114,10 +114,19 @@ BOWL_TABLES = {
     "walls": {
         "model": Key(STRING, "analytic", "–", "`\"analytic\"`: floor plane, concave cylinder, "
                      "solid rod with a rounded rim; `\"facets\"`: the same surfaces as "
-                     "triangles (flat facets: R_eq = r on every face)",
-                     choices=("analytic", "facets")),
-        "segments": Key(INTEGER, 96, "–", "facets around a circle; the flats lie inside it by at "
-                        "most R (1 - cos(π/segments))", lo=8),
+                     "triangles (flat facets: R_eq = r on every face); `\"stl\"`: the bowl "
+                     "and the rod from the STL files `bowl_stl` and `rod_stl`",
+                     choices=("analytic", "facets", "stl")),
+        "bowl_stl": Key(STRING, None, "–", "with model = \"stl\": the bowl (floor and wall, "
+                        "one surface) as an STL file, lab frame, z up, fixed (relative to the "
+                        "TOML file)", default_text="none"),
+        "rod_stl": Key(STRING, None, "–", "with model = \"stl\": the rod (workpiece) as an STL "
+                       "file, in the lab frame where it stands when the drag starts; it turns "
+                       "about the z axis at rod.speed / rod.axis_distance", default_text="none"),
+        "stl_scale": Key(NUMBER, 1.0, "–", "factor from the STL files' units to metres "
+                         "(0.001 for files in mm)", **_POS),
+        "segments": Key(INTEGER, 96, "–", "facets around a circle (model = \"facets\"); the "
+                        "flats lie inside it by at most R (1 - cos(π/segments))", lo=8),
     },
 }
 
@@ -181,6 +190,67 @@ def read_packing(path: Path, count: int | None = None) -> tuple[np.ndarray, np.n
     return data[:, :3], data[:, 3]
 
 
+def stl_walls(cfg: BowlConfig):
+    """(bowl mesh, rod mesh) of walls.model = "stl" (InputError naming a missing key or a file
+    that is not STL), cached per config."""
+    from diffdem.mesh import load_stl
+
+    w = cfg["walls"]
+    for key in ("bowl_stl", "rod_stl"):
+        if not w.get(key):
+            raise InputError(f"{cfg.source}: walls.model = \"stl\" needs walls.{key} (an STL "
+                             "file)")
+    key = (w["bowl_stl"], w["rod_stl"], w["stl_scale"])
+    if key not in _STL_CACHE:
+        _STL_CACHE[key] = (load_stl(w["bowl_stl"], w["stl_scale"]),
+                           load_stl(w["rod_stl"], w["stl_scale"]))
+    return _STL_CACHE[key]
+
+
+_STL_CACHE: dict = {}
+
+
+def extent(cfg: BowlConfig) -> tuple[float, float, float]:
+    """(radius, floor z, rim z) of the bowl: the keys, or an STL bowl's bounding cylinder about
+    the z axis (its radius that of the vertices above the lowest level)."""
+    if cfg["walls"]["model"] != "stl":
+        return cfg["bowl"]["radius"], 0.0, cfg["bowl"]["height"]
+    v = np.asarray(stl_walls(cfg)[0].vertices)
+    floor, rim = float(v[:, 2].min()), float(v[:, 2].max())
+    # the wall's vertices (above the floor's level) bound the bowl: a floor may overhang it
+    wall = v[v[:, 2] > floor + 1e-6 * (rim - floor)]
+    wall = wall if len(wall) else v
+    return float(np.max(np.hypot(wall[:, 0], wall[:, 1]))), floor, rim
+
+
+def rod_reach(cfg: BowlConfig) -> float:
+    """The rod's largest distance from the bowl's axis (m): its rim moves at omega times it."""
+    if cfg["walls"]["model"] != "stl":
+        return cfg["rod"]["axis_distance"] + cfg["rod"]["radius"]
+    v = np.asarray(stl_walls(cfg)[1].vertices)
+    return float(np.max(np.hypot(v[:, 0], v[:, 1])))
+
+
+def _check_stl_geometry(cfg: BowlConfig, x: np.ndarray, r: np.ndarray):
+    """STL walls: the rod's circle stays inside the bowl's bounding cylinder and every sphere
+    starts inside it (overlaps with the meshes are the engine's start check)."""
+    R, floor, rim = extent(cfg)
+    reach = rod_reach(cfg)
+    if reach >= R:
+        raise InputError(f"{cfg.source}: the rod does not fit in the bowl: its STL reaches "
+                         f"{plain(round(reach, 6))} m from the axis, the bowl's STL "
+                         f"{plain(round(R, 6))} m")
+    rho = np.hypot(x[:, 0], x[:, 1])
+    for bad, what in ((rho + r > R, "reaches outside the bowl's STL"),
+                      (x[:, 2] - r < floor, "reaches below the bowl's STL"),
+                      (x[:, 2] - r > rim, "starts above the bowl's STL")):
+        if bad.any():
+            k = int(np.argmax(bad))
+            raise InputError(f"{cfg.source}: sphere {k} at "
+                             f"({', '.join(plain(round(c, 6)) for c in x[k])}) m, radius "
+                             f"{plain(r[k])} m, {what}")
+
+
 def check_geometry(cfg: BowlConfig, x: np.ndarray, r: np.ndarray):
     """The rod must fit in the bowl and every sphere start inside the bowl, clear of its walls
     and of the rod (InputError naming the sphere otherwise)."""
@@ -198,6 +268,9 @@ def check_geometry(cfg: BowlConfig, x: np.ndarray, r: np.ndarray):
         raise InputError(f"{src}: the window [{plain(w['window_start'])}, "
                          f"{plain(w['window_end'])}] rev must lie inside the "
                          f"{plain(w['revolutions'])} revolutions run")
+    if cfg["walls"]["model"] == "stl":
+        _check_stl_geometry(cfg, x, r)
+        return
     rho = np.hypot(x[:, 0], x[:, 1])
     checks = [
         (rho + r > bowl["radius"], "reaches through the bowl's wall"),
@@ -244,14 +317,18 @@ def time_step(cfg: BowlConfig, r: np.ndarray) -> tuple[float, float]:
 
 
 def walls_of(cfg: BowlConfig, r_min: float):
-    """(walls, index of the rod): analytic floor, bowl wall and rod, or the bowl (floor and
-    wall, one mesh) and the rod as facets, in rings about one sphere radius ``r_min`` high."""
+    """(walls, index of the rod): analytic floor, bowl wall and rod; or floor, bowl wall and
+    rod as facets, in rings about one sphere radius ``r_min`` high; or the bowl and the rod of
+    the STL files."""
     from diffdem.mesh import cylinder_mesh, rectangle
 
     bowl, rod = cfg["bowl"], cfg["rod"]
     turn = Rotation.make(omega=rod["speed"] / rod["axis_distance"],
                          start_time=cfg["run"]["settle_time"])
     centre = (rod["axis_distance"], 0.0, 0.0)
+    if cfg["walls"]["model"] == "stl":
+        bowl_mesh, rod_mesh = stl_walls(cfg)
+        return (bowl_mesh, Moving(rod_mesh, turn)), 1
     if cfg["walls"]["model"] == "facets":
         n = cfg["walls"]["segments"]
         rings = max(1, round(bowl["height"] / r_min))
@@ -272,15 +349,20 @@ def walls_of(cfg: BowlConfig, r_min: float):
 
 def surfaces(cfg: BowlConfig, r_min: float, t: float) -> dict:
     """{"bowl": (T, 3, 3), "rod": (T, 3, 3)}: floor and wall, and the rod where it stands at
-    time ``t``, as the facet model's triangles in the lab frame (for pictures and VTK files)."""
+    time ``t``, as the facet model's (or the STL files') triangles in the lab frame (for
+    pictures and VTK files)."""
     from dataclasses import replace
 
-    facets = replace(cfg, values={**cfg.values, "walls": {**cfg["walls"], "model": "facets"}})
-    (floor, wall, rod), _ = walls_of(facets, r_min)
+    if cfg["walls"]["model"] == "stl":
+        walls, _ = walls_of(cfg, r_min)
+    else:
+        facets = replace(cfg, values={**cfg.values,
+                                      "walls": {**cfg["walls"], "model": "facets"}})
+        walls, _ = walls_of(facets, r_min)
+    rod = walls[-1]
     rot, c = (np.asarray(a) for a in rod.motion.pose(t))
     body = np.asarray(rod.mesh.triangle_corners)
-    return {"bowl": np.concatenate([np.asarray(floor.triangle_corners),
-                                    np.asarray(wall.triangle_corners)]),
+    return {"bowl": np.concatenate([np.asarray(w.triangle_corners) for w in walls[:-1]]),
             "rod": body @ rot.T + c}
 
 
@@ -302,9 +384,14 @@ def build(cfg: BowlConfig, x: np.ndarray, r: np.ndarray):
 
 def domain(cfg: BowlConfig, r: np.ndarray):
     """Corners of the cell grid: the bowl plus a margin (spheres thrown out stay correct)."""
-    R, h = cfg["bowl"]["radius"], max(cfg["bowl"]["height"], cfg["rod"]["top"])
+    R, floor, rim = extent(cfg)
+    top = rim
+    if cfg["walls"]["model"] == "stl":
+        top = max(top, float(np.asarray(stl_walls(cfg)[1].vertices)[:, 2].max()))
+    else:
+        top = max(top, cfg["rod"]["top"])
     m = 2.0 * float(np.max(r))
-    return (-R - m, -R - m, -m), (R + m, R + m, h + m)
+    return (-R - m, -R - m, floor - m), (R + m, R + m, top + m)
 
 
 def workpiece_forces(time, force, omega: float, start: float):
@@ -320,10 +407,11 @@ def census(cfg: BowlConfig, x: np.ndarray, r: np.ndarray) -> dict:
     """Where the spheres are: in the bowl, out of it (thrown over the rim, or through its wall:
     :func:`escaped_through_wall` tells those apart chunk by chunk), or under the floor
     (tunnelled: a failure of the time step or the stiffness); and the settled bed height, the
-    95th percentile of the tops of the spheres in the bowl."""
-    R = cfg["bowl"]["radius"]
+    95th percentile of the tops of the spheres in the bowl (an STL bowl: its bounding cylinder
+    about the z axis)."""
+    R, floor, _ = extent(cfg)
     outside = np.hypot(x[:, 0], x[:, 1]) > R
-    below = x[:, 2] < -r
+    below = x[:, 2] < floor - r
     inside = ~outside & ~below
     tops = (x[:, 2] + r)[inside]
     return {"in_bowl": int(inside.sum()), "out_of_bowl": int((outside & ~below).sum()),
@@ -334,7 +422,7 @@ def census(cfg: BowlConfig, x: np.ndarray, r: np.ndarray) -> dict:
 def escaped_through_wall(cfg: BowlConfig, x_before: np.ndarray, x_after: np.ndarray):
     """Spheres that went from inside the bowl to outside it between two states while staying
     below the rim (they cannot have gone over it): tunnelled through the wall."""
-    R, h = cfg["bowl"]["radius"], cfg["bowl"]["height"]
+    R, _, h = extent(cfg)
     was_in = np.hypot(x_before[:, 0], x_before[:, 1]) <= R
     now_out = np.hypot(x_after[:, 0], x_after[:, 1]) > R
     low = (x_before[:, 2] < h) & (x_after[:, 2] < h)
