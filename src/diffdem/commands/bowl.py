@@ -93,13 +93,15 @@ def member(tree, k: int):
 
 
 def run_scene(cfg, *, progress=None, resume_file: Path | None = None, stop_after=None,
-              particles: bool = False, vtk_dir: Path | None = None):
+              particles: bool = False, vtk_dir: Path | None = None,
+              until: float | None = None):
     """Settle and drag; returns a dict of the records (numpy), the final state and the run's
     facts. With ``run.replicas`` R > 1 the R replicas run as one vmapped batch and the records
     and the state have a leading replica axis (``res["replicas"]`` says R). ``resume_file``:
     saved after every chunk and continued from when it matches this run; ``stop_after``
     (chunks, for tests) interrupts the run as a kill would; ``particles`` also records every
-    sphere's position, velocity and spin at every record; ``vtk_dir``: a VTK frame of replica
+    sphere's position, velocity and spin at every record; ``until``: stop at this simulated
+    time (s) rather than at the run's end; ``vtk_dir``: a VTK frame of replica
     0 at the start and after every chunk (:func:`write_vtk_frame`). After every chunk the
     health of each replica is checked (diffdem.health: a non-finite state, an overlap above
     5 % of a radius, a sphere faster than the run can make it): SimulationError, the resume
@@ -119,6 +121,8 @@ def run_scene(cfg, *, progress=None, resume_file: Path | None = None, stop_after
     replicas = timing["replicas"]
     batched = replicas > 1
     t_end = timing["settle_time"] + timing["revolutions"] * 2 * math.pi / omega
+    if until is not None:
+        t_end = until
     record_every = max(1, round(timing["record_interval"] / dt))
     n_records = math.ceil(t_end / (dt * record_every))
     chunk = max(1, round(CHUNK_SECONDS / (dt * record_every)))

@@ -1,4 +1,4 @@
-"""``diffdem sensitivity drop``: derivatives of a scene's outputs with respect to its parameters."""
+"""``diffdem sensitivity drop|bowl``: derivatives of a scene's outputs by its parameters."""
 
 from __future__ import annotations
 
@@ -8,32 +8,153 @@ from pathlib import Path
 
 from diffdem.errors import InputError
 
-HELP = ("derivatives of the drop test's peak forces, impact times and contact durations with "
-        "respect to its parameters (forward mode through the scene), normalised, with a "
-        "tornado chart")
+HELP = ("derivatives of a scene's outputs with respect to its parameters: the drop test's "
+        "peak forces, impact times and contact durations (forward mode through the scene), the "
+        "bowl's mean forces on the rod (truncated windows of its chaotic flow, with standard "
+        "errors); normalised, with a tornado chart")
 
 
 def add_arguments(p):
-    p.add_argument("scene", choices=("drop",), help="the scene (the bowl's sensitivities need "
-                   "the stable estimator for chaotic flows and are not offered yet)")
-    p.add_argument("config", nargs="?", help="experiment TOML (docs/drop.md); default: the "
-                   "paper's drop test")
+    p.add_argument("scene", choices=("drop", "bowl"), help="the scene")
+    p.add_argument("config", nargs="?", help="scene TOML (docs/drop.md, docs/bowl.md); default: "
+                   "the paper's experiment")
     p.add_argument("--params", metavar="LIST",
-                   help="comma-separated parameter names (default: restitution, youngs_modulus, "
-                        "poisson_ratio, radius, density, drop_height, plate_youngs_modulus; the "
-                        "sensor's too under a mass-spring sensor)")
+                   help="comma-separated parameter names (drop: default restitution, "
+                        "youngs_modulus, poisson_ratio, radius, density, drop_height, "
+                        "plate_youngs_modulus, the sensor's too under a mass-spring sensor; "
+                        "bowl: table.key names, default contact.restitution_cc, "
+                        "contact.restitution_cs, contact.friction_cc, contact.friction_cs, "
+                        "ceramic.youngs_modulus, ceramic.poisson_ratio)")
     p.add_argument("--steps", type=int, default=4000, metavar="N",
-                   help="contact-grid steps per impact (default 4000)")
+                   help="drop: contact-grid steps per impact (default 4000)")
+    p.add_argument("--segment-steps", type=int, default=1000, metavar="L",
+                   help="bowl: steps per truncated window (default 1000)")
+    p.add_argument("--segments", type=int, default=20, metavar="K",
+                   help="bowl: windows averaged, one after another from the averaging "
+                        "window's start (default 20)")
     p.add_argument("--json", action="store_true", help="print one JSON object to stdout")
     p.add_argument("--out", metavar="DIR", help="write sensitivity.json and tornado.png here")
 
 
 def run(args) -> int:
+    if args.scene == "bowl":
+        return run_bowl(args)
+    return run_drop(args)
+
+
+def _write(out_dir: Path, report: dict, rep: dict, title: str, arg: str):
+    from diffdem.sensitivity import plot_tornado
+
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        plot_tornado(rep, out_dir / "tornado.png.partial.png", title=title)
+        (out_dir / "tornado.png.partial.png").replace(out_dir / "tornado.png")
+        tmp = out_dir / "sensitivity.json.partial"
+        tmp.write_text(json.dumps(report, indent=2) + "\n")
+        tmp.replace(out_dir / "sensitivity.json")
+    except OSError as err:
+        raise InputError(f"--out {arg}: cannot write ({err})") from None
+
+
+def _out_dir(args):
+    if not args.out:
+        return None
+    out_dir = Path(args.out)
+    if out_dir.exists() and not out_dir.is_dir():
+        raise InputError(f"--out {args.out}: exists and is not a folder")
+    return out_dir
+
+
+def run_bowl(args) -> int:
+    import math
+
+    from diffdem import engine
+    from diffdem.commands.bowl import run_scene
+    from diffdem.config import load_bowl_config
+    from diffdem.provenance import provenance
+    from diffdem.scenes import bowl
+    from diffdem.sensitivity.bowl import (
+        DEFAULT_PARAMETERS,
+        check_parameters,
+        parameter_values,
+        truncated_sensitivities,
+    )
+
+    cfg = load_bowl_config(args.config)
+    if args.segment_steps < 10:
+        raise InputError(f"--segment-steps must be an integer >= 10, got {args.segment_steps}")
+    if args.segments < 2:
+        raise InputError(f"--segments must be an integer >= 2 (the error needs two), got "
+                         f"{args.segments}")
+    if cfg["run"]["replicas"] != 1:
+        raise InputError(f"{cfg.source}: run.replicas must be 1 for the sensitivities (their "
+                         "windows follow one trajectory)")
+    names = check_parameters([n.strip() for n in args.params.split(",") if n.strip()]
+                             if args.params else DEFAULT_PARAMETERS)
+    if not names:
+        raise InputError("--params: no parameter named")
+    out_dir = _out_dir(args)
+    x, r = bowl.read_packing(cfg.packing or bowl.packaged_packing(), cfg["media"].get("count"))
+    bowl.check_geometry(cfg, x, r)
+    dt, _ = bowl.time_step(cfg, r)
+    omega = cfg["rod"]["speed"] / cfg["rod"]["axis_distance"]
+    w = cfg["run"]
+    start = w["settle_time"] + w["window_start"] * 2 * math.pi / omega
+    every = max(1, min(args.segment_steps, round(w["record_interval"] / dt)))
+    length = args.segment_steps // every * every
+    span = args.segments * length * dt
+    end = w["settle_time"] + w["window_end"] * 2 * math.pi / omega
+    if start + span > end + 1e-12:
+        raise InputError(f"{args.segments} segments of {length} steps ({span:.4g} s) do not fit "
+                         f"in the averaging window [{start:.4g}, {end:.4g}] s; use fewer or "
+                         "shorter segments, or widen run.window_end")
+    res = run_scene(cfg, until=start)
+    params, _, _, rod = bowl.build(cfg, x, r)
+    now, starts = res["run"], []
+    for _ in range(args.segments):
+        starts.append(now)
+        now, _, _ = engine.advance(now, params, length // every, every, particles=False)
+    rep = truncated_sensitivities(starts, params, parameter_values(cfg, names),
+                                  stiffness_scale=w["stiffness_scale"], omega=omega,
+                                  settle=w["settle_time"], rod=rod, length=length, every=every)
+    per_segment = rep.pop("per_segment")
+    report = {"scene": "bowl", "config": cfg.source, "estimator": (
+        f"truncated windows: the derivative of each of {args.segments} consecutive "
+        f"{length}-step windows' mean with its start state held fixed (forward mode), "
+        "averaged; stderr = their scatter / sqrt(windows). It leaves out the response carried "
+        "by the bed over longer times (docs/bowl.md)"), "segment_steps": length,
+        "segments": args.segments, "window_start_s": float(start), "dt_s": dt, **rep,
+        "per_segment": per_segment,
+        "units": "sensitivities in SI units of output per SI unit of parameter; "
+                 "normalised = (dy/dθ) θ / y", "provenance": provenance()}
+    if out_dir is not None:
+        _write(out_dir, report, rep, f"bowl sensitivities ({cfg.source})", args.out)
+        report["outputs"] = str(out_dir)
+    if args.json:
+        json.dump(report, sys.stdout, indent=2)
+        print()
+        return 0
+    print(f"bowl sensitivities: {cfg.source}, {args.segments} windows of {length} steps from "
+          f"t = {start:.4f} s (truncated: the short-time response)")
+    width = max(len(n) for n in names)
+    for out in rep["sensitivities"]:
+        print(f"  {out} = {rep['values'][out]:.4g}")
+        for n in sorted(names, key=lambda k: -abs(rep["normalised"][out][k] or 0.0)):
+            v = rep["normalised"][out][n]
+            print(f"    {n:<{width}}  d/dθ {rep['sensitivities'][out][n]:+.4g} "
+                  f"± {rep['stderr'][out][n]:.2g}   normalised "
+                  f"{'n/a' if v is None else f'{v:+.4f}'}")
+    if out_dir is not None:
+        print(f"written: {out_dir / 'sensitivity.json'}, {out_dir / 'tornado.png'}")
+    return 0
+
+
+def run_drop(args) -> int:
     from dataclasses import replace
 
     from diffdem.config import load_drop_config
     from diffdem.provenance import provenance
-    from diffdem.sensitivity import drop_sensitivities, plot_tornado
+    from diffdem.sensitivity import drop_sensitivities
     from diffdem.sensitivity.drop import default_parameters
 
     cfg = load_drop_config(args.config)
@@ -45,11 +166,7 @@ def run(args) -> int:
              else list(default_parameters(setup)))
     if not names:
         raise InputError("--params: no parameter named")
-    out_dir = None
-    if args.out:
-        out_dir = Path(args.out)
-        if out_dir.exists() and not out_dir.is_dir():
-            raise InputError(f"--out {args.out}: exists and is not a folder")
+    out_dir = _out_dir(args)
     rep = drop_sensitivities(cfg.params, setup, names)
     report = {"scene": "drop", "config": cfg.source, "tension": setup.tension,
               "sensor": "mass-spring" if setup.sensor else "ideal",
@@ -57,16 +174,7 @@ def run(args) -> int:
               "units": "sensitivities in SI units of output per SI unit of parameter; "
                        "normalised = (dy/dθ) θ / y", "provenance": provenance()}
     if out_dir is not None:
-        try:
-            out_dir.mkdir(parents=True, exist_ok=True)
-            plot_tornado(rep, out_dir / "tornado.png.partial.png",
-                         title=f"drop test sensitivities ({cfg.source})")
-            (out_dir / "tornado.png.partial.png").replace(out_dir / "tornado.png")
-            tmp = out_dir / "sensitivity.json.partial"
-            tmp.write_text(json.dumps(report, indent=2) + "\n")
-            tmp.replace(out_dir / "sensitivity.json")
-        except OSError as err:
-            raise InputError(f"--out {args.out}: cannot write ({err})") from None
+        _write(out_dir, report, rep, f"drop test sensitivities ({cfg.source})", args.out)
         report["outputs"] = str(out_dir)
     if args.json:
         json.dump(report, sys.stdout, indent=2)

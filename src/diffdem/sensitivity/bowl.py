@@ -1,0 +1,127 @@
+"""Sensitivities of the bowl's mean forces on the rod, by truncated windows.
+
+The bowl's flow is chaotic: the derivative of one trajectory's window mean with respect to a
+contact parameter grows exponentially with the window (benchmarks/gradient_horizon.py: over
+20 000 steps the reverse-mode derivative of the mean F_n by mu_cs was 1e9 N where the force is
+2 N). The estimator here keeps the derivative bounded by truncating it: the window is cut into
+``segments`` segments of ``length`` steps along one trajectory, and in each the derivative of
+the segment's mean force is taken with the state at the segment's start held fixed (forward
+mode, one tangent per parameter); the estimate is the mean over the segments and its standard
+error their scatter / sqrt(segments). It measures the response of the force within ``length``
+steps of a change (the contact law's own response and the flow's short-time one); a response
+carried by the bed's structure over longer times (a packing that compacts differently) is not
+in it. Whether that part matters is measured, not assumed: a long finite difference of
+independent runs (calibration/bowl_sensitivity/) is the reference it is compared with.
+
+Parameters are named ``table.key`` as in the bowl's TOML (:data:`BOWL_PARAMETERS`); Young's
+moduli are the physical ones (the run uses them times ``run.stiffness_scale``).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from diffdem.errors import InputError
+
+#: parameter name -> (Params field, entries of its table it sets)
+BOWL_PARAMETERS = {
+    "contact.restitution_cc": ("restitution", ((0, 0),)),
+    "contact.restitution_cs": ("restitution", ((0, 1), (1, 0), (1, 1))),
+    "contact.friction_cc": ("friction", ((0, 0),)),
+    "contact.friction_cs": ("friction", ((0, 1), (1, 0), (1, 1))),
+    "ceramic.youngs_modulus": ("youngs_modulus", ((0,),)),
+    "ceramic.poisson_ratio": ("poisson_ratio", ((0,),)),
+    "ceramic.density": ("density", ((0,),)),
+    "steel.youngs_modulus": ("youngs_modulus", ((1,),)),
+    "steel.poisson_ratio": ("poisson_ratio", ((1,),)),
+}
+DEFAULT_PARAMETERS = ("contact.restitution_cc", "contact.restitution_cs", "contact.friction_cc",
+                      "contact.friction_cs", "ceramic.youngs_modulus", "ceramic.poisson_ratio")
+OUTPUTS = ("F_n_mean_N", "F_t_mean_N", "F_z_mean_N")
+
+
+def check_parameters(names) -> tuple[str, ...]:
+    names = tuple(names)
+    for n in names:
+        if n not in BOWL_PARAMETERS:
+            raise InputError(f"--params: unknown bowl parameter {n!r} (known: "
+                             f"{', '.join(BOWL_PARAMETERS)})")
+    if len(set(names)) != len(names):
+        raise InputError(f"--params: a parameter is named twice ({', '.join(names)})")
+    return names
+
+
+def parameter_values(cfg, names) -> dict:
+    return {n: float(cfg[n.split(".")[0]][n.split(".")[1]]) for n in names}
+
+
+def with_parameters(params, theta: dict, stiffness_scale: float):
+    """``params`` with the named parameters set (traced values welcome)."""
+    fields = {}
+    for name, value in theta.items():
+        field, entries = BOWL_PARAMETERS[name]
+        arr = fields.get(field, getattr(params, field))
+        v = value * stiffness_scale if field == "youngs_modulus" else value
+        for e in entries:
+            arr = arr.at[e].set(v)
+        fields[field] = arr
+    return replace(params, **fields)
+
+
+def segment_outputs(run, params, theta, stiffness_scale, omega, settle, rod, length, every):
+    """(3,) mean F_n, F_t, F_z on the rod over ``length`` steps from ``run``, and the overflow
+    flag of the lists."""
+    from diffdem import engine
+
+    p = with_parameters(params, theta, stiffness_scale)
+    end, rec = engine.rollout(run, p, length // every, every, False, False)
+    f = rec.wall_force_mean[:, rod]
+    theta_rod = omega * (rec.time - 0.5 * run.spec.model.dt * every - settle)
+    s, c = jnp.sin(theta_rod), jnp.cos(theta_rod)
+    out = jnp.stack([jnp.mean(-s * f[:, 0] + c * f[:, 1]), jnp.mean(c * f[:, 0] + s * f[:, 1]),
+                     jnp.mean(f[:, 2])])
+    return out, end.nbrs.overflow
+
+
+def truncated_sensitivities(starts, params, theta: dict, *, stiffness_scale: float,
+                            omega: float, settle: float, rod: int, length: int,
+                            every: int) -> dict:
+    """The truncated-window estimate over the segments that start at the Runs ``starts``:
+    ``{"values", "parameters", "sensitivities", "normalised", "stderr", "per_segment"}``
+    (outputs by :data:`OUTPUTS`; SI units)."""
+
+    def f(th, run):
+        return segment_outputs(run, params, th, stiffness_scale, omega, settle, rod, length,
+                               every)
+
+    jac = jax.jit(jax.jacfwd(f, has_aux=True))
+    value = jax.jit(f)
+    names = list(theta)
+    th = {n: jnp.asarray(v, float) for n, v in theta.items()}
+    ys, js = [], []
+    for run in starts:
+        y, over = value(th, run)
+        j, over_j = jac(th, run)
+        if bool(over) or bool(over_j):
+            raise InputError("a neighbour list overflowed inside a sensitivity segment; run "
+                             "the scene once more (its lists grow) or shorten the segments")
+        ys.append(np.asarray(y))
+        js.append(np.stack([np.asarray(j[n]) for n in names], axis=1))  # (3, P)
+    ys, js = np.asarray(ys), np.asarray(js)  # (K, 3), (K, 3, P)
+    k = len(starts)
+    mean_y, mean_j = ys.mean(0), js.mean(0)
+    se = js.std(0, ddof=1) / math.sqrt(k) if k > 1 else np.full_like(mean_j, np.nan)
+    sens = {o: {n: float(mean_j[i, a]) for a, n in enumerate(names)}
+            for i, o in enumerate(OUTPUTS)}
+    err = {o: {n: float(se[i, a]) for a, n in enumerate(names)} for i, o in enumerate(OUTPUTS)}
+    norm = {o: {n: (float(mean_j[i, a]) * theta[n] / float(mean_y[i])
+                    if mean_y[i] != 0 and theta[n] != 0 else None)
+                for a, n in enumerate(names)} for i, o in enumerate(OUTPUTS)}
+    return {"values": {o: float(v) for o, v in zip(OUTPUTS, mean_y, strict=True)},
+            "parameters": dict(theta), "sensitivities": sens, "normalised": norm,
+            "stderr": err, "per_segment": {"values": ys.tolist(), "jacobians": js.tolist()}}
