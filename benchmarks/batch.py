@@ -6,9 +6,10 @@
   paper's ball, a seed each) fitted by one vmapped, jitted ``fit_many`` call of batch B, the
   default fit options but 1000 steps per contact; fits per second of the warm call, compile time
   apart.
-- **small runs**: B copies of a 20-sphere cluster in a cylinder (the engine's test scene),
-  each with its own restitution, advanced 1000 steps by one vmapped rollout
-  (``engine.advance(..., batched=True)``); particle-steps per second of the warm call.
+- **small bowls**: B copies of the bowl scene with its lowest 300 spheres (settling), each
+  with its own ceramic-steel friction, advanced 2000 steps by one vmapped rollout
+  (``engine.advance(..., batched=True)``), beside the same scene run alone; particle-steps per
+  second of the warm call.
 
 Writes benchmarks/results/batch_<platform>.{json,md,png} with the machine, versions and
 command; the results file is rewritten after every batch size (marked "complete": false until
@@ -63,40 +64,47 @@ def drop_fits(sizes, save):
     return rows
 
 
-def small_runs(sizes, save, drop_rows, steps=1000):
-    import jax.numpy as jnp
-
+def small_bowls(sizes, save, drop_rows, n=300, steps=2000):
+    """B copies of the bowl scene with its lowest ``n`` spheres (settling from the packing, the
+    rod still), each with its own ceramic-steel friction, advanced ``steps`` steps by one
+    vmapped rollout (engine.advance(..., batched=True)); and the same scene alone, unbatched,
+    as the baseline of the same invocation."""
     from diffdem import engine
-    from diffdem.integrate import Model, Params
-    from diffdem.materials import Material
-    from diffdem.walls import Cylinder, Plane
+    from diffdem.config import load_bowl_config
+    from diffdem.integrate import Model
+    from diffdem.scenes import bowl
 
-    n = 20
-    rng = np.random.default_rng(0)
-    r = 1e-3
-    soft = (Material(1e7, 0.25, 2500.0, name="soft"), Material(2e8, 0.3, 7800.0, name="wall"))
-    g = np.stack(np.meshgrid(np.arange(3), np.arange(3), np.arange(3), indexing="ij"),
-                 -1).reshape(-1, 3)[:n]
-    x = (g - [1, 1, 0]) * 2.2 * r + [0, 0, 1.5 * r] + rng.uniform(-1e-5, 1e-5, (n, 3))
-    walls = (Plane.make(), Cylinder.make(0.006, inside=True))
-    base = Params.of(np.full(n, r), soft, [[0.7, 0.7], [0.7, 0.7]], [[0.3, 0.3], [0.3, 0.3]],
-                     walls=walls)
-    run = engine.setup(x, base, np.zeros(n, int), [1, 1], Model(dt=5e-6),
-                       domain=((-0.007, -0.007, -0.001), (0.007, 0.007, 0.01)))
-    rows = []
-    for b in sizes:
-        es = np.linspace(0.3, 0.95, b)
-        batch = engine.stack([replace(base, restitution=jnp.full((2, 2), e)) for e in es])
-        runs = engine.broadcast(run, b)
+    cfg = load_bowl_config(None, {("media", "count"): n})
+    x, r = bowl.read_packing(bowl.packaged_packing(), n)
+    dt, _ = bowl.time_step(cfg, r)
+    params, wm, _, _ = bowl.build(cfg, x, r)
+    run = engine.setup(x, params, np.zeros(n, int), list(wm), Model(dt=dt),
+                       domain=bowl.domain(cfg, r))
+    every = 100
+
+    def timed(runs, batch, batched):
         t0 = time.perf_counter()
-        engine.advance(runs, batch, steps // 100, 100, batched=True)
+        engine.advance(runs, batch, steps // every, every, batched=batched, particles=False)
         first = time.perf_counter() - t0
         t0 = time.perf_counter()
-        engine.advance(runs, batch, steps // 100, 100, batched=True)
-        warm = time.perf_counter() - t0
+        out = engine.advance(runs, batch, steps // every, every, batched=batched,
+                             particles=False)
+        np.asarray(out[0].state.position)
+        return first, time.perf_counter() - t0
+
+    first, warm = timed(run, params, False)
+    rows = [{"batch": 0, "particles": n, "steps": steps, "warm_s": warm,
+             "compile_and_run_s": first, "particle_steps_per_s": n * steps / warm,
+             "note": "one run, not vmapped"}]
+    print(f"small bowls: alone: {n * steps / warm:.3g} particle-steps/s")
+    for b in sizes:
+        mus = np.linspace(0.2, 0.4, b)
+        batch = engine.stack([replace(params, friction=params.friction.at[0, 1].set(m)
+                                      .at[1, 0].set(m)) for m in mus])
+        first, warm = timed(engine.broadcast(run, b), batch, True)
         rows.append({"batch": b, "particles": n, "steps": steps, "warm_s": warm,
                      "compile_and_run_s": first, "particle_steps_per_s": b * n * steps / warm})
-        print(f"small runs: batch {b:3d}: {warm:.3g} s warm, "
+        print(f"small bowls: batch {b:3d}: {warm:.3g} s warm, "
               f"{b * n * steps / warm:.3g} particle-steps/s")
         save(drop_rows, rows)
     return rows
@@ -121,13 +129,13 @@ def main() -> None:
 
     def save(drop_rows, run_rows):
         result["drop_fits"] = drop_rows
-        result["small_runs"] = run_rows
+        result["small_bowls"] = run_rows
         tmp = out.with_suffix(".json.partial")
         tmp.write_text(json.dumps(result, indent=2) + "\n")
         tmp.replace(out.with_suffix(".json"))
 
     drop_rows = drop_fits(sizes, save)
-    run_rows = small_runs(sizes, save, drop_rows)
+    run_rows = small_bowls(sizes, save, drop_rows)
     result["complete"] = True
     save(drop_rows, run_rows)
     write_chart(result, out)
@@ -140,13 +148,19 @@ def write_chart(result: dict, out: Path) -> None:
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, 2, figsize=(9, 3.6))
-    d, s = result["drop_fits"], result["small_runs"]
+    d, s = result["drop_fits"], result["small_bowls"]
+    alone = [r for r in s if r["batch"] == 0]
+    s = [r for r in s if r["batch"] > 0]
     axes[0].plot([r["batch"] for r in d], [r["fits_per_s"] for r in d], "o-")
     axes[0].set(xscale="log", xlabel="batch size (records in one vmapped fit)",
                 ylabel="fits per second", title="drop fits (250 kHz, 1000 steps)")
     axes[1].plot([r["batch"] for r in s], [r["particle_steps_per_s"] for r in s], "o-")
-    axes[1].set(xscale="log", xlabel="batch size (runs in one vmapped rollout)",
-                ylabel="particle-steps per second", title="20-sphere runs, 1000 steps")
+    if alone:
+        axes[1].axhline(alone[0]["particle_steps_per_s"], color="0.5", ls="--",
+                        label="one run, not vmapped")
+        axes[1].legend(fontsize=8)
+    axes[1].set(xscale="log", xlabel="batch size (bowls in one vmapped rollout)",
+                ylabel="particle-steps per second", title="300-sphere bowls, 2000 steps")
     for ax in axes:
         ax.grid(alpha=0.3)
     fig.tight_layout()
@@ -155,8 +169,11 @@ def write_chart(result: dict, out: Path) -> None:
     md = [f"# Throughput against vmap batch size ({result['provenance']['machine']['cpu']})", "",
           f"Written by `{result['command']}`; load average at start "
           f"{result['load_average_at_start']}.", "",
-          "| batch | drop fits/s | compile+run [s] | 20-sphere particle-steps/s | "
+          "| batch | drop fits/s | compile+run [s] | 300-sphere bowls: particle-steps/s | "
           "compile+run [s] |", "|---|---|---|---|---|"]
+    if alone:
+        md.insert(-2, f"One 300-sphere bowl alone (not vmapped): "
+                  f"{alone[0]['particle_steps_per_s']:.3g} particle-steps/s.\n")
     for a, b in zip(d, s, strict=True):
         md.append(f"| {a['batch']} | {a['fits_per_s']:.3g} | {a['compile_and_run_s']:.3g} | "
                   f"{b['particle_steps_per_s']:.3g} | {b['compile_and_run_s']:.3g} |")
