@@ -137,6 +137,7 @@ def main() -> None:
     drop_rows = drop_fits(sizes, save)
     run_rows = small_bowls(sizes, save, drop_rows)
     result["complete"] = True
+    result["load_average_at_end"] = os.getloadavg()
     save(drop_rows, run_rows)
     write_chart(result, out)
 
@@ -168,7 +169,8 @@ def write_chart(result: dict, out: Path) -> None:
     plt.close(fig)
     md = [f"# Throughput against vmap batch size ({result['provenance']['machine']['cpu']})", "",
           f"Written by `{result['command']}`; load average at start "
-          f"{result['load_average_at_start']}.", "",
+          f"{result['load_average_at_start']}, at the end {result.get('load_average_at_end')} "
+          "(2 CPUs: other work on the machine slows every row).", "",
           "| batch | drop fits/s | compile+run [s] | 300-sphere bowls: particle-steps/s | "
           "compile+run [s] |", "|---|---|---|---|---|"]
     if alone:

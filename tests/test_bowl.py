@@ -210,8 +210,10 @@ def test_stl_walls_are_the_surfaces_of_the_files(tmp_path):
     surf = bowl.surfaces(load_bowl_config(None), 3.2e-3, 0.0)
     assert rod_wall == 1 and len(walls) == 2
 
+    def key(c):
+        return np.round(np.sort(c.reshape(len(c), -1), axis=1), 9)
+
     def same(a, b):  # the same triangles, in any order
-        key = (lambda c: np.round(np.sort(c.reshape(len(c), -1), axis=1), 9))
         np.testing.assert_allclose(np.sort(key(a), axis=0), np.sort(key(b), axis=0), atol=1e-9)
 
     same(np.asarray(walls[0].triangle_corners), surf["bowl"])

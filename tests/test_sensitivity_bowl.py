@@ -2,7 +2,6 @@
 derivatives of a window's mean force on the rod against central differences from the same
 start states, on a sphere the moving rod strikes; bad requests are one line, exit 2."""
 
-import jax
 import numpy as np
 import pytest
 
@@ -11,8 +10,7 @@ from diffdem.cli import main
 from diffdem.config import load_bowl_config
 from diffdem.integrate import Model
 from diffdem.scenes import bowl
-from diffdem.sensitivity.bowl import (parameter_values, segment_outputs,
-                                      truncated_sensitivities)
+from diffdem.sensitivity.bowl import parameter_values, segment_value, truncated_sensitivities
 
 NAMES = ("contact.restitution_cs", "contact.friction_cs", "ceramic.youngs_modulus")
 
@@ -30,6 +28,7 @@ def _struck():
     return cfg, run, params, omega, rod
 
 
+@pytest.mark.slow  # ~35 s on 2 idle cores, mostly compiling the forward-mode rollout
 def test_truncated_derivatives_equal_central_differences_on_a_struck_sphere():
     cfg, run, params, omega, rod = _struck()
     length, every = 400, 50
@@ -39,8 +38,11 @@ def test_truncated_derivatives_equal_central_differences_on_a_struck_sphere():
               length=length, every=every)
     rep = truncated_sensitivities(starts, params, theta, **kw)
     assert rep["values"]["F_n_mean_N"] < -0.01  # the sphere resists the rod
-    value = jax.jit(lambda th, start: segment_outputs(start, params, th, kw["stiffness_scale"],
-                                                      omega, 0.0, rod, length, every))
+    static = (kw["stiffness_scale"], omega, 0.0, rod, length, every)
+
+    def value(th, start):  # the compiled function the estimate used (no second compile)
+        return segment_value(start, params, th, *static)
+
     for k, start in enumerate(starts):
         jac = np.asarray(rep["per_segment"]["jacobians"][k])  # (3 outputs, parameters)
         for a, name in enumerate(NAMES):
@@ -56,6 +58,21 @@ def test_truncated_derivatives_equal_central_differences_on_a_struck_sphere():
     assert rep["sensitivities"]["F_n_mean_N"]["ceramic.youngs_modulus"] == pytest.approx(
         mean[0, 2], rel=1e-12)
     assert rep["stderr"]["F_n_mean_N"]["contact.friction_cs"] >= 0
+
+
+def test_parameters_set_the_right_entries():
+    """Names map onto the tables: a ceramic-steel value sets both off-diagonal entries and the
+    steel-steel one; Young's moduli are physical (the run's are times the stiffness scale)."""
+    from diffdem.sensitivity.bowl import with_parameters
+
+    cfg, _run, params, _omega, _rod = _struck()
+    p = with_parameters(params, {"contact.friction_cs": 0.5, "ceramic.youngs_modulus": 1e9},
+                        0.01)
+    np.testing.assert_allclose(np.asarray(p.friction), [[0.34, 0.5], [0.5, 0.5]])
+    assert float(p.youngs_modulus[0]) == pytest.approx(1e7)
+    assert float(p.youngs_modulus[1]) == float(params.youngs_modulus[1])
+    theta = parameter_values(cfg, NAMES)
+    assert theta["ceramic.youngs_modulus"] == 77e9 and theta["contact.friction_cs"] == 0.28
 
 
 @pytest.mark.parametrize("argv, needle", [

@@ -88,6 +88,13 @@ def segment_outputs(run, params, theta, stiffness_scale, omega, settle, rod, len
     return out, end.nbrs.overflow
 
 
+_STATIC = ("stiffness_scale", "omega", "settle", "rod", "length", "every")
+#: the compiled output and its forward-mode Jacobian (one compile per scene and window)
+segment_value = jax.jit(segment_outputs, static_argnames=_STATIC)
+segment_jacobian = jax.jit(jax.jacfwd(segment_outputs, argnums=2, has_aux=True),
+                           static_argnames=_STATIC)
+
+
 def truncated_sensitivities(starts, params, theta: dict, *, stiffness_scale: float,
                             omega: float, settle: float, rod: int, length: int,
                             every: int) -> dict:
@@ -95,18 +102,13 @@ def truncated_sensitivities(starts, params, theta: dict, *, stiffness_scale: flo
     ``{"values", "parameters", "sensitivities", "normalised", "stderr", "per_segment"}``
     (outputs by :data:`OUTPUTS`; SI units)."""
 
-    def f(th, run):
-        return segment_outputs(run, params, th, stiffness_scale, omega, settle, rod, length,
-                               every)
-
-    jac = jax.jit(jax.jacfwd(f, has_aux=True))
-    value = jax.jit(f)
+    static = (stiffness_scale, omega, settle, rod, length, every)
     names = list(theta)
     th = {n: jnp.asarray(v, float) for n, v in theta.items()}
     ys, js = [], []
     for run in starts:
-        y, over = value(th, run)
-        j, over_j = jac(th, run)
+        y, over = segment_value(run, params, th, *static)
+        j, over_j = segment_jacobian(run, params, th, *static)
         if bool(over) or bool(over_j):
             raise InputError("a neighbour list overflowed inside a sensitivity segment; run "
                              "the scene once more (its lists grow) or shorten the segments")
