@@ -28,7 +28,12 @@ def main(argv=None):
     ap.add_argument("--speeds", type=float, nargs="+", default=[0.5], help="rod speeds (m/s)")
     ap.add_argument("--stiffness-scale", type=float, default=0.01)
     ap.add_argument("--revolutions", type=float, default=1.25)
+    ap.add_argument("--summary-only", action="store_true",
+                    help="rewrite summary.md from results.json (and the peers' results)")
     args = ap.parse_args(argv)
+    if args.summary_only:
+        write_summary(json.loads((HERE / "results.json").read_text()))
+        return
 
     from diffdem.commands.bowl import analyse, plot_force, run_scene
     from diffdem.config import load_bowl_config
@@ -103,7 +108,58 @@ def write_summary(results: dict):
                          "low-pass one: the mean is carried by rare force spikes")
         if flags:
             lines.append(f"- **{name} is not a trustworthy mean**: " + "; ".join(flags) + ".")
+    lines += peer_comparison(results)
     (HERE / "summary.md").write_text("\n".join(lines) + "\n")
+
+
+#: the validation's criteria (the bowl issue): means within 5 % of each peer and within the
+#: combined 2 sigma, each standard error below 2.5 % of its mean
+CRITERIA = {"relative": 0.05, "sigmas": 2.0, "sem_relative": 0.025}
+
+
+def peer_comparison(results: dict) -> list[str]:
+    """Each case beside the peers' runs of the same scene (rod speed and stiffness, whole
+    revolutions run) from benchmarks/results/peers_cpu.json, against CRITERIA."""
+    import math
+
+    path = HERE.parent.parent / "benchmarks" / "results" / "peers_cpu.json"
+    if not path.is_file():
+        return []
+    peers = json.loads(path.read_text())["runs"]
+    rows = []
+    for name, c in results["cases"].items():
+        for pname, p in peers.items():
+            if (p.get("F_n_mean_N") is None or p.get("speed_only")
+                    or p.get("rod_speed_m_s") != c.get("rod_speed_m_s")
+                    or p.get("stiffness_scale") != c.get("stiffness_scale")):
+                continue
+            diff = c["F_n_mean_N"] - p["F_n_mean_N"]
+            sigma = math.hypot(c["F_n_sem_N"], p["F_n_sem_N"])
+            rel = abs(diff) / abs(p["F_n_mean_N"])
+            sem_ok = max(c["F_n_sem_N"] / abs(c["F_n_mean_N"]),
+                         p["F_n_sem_N"] / abs(p["F_n_mean_N"])) < CRITERIA["sem_relative"]
+            rows.append(f"| {name} | {pname} | {c['F_n_mean_N']:.3f} ± {c['F_n_sem_N']:.3f} | "
+                        f"{p['F_n_mean_N']:.3f} ± {p['F_n_sem_N']:.3f} | {100 * rel:.1f} % | "
+                        f"{abs(diff) / sigma:.2f} | "
+                        f"{'yes' if rel < CRITERIA['relative'] else 'no'} / "
+                        f"{'yes' if abs(diff) < CRITERIA['sigmas'] * sigma else 'no'} / "
+                        f"{'yes' if sem_ok else 'no'} |")
+    if not rows:
+        return []
+    need = []
+    for name, c in results["cases"].items():  # SE ~ 1/sqrt(window): how much more to run
+        factor = (c["F_n_sem_N"] / (CRITERIA["sem_relative"] * abs(c["F_n_mean_N"]))) ** 2
+        if factor > 1:
+            need.append(f"- {name}: a standard error below {100 * CRITERIA['sem_relative']:g} % "
+                        f"needs about {factor:.1f}x the averaging window (revolutions, or "
+                        "replicas: `run.replicas`).")
+    return ["", "## Against the peers (benchmarks/results/peers_cpu.json, the same scene)", "",
+            f"Criteria: the means within {100 * CRITERIA['relative']:g} % and within "
+            f"{CRITERIA['sigmas']:g} combined standard errors of each other, each standard "
+            f"error below {100 * CRITERIA['sem_relative']:g} % of its mean.", "",
+            "| case | peer run | diffdem F_n [N] | peer F_n [N] | difference | in combined "
+            "SE | within 5 % / 2 SE / both SE < 2.5 % |", "|---|---|---|---|---|---|---|",
+            *rows, "", *need, ""]
 
 
 if __name__ == "__main__":
