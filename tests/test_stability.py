@@ -74,3 +74,21 @@ def test_a_non_finite_state_is_reported_as_an_unstable_time_step():
     bad = replace(end, state=replace(end.state, velocity=end.state.velocity * np.nan))
     with pytest.raises(SimulationError, match="non-finite .* above the critical"):
         health.check(bad, params)
+
+
+def test_float32_overlap_resolution_is_measured():
+    """A sphere resting 1 um deep in the floor at x = 0.05 m: in float64 its overlap spans
+    ~1e11 float steps, in float32 about 1e-6 / 3.7e-9 ~ 270 (the force ~ delta^1.5 then
+    resolved to ~0.6 %); at 0.2 um, ~54: below health.MIN_OVERLAP_ULPS."""
+    from dataclasses import replace
+
+    params = Params.of([R], (CERAMIC, STEEL), [[0.68, 0.68], [0.68, 0.68]],
+                       [[0.3, 0.3], [0.3, 0.3]], walls=(Plane.make(),))
+    for depth, lo, hi in ((1e-6, 200, 300), (2e-7, 40, 70)):
+        x = np.array([[0.05, 0.0, R - depth]])
+        run = engine.setup(x, params, [0], [1], Model(dt=1e-8))
+        assert health.health(run, params).overlap_ulps > 1e9  # float64
+        single = replace(run, state=replace(run.state, position=x.astype(np.float32)))
+        h = health.health(single, params)
+        assert lo < h.overlap_ulps < hi
+    assert h.overlap_ulps < health.MIN_OVERLAP_ULPS

@@ -8,7 +8,12 @@ A DEM integrator fails in a few known ways, and none of them may pass silently:
 * **contacts too soft for the speeds** (or a time step too long to see a contact begin):
   spheres overlap by a large fraction of their radius, and may pass through a wall
   ("tunnelling") or through each other;
-* **a list too small**: caught by the engine itself (a sticky overflow flag, the chunk redone).
+* **a list too small**: caught by the engine itself (a sticky overflow flag, the chunk redone);
+* **overlaps below the resolution of the positions**: stiff contacts overlap by ~1e-3 r, and
+  float32 positions of a 0.05 m bowl are spaced 4e-9 m apart, so an overlap of a few hundred
+  nm is a few dozen float32 steps and the Hertz force ~ delta^1.5 is resolved to a few per
+  cent. ``Health.overlap_ulps`` gives the median overlap in those steps; a caller warns under
+  :data:`MIN_OVERLAP_ULPS` (it is an accuracy cost, not a failure).
 
 :func:`health` measures a Run on the host (finite state, the largest overlap as a fraction
 of the smaller radius and where it is, the kinetic and the mechanical energy, the largest
@@ -37,6 +42,10 @@ from diffdem.walls import Moving
 MAX_OVERLAP = 0.05
 
 
+#: median overlap, in units of the positions' float spacing, under which the contact forces
+#: are resolved to worse than ~1.5 % (1.5 / 100: F ~ delta^1.5)
+MIN_OVERLAP_ULPS = 100.0
+
 #: energy growth accepted without moving walls (relative to the reference's mechanical energy)
 ENERGY_SLACK = 0.05
 #: speed accepted with moving walls, in units of the run's own speed scale
@@ -52,6 +61,10 @@ class Health(NamedTuple):
     mechanical_energy: float  # J, kinetic plus gravitational (zero at the lab origin)
     max_speed: float  # m/s
     extent: float  # m, the largest extent of the packing
+    #: median over the contacts of overlap / the spacing of the positions' floating-point
+    #: numbers there (inf without a contact): under ~100 the overlaps, and the Hertz forces
+    #: ~ delta^1.5, are resolved to worse than ~1.5 % (a float32 state of stiff contacts)
+    overlap_ulps: float = float("inf")
 
 
 def health(run, params) -> Health:
@@ -62,6 +75,8 @@ def health(run, params) -> Health:
     finite = bool(np.all(np.isfinite(x)) and np.all(np.isfinite(v))
                   and np.all(np.isfinite(np.asarray(s.spin))))
     worst, where = 0.0, "none"
+    ulp = np.spacing(np.max(np.abs(x), axis=1)) if len(x) else x  # in the state's own dtype
+    resolved = []  # overlap / ulp of every contact
     if finite:
         i, j = np.asarray(run.nbrs.pair_i), np.asarray(run.nbrs.pair_j)
         real = i != j
@@ -72,11 +87,14 @@ def health(run, params) -> Health:
             k = int(np.argmax(frac))
             if frac[k] > worst:
                 worst, where = float(frac[k]), f"pair ({int(i[k])}, {int(j[k])})"
+            touch = gap < 0
+            resolved.append(-gap[touch] / np.maximum(ulp[i[touch]], ulp[j[touch]]))
         t = jnp.asarray(s.time)
         for w, wall in enumerate(params.walls):
             if getattr(wall, "is_mesh", False):
                 continue
             delta = np.asarray(wall.contact(jnp.asarray(x), jnp.asarray(r), t).delta)
+            resolved.append(delta[delta > 0] / ulp[delta > 0])
             frac = delta / r
             k = int(np.argmax(frac))
             if frac[k] > worst:
@@ -90,7 +108,10 @@ def health(run, params) -> Health:
     pe = float(-np.sum(mass * (x @ np.asarray(params.gravity, float))))
     speed = float(np.max(np.linalg.norm(v, axis=1))) if len(v) else 0.0
     extent = float(np.max(np.ptp(x, axis=0)) + 2 * np.max(r)) if len(x) else 0.0
-    return Health(float(np.asarray(s.time)), True, worst, where, ke, ke + pe, speed, extent)
+    ratios = np.concatenate(resolved) if resolved else np.zeros(0)
+    ulps = float(np.median(ratios)) if ratios.size else float("inf")
+    return Health(float(np.asarray(s.time)), True, worst, where, ke, ke + pe, speed, extent,
+                  ulps)
 
 
 def check(run, params, max_overlap: float = MAX_OVERLAP, reference: Health | None = None,

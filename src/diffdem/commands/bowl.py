@@ -150,7 +150,7 @@ def run_scene(cfg, *, progress=None, resume_file: Path | None = None, stop_after
     wall_speed = omega * bowl.rod_reach(cfg)
     start = {"done": done, "position": [np.asarray(m.state.position) for m in members],
              "health": [health.health(m, params) for m in members],
-             "caps": _capacities(run.spec.lists), "chunks": 0}
+             "caps": _capacities(run.spec.lists), "chunks": 0, "ulps": math.inf}
 
     r_min = float(np.min(r))
     if vtk_dir is not None and done == 0:
@@ -162,6 +162,7 @@ def run_scene(cfg, *, progress=None, resume_file: Path | None = None, stop_after
         for k, m in enumerate(now_members):
             h = health.check(m, params, reference=start["health"][k], wall_speed=wall_speed)
             worst = max(worst, h.max_overlap)
+            start["ulps"] = min(start["ulps"], h.overlap_ulps)
             after = np.asarray(m.state.position)
             tunnelled[k].update(
                 bowl.escaped_through_wall(cfg, start["position"][k], after).tolist())
@@ -202,7 +203,8 @@ def run_scene(cfg, *, progress=None, resume_file: Path | None = None, stop_after
             "steps_per_contact": steps_per_contact,
             "tunnelled": [sorted(t) for t in tunnelled] if batched else sorted(tunnelled[0]),
             "wall_material": wall_material, "rod_wall": rod_wall, "list_enlargements": enlarged,
-            "list_builds": int(np.max(run.nbrs.builds)), "max_overlap": worst}
+            "list_builds": int(np.max(run.nbrs.builds)), "max_overlap": worst,
+            "overlap_ulps": start["ulps"]}
 
 
 def _capacities(spec) -> tuple:
@@ -471,6 +473,7 @@ def plot_force(path: Path, series: dict, summary: dict):
 
 
 def run(args) -> int:
+    from diffdem import health
     from diffdem.config import load_bowl_config
     from diffdem.scenes import bowl
 
@@ -508,6 +511,8 @@ def run(args) -> int:
                     "list_builds": res["list_builds"],
                     "list_enlargements": res["list_enlargements"],
                     "replicas_run": res["replicas"], "max_overlap_fraction": res["max_overlap"],
+                    "overlap_float_steps": (res["overlap_ulps"]
+                                            if math.isfinite(res["overlap_ulps"]) else None),
                     "particle_steps_per_s": res["replicas"] * n * res["steps"] / wall})
     warnings = []
     if summary["under_floor"] or summary["through_wall"]:
@@ -519,6 +524,10 @@ def run(args) -> int:
     if not summary["F_n_sem_converged"]:
         warnings.append("the block-averaged standard error of F_n had not levelled off: the "
                         "window is short against the force's correlation time; run longer")
+    if res["overlap_ulps"] < health.MIN_OVERLAP_ULPS:
+        warnings.append(f"the median overlap spans only {res['overlap_ulps']:.0f} steps of the "
+                        "positions' floating-point numbers (float32?): the contact forces are "
+                        "resolved to worse than 1.5 %")
     if res["replicas"] > 1:
         if summary["replica_correlation"] > MAX_REPLICA_CORRELATION:
             corr = summary["replica_correlation"]
