@@ -155,7 +155,13 @@ def main() -> None:
     ap.add_argument("--window", type=int, default=20000)
     ap.add_argument("--quick", action="store_true", help="horizons 50, 200; segments 200 over "
                     "a window of 1000 (a smoke test)")
+    ap.add_argument("--report-only", action="store_true",
+                    help="redraw the chart and table from the results file")
     args = ap.parse_args()
+    if args.report_only:
+        out = RESULTS / "gradient_horizon_cpu"
+        write_report(json.loads(out.with_suffix(".json").read_text()), out)
+        return
     if args.quick:
         args.horizons, args.segments, args.window = "50,200", "200", 1000
     horizons = [int(h) for h in args.horizons.split(",")]
@@ -226,6 +232,15 @@ def write_report(result: dict, out: Path) -> None:
                     title=f"averaged over a {tr[0]['segments'] * tr[0]['segment_steps']}"
                           "-step window")
         axes[1].axhline(0, color="0.7", lw=0.5)
+        axes[1].set_xticks(ls, [str(v) for v in ls])
+        axes[1].minorticks_off()
+        secant = HERE.parent / "calibration" / "bowl_sensitivity" / "results.json"
+        if secant.is_file():  # the long finite difference of independent runs
+            d = json.loads(secant.read_text())
+            m, e = d["secant_dF_n_dmu_cs_N"], d["secant_se_N"]
+            axes[1].axhspan(m - 2 * e, m + 2 * e, color="C2", alpha=0.15,
+                            label="independent 1.25-rev runs at mu_cs 0.18 / 0.38 (± 2 SE)")
+            axes[1].axhline(m, color="C2", lw=1)
         axes[1].legend(fontsize=7)
     for ax in axes:
         ax.grid(alpha=0.3)
