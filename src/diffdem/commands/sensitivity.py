@@ -56,6 +56,31 @@ def _write(out_dir: Path, report: dict, rep: dict, title: str, arg: str):
         raise InputError(f"--out {arg}: cannot write ({err})") from None
 
 
+def _finish(args, out_dir, report: dict, rep: dict, names, title: str, header: str) -> int:
+    """Write the outputs, then print the JSON or the table (with the standard errors where
+    the estimate has them)."""
+    if out_dir is not None:
+        _write(out_dir, report, rep, title, args.out)
+        report["outputs"] = str(out_dir)
+    if args.json:
+        json.dump(report, sys.stdout, indent=2)
+        print()
+        return 0
+    print(header)
+    width = max(len(n) for n in names)
+    errors = rep.get("stderr")
+    for out, row in rep["normalised"].items():
+        print(f"  {out} = {rep['values'][out]:.6g}")
+        for n in sorted(names, key=lambda k: -abs(row[k] or 0.0)):
+            v = row[n]
+            se = "" if errors is None else f" ± {errors[out][n]:.2g}"
+            print(f"    {n:<{width}}  d/dθ {rep['sensitivities'][out][n]:+.5g}{se}   "
+                  f"normalised {'n/a' if v is None else f'{v:+.4f}'}")
+    if out_dir is not None:
+        print(f"written: {out_dir / 'sensitivity.json'}, {out_dir / 'tornado.png'}")
+    return 0
+
+
 def _out_dir(args):
     if not args.out:
         return None
@@ -127,26 +152,9 @@ def run_bowl(args) -> int:
         "per_segment": per_segment,
         "units": "sensitivities in SI units of output per SI unit of parameter; "
                  "normalised = (dy/dθ) θ / y", "provenance": provenance()}
-    if out_dir is not None:
-        _write(out_dir, report, rep, f"bowl sensitivities ({cfg.source})", args.out)
-        report["outputs"] = str(out_dir)
-    if args.json:
-        json.dump(report, sys.stdout, indent=2)
-        print()
-        return 0
-    print(f"bowl sensitivities: {cfg.source}, {args.segments} windows of {length} steps from "
-          f"t = {start:.4f} s (truncated: the short-time response)")
-    width = max(len(n) for n in names)
-    for out in rep["sensitivities"]:
-        print(f"  {out} = {rep['values'][out]:.4g}")
-        for n in sorted(names, key=lambda k: -abs(rep["normalised"][out][k] or 0.0)):
-            v = rep["normalised"][out][n]
-            print(f"    {n:<{width}}  d/dθ {rep['sensitivities'][out][n]:+.4g} "
-                  f"± {rep['stderr'][out][n]:.2g}   normalised "
-                  f"{'n/a' if v is None else f'{v:+.4f}'}")
-    if out_dir is not None:
-        print(f"written: {out_dir / 'sensitivity.json'}, {out_dir / 'tornado.png'}")
-    return 0
+    return _finish(args, out_dir, report, rep, names, f"bowl sensitivities ({cfg.source})",
+                   f"bowl sensitivities: {cfg.source}, {args.segments} windows of {length} "
+                   f"steps from t = {start:.4f} s (truncated: the short-time response)")
 
 
 def run_drop(args) -> int:
@@ -173,22 +181,7 @@ def run_drop(args) -> int:
               "steps_per_contact": setup.steps_per_contact, **rep,
               "units": "sensitivities in SI units of output per SI unit of parameter; "
                        "normalised = (dy/dθ) θ / y", "provenance": provenance()}
-    if out_dir is not None:
-        _write(out_dir, report, rep, f"drop test sensitivities ({cfg.source})", args.out)
-        report["outputs"] = str(out_dir)
-    if args.json:
-        json.dump(report, sys.stdout, indent=2)
-        print()
-        return 0
-    print(f"drop-test sensitivities: {cfg.source} ({report['sensor']} sensor, "
-          f"{setup.steps_per_contact} steps per contact)")
-    width = max(len(n) for n in names)
-    for out, row in rep["normalised"].items():
-        print(f"  {out} = {rep['values'][out]:.6g}")
-        for n in sorted(names, key=lambda k: -abs(row[k] or 0.0)):
-            v = row[n]
-            print(f"    {n:<{width}}  d/dθ {rep['sensitivities'][out][n]:+.5g}   "
-                  f"normalised {'n/a' if v is None else f'{v:+.4f}'}")
-    if out_dir is not None:
-        print(f"written: {out_dir / 'sensitivity.json'}, {out_dir / 'tornado.png'}")
-    return 0
+    return _finish(args, out_dir, report, rep, names,
+                   f"drop test sensitivities ({cfg.source})",
+                   f"drop-test sensitivities: {cfg.source} ({report['sensor']} sensor, "
+                   f"{setup.steps_per_contact} steps per contact)")
