@@ -12,7 +12,7 @@ from diffdem.integrate import Model
 from diffdem.scenes import bowl
 from diffdem.sensitivity.bowl import parameter_values, segment_value, truncated_sensitivities
 
-NAMES = ("contact.restitution_cs", "contact.friction_cs", "ceramic.youngs_modulus")
+NAMES = ("contact.restitution_cs", "contact.friction_cs", "ceramic.youngs_modulus", "rod.speed")
 
 
 def _struck():
@@ -35,10 +35,10 @@ def test_truncated_derivatives_equal_central_differences_on_a_struck_sphere():
     starts = [run, engine.advance(run, params, 2, 50, particles=False)[0]]
     theta = parameter_values(cfg, NAMES)
     kw = dict(stiffness_scale=cfg["run"]["stiffness_scale"], omega=omega, settle=0.0, rod=rod,
-              length=length, every=every)
+              length=length, every=every, axis_distance=cfg["rod"]["axis_distance"])
     rep = truncated_sensitivities(starts, params, theta, **kw)
     assert rep["values"]["F_n_mean_N"] < -0.01  # the sphere resists the rod
-    static = (kw["stiffness_scale"], omega, 0.0, rod, length, every)
+    static = (kw["stiffness_scale"], omega, 0.0, rod, length, every, kw["axis_distance"])
 
     def value(th, start):  # the compiled function the estimate used (no second compile)
         return segment_value(start, params, th, *static)
@@ -54,6 +54,10 @@ def test_truncated_derivatives_equal_central_differences_on_a_struck_sphere():
             # components far below the largest carry the differences' rounding (~1e-5 of it)
             np.testing.assert_allclose(jac[:, a], fd, rtol=1e-5,
                                        atol=1e-5 * np.abs(fd).max() + 1e-12)
+    # the rod's speed at its configured value leaves the run as it is (phase-continuous)
+    alone = {n: v for n, v in theta.items() if n != "rod.speed"}
+    np.testing.assert_allclose(np.asarray(value(alone, starts[1])[0]),
+                               np.asarray(value(theta, starts[1])[0]), rtol=1e-12, atol=1e-15)
     mean = np.mean(rep["per_segment"]["jacobians"], axis=0)
     assert rep["sensitivities"]["F_n_mean_N"]["ceramic.youngs_modulus"] == pytest.approx(
         mean[0, 2], rel=1e-12)
@@ -73,6 +77,7 @@ def test_parameters_set_the_right_entries():
     assert float(p.youngs_modulus[1]) == float(params.youngs_modulus[1])
     theta = parameter_values(cfg, NAMES)
     assert theta["ceramic.youngs_modulus"] == 77e9 and theta["contact.friction_cs"] == 0.28
+    assert theta["rod.speed"] == 0.5
 
 
 @pytest.mark.parametrize("argv, needle", [

@@ -24,7 +24,7 @@ def add_arguments(p):
                         "plate_youngs_modulus, the sensor's too under a mass-spring sensor; "
                         "bowl: table.key names, default contact.restitution_cc, "
                         "contact.restitution_cs, contact.friction_cc, contact.friction_cs, "
-                        "ceramic.youngs_modulus, ceramic.poisson_ratio)")
+                        "ceramic.youngs_modulus, ceramic.poisson_ratio, rod.speed)")
     p.add_argument("--steps", type=int, default=4000, metavar="N",
                    help="drop: contact-grid steps per impact (default 4000)")
     p.add_argument("--segment-steps", type=int, default=1000, metavar="L",
@@ -141,7 +141,8 @@ def run_bowl(args) -> int:
         now, _, _ = engine.advance(now, params, length // every, every, particles=False)
     rep = truncated_sensitivities(starts, params, parameter_values(cfg, names),
                                   stiffness_scale=w["stiffness_scale"], omega=omega,
-                                  settle=w["settle_time"], rod=rod, length=length, every=every)
+                                  settle=w["settle_time"], rod=rod, length=length, every=every,
+                                  axis_distance=cfg["rod"]["axis_distance"])
     per_segment = rep.pop("per_segment")
     report = {"scene": "bowl", "config": cfg.source, "estimator": (
         f"truncated windows: the derivative of each of {args.segments} consecutive "

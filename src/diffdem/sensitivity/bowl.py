@@ -40,23 +40,29 @@ BOWL_PARAMETERS = {
     "steel.youngs_modulus": ("youngs_modulus", ((1,),)),
     "steel.poisson_ratio": ("poisson_ratio", ((1,),)),
 }
+#: the rod's speed (m/s): within a window the rod turns on from where it stands at the window's
+#: start at omega = speed / rod.axis_distance (a phase-continuous change: a change of speed
+#: does not move the rod's angle at the start, which the state held fixed there assumes)
+ROD_SPEED = "rod.speed"
 DEFAULT_PARAMETERS = ("contact.restitution_cc", "contact.restitution_cs", "contact.friction_cc",
-                      "contact.friction_cs", "ceramic.youngs_modulus", "ceramic.poisson_ratio")
+                      "contact.friction_cs", "ceramic.youngs_modulus", "ceramic.poisson_ratio",
+                      ROD_SPEED)
 OUTPUTS = ("F_n_mean_N", "F_t_mean_N", "F_z_mean_N")
 
 
 def check_parameters(names) -> tuple[str, ...]:
     names = tuple(names)
     for n in names:
-        if n not in BOWL_PARAMETERS:
+        if n not in BOWL_PARAMETERS and n != ROD_SPEED:
             raise InputError(f"--params: unknown bowl parameter {n!r} (known: "
-                             f"{', '.join(BOWL_PARAMETERS)})")
+                             f"{', '.join([*BOWL_PARAMETERS, ROD_SPEED])})")
     if len(set(names)) != len(names):
         raise InputError(f"--params: a parameter is named twice ({', '.join(names)})")
     return names
 
 
 def parameter_values(cfg, names) -> dict:
+    """The configured value of each named parameter (``table.key``)."""
     return {n: float(cfg[n.split(".")[0]][n.split(".")[1]]) for n in names}
 
 
@@ -64,6 +70,8 @@ def with_parameters(params, theta: dict, stiffness_scale: float):
     """``params`` with the named parameters set (traced values welcome)."""
     fields = {}
     for name, value in theta.items():
+        if name == ROD_SPEED:  # the rod's motion: see segment_outputs
+            continue
         field, entries = BOWL_PARAMETERS[name]
         arr = fields.get(field, getattr(params, field))
         v = value * stiffness_scale if field == "youngs_modulus" else value
@@ -73,22 +81,33 @@ def with_parameters(params, theta: dict, stiffness_scale: float):
     return replace(params, **fields)
 
 
-def segment_outputs(run, params, theta, stiffness_scale, omega, settle, rod, length, every):
+def segment_outputs(run, params, theta, stiffness_scale, omega, settle, rod, length, every,
+                    axis_distance=0.0):
     """(3,) mean F_n, F_t, F_z on the rod over ``length`` steps from ``run``, and the overflow
-    flag of the lists."""
+    flag of the lists. The rod (a wall turned by a ``walls.Rotation``) turns on from its angle
+    at ``run``'s time at omega, or at ``theta["rod.speed"] / axis_distance``."""
     from diffdem import engine
 
     p = with_parameters(params, theta, stiffness_scale)
+    # the rod turns on from its angle at the window's start, at omega (or the speed's omega)
+    start = jnp.maximum(run.state.time, settle)
+    phase = omega * (start - settle)
+    turn = p.walls[rod].motion
+    w = theta[ROD_SPEED] / axis_distance if ROD_SPEED in theta else jnp.asarray(omega)
+    moved = replace(p.walls[rod], motion=replace(turn, omega=w, start_time=start,
+                                                  phase=turn.phase + phase))
+    p = replace(p, walls=tuple(moved if k == rod else wl for k, wl in enumerate(p.walls)))
     end, rec = engine.rollout(run, p, length // every, every, False, False)
     f = rec.wall_force_mean[:, rod]
-    theta_rod = omega * (rec.time - 0.5 * run.spec.model.dt * every - settle)
+    mid = rec.time - 0.5 * run.spec.model.dt * every
+    theta_rod = phase + w * jnp.maximum(mid - start, 0.0)
     s, c = jnp.sin(theta_rod), jnp.cos(theta_rod)
     out = jnp.stack([jnp.mean(-s * f[:, 0] + c * f[:, 1]), jnp.mean(c * f[:, 0] + s * f[:, 1]),
                      jnp.mean(f[:, 2])])
     return out, end.nbrs.overflow
 
 
-_STATIC = ("stiffness_scale", "omega", "settle", "rod", "length", "every")
+_STATIC = ("stiffness_scale", "omega", "settle", "rod", "length", "every", "axis_distance")
 #: the compiled output and its forward-mode Jacobian (one compile per scene and window)
 segment_value = jax.jit(segment_outputs, static_argnames=_STATIC)
 segment_jacobian = jax.jit(jax.jacfwd(segment_outputs, argnums=2, has_aux=True),
@@ -97,12 +116,12 @@ segment_jacobian = jax.jit(jax.jacfwd(segment_outputs, argnums=2, has_aux=True),
 
 def truncated_sensitivities(starts, params, theta: dict, *, stiffness_scale: float,
                             omega: float, settle: float, rod: int, length: int,
-                            every: int) -> dict:
+                            every: int, axis_distance: float = 0.0) -> dict:
     """The truncated-window estimate over the segments that start at the Runs ``starts``:
     ``{"values", "parameters", "sensitivities", "normalised", "stderr", "per_segment"}``
     (outputs by :data:`OUTPUTS`; SI units)."""
 
-    static = (stiffness_scale, omega, settle, rod, length, every)
+    static = (stiffness_scale, omega, settle, rod, length, every, axis_distance)
     names = list(theta)
     th = {n: jnp.asarray(v, float) for n, v in theta.items()}
     ys, js = [], []
