@@ -235,9 +235,10 @@ def write_report(result: dict, out: Path) -> None:
         axes[1].set_xticks(ls, [str(v) for v in ls])
         axes[1].minorticks_off()
         secant = HERE.parent / "calibration" / "bowl_sensitivity" / "results.json"
-        if secant.is_file():  # the long finite difference of independent runs
-            d = json.loads(secant.read_text())
-            m, e = d["secant_dF_n_dmu_cs_N"], d["secant_se_N"]
+        rows = ([r for r in json.loads(secant.read_text())["comparison"]
+                 if r["parameter"] == "contact.friction_cs"] if secant.is_file() else [])
+        if rows:  # the long finite difference of independent runs
+            m, e = rows[0]["slope"], rows[0]["se"]
             axes[1].axhspan(m - 2 * e, m + 2 * e, color="C2", alpha=0.15,
                             label="independent 1.25-rev runs at mu_cs 0.18 / 0.38 (± 2 SE)")
             axes[1].axhline(m, color="C2", lw=1)

@@ -1,19 +1,21 @@
-"""How the bowl's mean F_n depends on the ceramic-steel friction: a long finite difference of
-independent runs, the reference for gradient estimators of the chaotic flow.
+"""Bowl sensitivities two ways: long finite differences of independent runs against the
+truncated-window derivatives of ``diffdem sensitivity bowl``.
 
-    python calibration/bowl_sensitivity/run.py [--mu 0.18 0.38] [--revolutions 1.25]
+    python calibration/bowl_sensitivity/run.py [--summary-only]
 
-Each case is the paper's scene (stiffness x0.01, 0.5 m/s, window 0.25-1.25 rev) with
-``contact.friction_cs`` set, run by ``diffdem bowl CASE.toml --out runs/mu_cs_<mu>.h5`` (a
-case whose HDF5 exists is read, not rerun; a killed case resumes from its resume file). The
-runs are independent (each settles its own bed: friction acts in the settling too), so the
-difference of their means has the error sqrt(SE_a^2 + SE_b^2), and
+* **Secants** of the mean F_n (the paper's scene, stiffness x0.01, window 0.25-1.25 rev) from
+  pairs of independent runs: ceramic-steel friction mu_cs at 0.18 and 0.38, ceramic-ceramic
+  friction mu_cc at 0.24 and 0.44 (``diffdem bowl CASE.toml --out runs/<case>.h5``; a case whose
+  HDF5 exists is read, not rerun), and the rod speed from the validation's own runs at 0.25
+  and 0.5 m/s (calibration/bowl/results.json). Each run settles its own bed, so the runs are
+  independent and the secant's error is sqrt(SE_a^2 + SE_b^2) / (b - a).
+* **Truncated windows**: ``diffdem sensitivity bowl --params contact.friction_cc,
+  contact.friction_cs,rod.speed --out truncated`` (20 windows of 1000 steps from the start of
+  the averaging window; run if truncated/sensitivity.json is missing).
 
-    dF_n/dmu_cs ~ (F_n(mu_b) - F_n(mu_a)) / (mu_b - mu_a)
-
-is the secant over the interval, with that error over (mu_b - mu_a). It is what a gradient of
-the long-time mean must agree with; benchmarks/gradient_horizon.py compares its truncated
-estimator with it. Writes results.json and summary.md here (never by hand).
+A secant is the mean slope over its interval and a derivative is local, so they agree only as
+far as F_n is linear over the interval; the comparison's question is whether the truncated
+estimator misses the slow response of the bed. Writes results.json and summary.md here.
 """
 
 from __future__ import annotations
@@ -26,61 +28,125 @@ import sys
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
+ROOT = HERE.parent.parent
+#: parameter -> (TOML table, key, the two values of its secant)
+SECANTS = {"contact.friction_cs": ("contact", "friction_cs", (0.18, 0.38)),
+           "contact.friction_cc": ("contact", "friction_cc", (0.24, 0.44))}
 
 
-def case(mu: float, revolutions: float) -> dict:
-    """The summary and provenance of one case, running it first if its HDF5 is missing."""
+def _diffdem() -> str:
+    return str(Path(sys.executable).with_name("diffdem"))
+
+
+def case(table: str, key: str, value: float, run: bool = True) -> dict | None:
+    """The summary and provenance of one case (run first if its HDF5 is missing)."""
     import h5py
 
-    name = f"mu_cs_{mu:g}" + ("" if revolutions == 1.25 else f"_rev{revolutions:g}")
+    short = {"friction_cs": "mu_cs", "friction_cc": "mu_cc"}[key]
+    name = f"{short}_{value:g}"
     toml = HERE / f"{name}.toml"
-    toml.write_text(f"[contact]\nfriction_cs = {mu!r}\n[run]\nrevolutions = {revolutions!r}\n"
-                    f"window_end = {revolutions!r}\n")
+    toml.write_text(f"[{table}]\n{key} = {value!r}\n[run]\nrevolutions = 1.25\n"
+                    "window_end = 1.25\n")
     out = HERE / "runs" / f"{name}.h5"
     if not out.is_file():
-        cmd = [str(Path(sys.executable).with_name("diffdem")), "bowl", str(toml), "--quiet",
-               "--out", str(out)]
+        if not run:
+            return None
+        cmd = [_diffdem(), "bowl", str(toml), "--quiet", "--out", str(out)]
         print(" ".join(cmd), flush=True)
         subprocess.run(cmd, check=True)
     with h5py.File(out) as fh:
         summary = json.loads(fh.attrs["summary_json"])
         prov = json.loads(fh.attrs["provenance_json"])
-    return {"mu_cs": mu, "config": str(toml.relative_to(HERE.parent.parent)),
-            "output": str(out.relative_to(HERE.parent.parent)), "summary": summary,
-            "provenance": prov}
+    return {"value": value, "config": str(toml.relative_to(ROOT)),
+            "output": str(out.relative_to(ROOT)), "F_n_mean_N": summary["F_n_mean_N"],
+            "F_n_sem_N": summary["F_n_sem_N"], "summary": summary, "provenance": prov}
+
+
+def secant(a: dict, b: dict) -> dict:
+    d = b["value"] - a["value"]
+    return {"from": a["value"], "to": b["value"],
+            "slope": (b["F_n_mean_N"] - a["F_n_mean_N"]) / d,
+            "se": math.hypot(a["F_n_sem_N"], b["F_n_sem_N"]) / abs(d)}
+
+
+def rod_speed_secant() -> dict | None:
+    path = ROOT / "calibration" / "bowl" / "results.json"
+    if not path.is_file():
+        return None
+    cases = json.loads(path.read_text())["cases"]
+    pick = {c["rod_speed_m_s"]: c for c in cases.values() if c.get("stiffness_scale") == 0.01
+            and c["out_of_bowl"] + c["under_floor"] + c["through_wall"] == 0}
+    if 0.25 not in pick or 0.5 not in pick:
+        return None
+    a, b = ({"value": v, "F_n_mean_N": pick[v]["F_n_mean_N"], "F_n_sem_N": pick[v]["F_n_sem_N"]}
+            for v in (0.25, 0.5))
+    return {**secant(a, b), "source": "calibration/bowl/results.json (s0.01_v0.25, s0.01_v0.5)"}
+
+
+def truncated(run: bool = True) -> dict | None:
+    path = HERE / "truncated" / "sensitivity.json"
+    if not path.is_file() and run:
+        cmd = [_diffdem(), "sensitivity", "bowl", "--params",
+               "contact.friction_cc,contact.friction_cs,rod.speed", "--out", str(path.parent)]
+        print(" ".join(cmd), flush=True)
+        subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
+    return json.loads(path.read_text()) if path.is_file() else None
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--mu", type=float, nargs=2, default=[0.18, 0.38])
-    ap.add_argument("--revolutions", type=float, default=1.25)
+    ap.add_argument("--summary-only", action="store_true",
+                    help="use what exists, run nothing")
     args = ap.parse_args(argv)
     from diffdem.provenance import provenance
 
     (HERE / "runs").mkdir(exist_ok=True)
-    a, b = (case(mu, args.revolutions) for mu in args.mu)
-    sa, sb = a["summary"], b["summary"]
-    dmu = b["mu_cs"] - a["mu_cs"]
-    slope = (sb["F_n_mean_N"] - sa["F_n_mean_N"]) / dmu
-    err = math.hypot(sa["F_n_sem_N"], sb["F_n_sem_N"]) / abs(dmu)
+    run = not args.summary_only
+    secants, cases = {}, {}
+    for name, (table, key, (lo, hi)) in SECANTS.items():
+        pair = [case(table, key, v, run) for v in (lo, hi)]
+        if None not in pair:
+            cases[name] = pair
+            secants[name] = secant(*pair)
+    rs = rod_speed_secant()
+    if rs is not None:
+        secants["rod.speed"] = rs
+    trunc = truncated(run)
+    rows = []
+    for name, s in secants.items():
+        row = {"parameter": name, **s}
+        if trunc is not None and name in trunc["sensitivities"]["F_n_mean_N"]:
+            g = trunc["sensitivities"]["F_n_mean_N"][name]
+            e = trunc["stderr"]["F_n_mean_N"][name]
+            row.update(truncated=g, truncated_se=e,
+                       difference_in_se=abs(g - s["slope"]) / math.hypot(e, s["se"]))
+        rows.append(row)
     result = {"provenance": provenance(argv if argv is not None else sys.argv),
-              "cases": [a, b], "secant_dF_n_dmu_cs_N": slope, "secant_se_N": err,
-              "note": "independent runs: the error of the difference is the two standard "
-                      "errors added in quadrature"}
+              "comparison": rows, "cases": cases,
+              "truncated": None if trunc is None else {
+                  k: trunc[k] for k in ("segment_steps", "segments", "window_start_s",
+                                        "values", "sensitivities", "stderr", "provenance")}}
     (HERE / "results.json").write_text(json.dumps(result, indent=2) + "\n")
-    lines = ["# Bowl: F_n against the ceramic-steel friction (written by run.py; do not edit)",
-             "", f"`{result['provenance']['command']}`", "",
-             "| mu_cs | F_n mean [N] | SE (block) | SE levelled off | bed [mm] | out of bowl | "
-             "command run on |", "|---|---|---|---|---|---|---|"]
-    for c in (a, b):
-        s, p = c["summary"], c["provenance"]
-        lines.append(f"| {c['mu_cs']:g} | {s['F_n_mean_N']:.3f} | {s['F_n_sem_N']:.3f} | "
-                     f"{'yes' if s['F_n_sem_converged'] else 'no'} | "
-                     f"{1e3 * s['bed_height_m']:.1f} | {s['out_of_bowl']} | "
-                     f"{p['utc']}, {p['machine']['cpu']} |")
-    lines += ["", f"Secant: dF_n/dmu_cs = {slope:.2f} ± {err:.2f} N (standard error; "
-              f"{abs(slope) / err:.1f} of it from zero) over mu_cs = {a['mu_cs']:g} to "
-              f"{b['mu_cs']:g}.", ""]
+    lines = ["# Bowl sensitivities: long secants against truncated windows (written by run.py; "
+             "do not edit)", "", f"`{result['provenance']['command']}`", "",
+             "Mean F_n on the rod, the paper's scene (stiffness x0.01, window 0.25-1.25 rev).", "",
+             "| parameter | secant over | secant dF_n/dθ ± SE | truncated dF_n/dθ ± SE | "
+             "difference in combined SE |", "|---|---|---|---|---|"]
+    for r in rows:
+        t = (f"{r['truncated']:.3g} ± {r['truncated_se']:.2g}" if "truncated" in r else "–")
+        d = f"{r['difference_in_se']:.2f}" if "difference_in_se" in r else "–"
+        lines.append(f"| {r['parameter']} | {r['from']:g} to {r['to']:g} | {r['slope']:.3g} ± "
+                     f"{r['se']:.2g} | {t} | {d} |")
+    if trunc is not None:
+        lines += ["", f"Truncated: {trunc['segments']} windows of {trunc['segment_steps']} steps "
+                  f"from t = {trunc['window_start_s']:.4f} s (`diffdem sensitivity bowl`, "
+                  f"{trunc['provenance']['utc']})."]
+    lines += ["", "Runs:", ""]
+    for name, pair in cases.items():
+        for c in pair:
+            lines.append(f"- {name} = {c['value']:g}: F_n = {c['F_n_mean_N']:.3f} ± "
+                         f"{c['F_n_sem_N']:.3f} N (`{c['config']}`, {c['provenance']['utc']})")
+    lines.append("")
     (HERE / "summary.md").write_text("\n".join(lines))
     print("\n".join(lines))
     return 0
