@@ -162,6 +162,7 @@ def _one_step_wall_forces(model_name, x, r, config=None):
     return rec.wall_force[0], rod_wall
 
 
+@pytest.mark.slow  # ~75 s: compiles the facet-mesh contact program (test_walls covers meshes in CI)
 def test_facet_walls_give_the_analytic_forces_on_flat_faces():
     """A sphere pressed into the floor and one into the rod's bottom cap: both surfaces are flat
     in either wall model, so the forces agree to round-off (the facets' assembly, listing and

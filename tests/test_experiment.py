@@ -85,6 +85,7 @@ def _drop_plan(height, seed):
     return replace(p, opts=OPTS)
 
 
+@pytest.mark.slow  # ~60 s: a joint drop fit compiled (the interface: closed forms above)
 def test_two_drop_heights_fitted_jointly_share_e_and_shrink_its_error_bar():
     """The second experiment needs no code of its own: two records (10 and 20 mm, e = 0.68,
     independent scipy generator) go through drop_experiment and joint; e_n is fitted once,

@@ -248,6 +248,7 @@ def test_coverage_small():
     assert np.mean(np.array(z) <= 2) >= 0.9
 
 
+@pytest.mark.slow  # ~70 s: a second vmapped fit compiled (the module batch covers vmap)
 def test_cli_several_configs_are_fitted_together(tmp_path, capsys):
     """Two CONFIGs in one call: one vmapped fit, each its own report and folder."""
     (tmp_path / "a").mkdir()
