@@ -126,17 +126,27 @@ def main(argv=None) -> int:
               "truncated": None if trunc is None else {
                   k: trunc[k] for k in ("segment_steps", "segments", "window_start_s",
                                         "values", "sensitivities", "stderr", "provenance")}}
-    (HERE / "results.json").write_text(json.dumps(result, indent=2) + "\n")
     lines = ["# Bowl sensitivities: long secants against truncated windows (written by run.py; "
              "do not edit)", "", f"`{result['provenance']['command']}`", "",
              "Mean F_n on the rod, the paper's scene (stiffness x0.01, window 0.25-1.25 rev).", "",
              "| parameter | secant over | secant dF_n/dθ ± SE | truncated dF_n/dθ ± SE | "
-             "difference in combined SE |", "|---|---|---|---|---|"]
+             "difference in combined SE | verdict |", "|---|---|---|---|---|---|"]
     for r in rows:
         t = (f"{r['truncated']:.3g} ± {r['truncated_se']:.2g}" if "truncated" in r else "–")
         d = f"{r['difference_in_se']:.2f}" if "difference_in_se" in r else "–"
+        verdict = "–"
+        if "difference_in_se" in r:
+            ratio = r["truncated"] / r["slope"] if r["slope"] else float("inf")
+            verdict = ("agree (within 2 SE)" if r["difference_in_se"] < 2 else
+                       f"disagree: truncated {ratio:.1f}x the secant")
+        r["verdict"] = verdict
         lines.append(f"| {r['parameter']} | {r['from']:g} to {r['to']:g} | {r['slope']:.3g} ± "
-                     f"{r['se']:.2g} | {t} | {d} |")
+                     f"{r['se']:.2g} | {t} | {d} | {verdict} |")
+    lines += ["", "A truncated derivative is the force's response within one window of a change "
+              "made with the bed as it is; a secant of independent runs includes the bed's "
+              "reorganisation to the new value. Where they disagree, the short-time response "
+              "is not the steady one, and the truncated derivative must not be used as the "
+              "gradient of the long-time mean (a fit on it would be confidently wrong)."]
     if trunc is not None:
         lines += ["", f"Truncated: {trunc['segments']} windows of {trunc['segment_steps']} steps "
                   f"from t = {trunc['window_start_s']:.4f} s (`diffdem sensitivity bowl`, "
@@ -147,6 +157,7 @@ def main(argv=None) -> int:
             lines.append(f"- {name} = {c['value']:g}: F_n = {c['F_n_mean_N']:.3f} ± "
                          f"{c['F_n_sem_N']:.3f} N (`{c['config']}`, {c['provenance']['utc']})")
     lines.append("")
+    (HERE / "results.json").write_text(json.dumps(result, indent=2) + "\n")  # with verdicts
     (HERE / "summary.md").write_text("\n".join(lines))
     print("\n".join(lines))
     return 0

@@ -148,14 +148,17 @@ def run_bowl(args) -> int:
         f"truncated windows: the derivative of each of {args.segments} consecutive "
         f"{length}-step windows' mean with its start state held fixed (forward mode), "
         "averaged; stderr = their scatter / sqrt(windows). It leaves out the response carried "
-        "by the bed over longer times (docs/bowl.md)"), "segment_steps": length,
+        "by the bed over longer times, and is not the derivative of the long-time mean in "
+        "general (compare it with a long finite difference before fitting on it; "
+        "docs/cli.md)"), "segment_steps": length,
         "segments": args.segments, "window_start_s": float(start), "dt_s": dt, **rep,
         "per_segment": per_segment,
         "units": "sensitivities in SI units of output per SI unit of parameter; "
                  "normalised = (dy/dθ) θ / y", "provenance": provenance()}
     return _finish(args, out_dir, report, rep, names, f"bowl sensitivities ({cfg.source})",
                    f"bowl sensitivities: {cfg.source}, {args.segments} windows of {length} "
-                   f"steps from t = {start:.4f} s (truncated: the short-time response)")
+                   f"steps from t = {start:.4f} s (truncated: the short-time response, not "
+                   "the long-time mean's derivative in general; docs/cli.md)")
 
 
 def run_drop(args) -> int:

@@ -10,8 +10,9 @@ mode, one tangent per parameter); the estimate is the mean over the segments and
 error their scatter / sqrt(segments). It measures the response of the force within ``length``
 steps of a change (the contact law's own response and the flow's short-time one); a response
 carried by the bed's structure over longer times (a packing that compacts differently) is not
-in it. Whether that part matters is measured, not assumed: a long finite difference of
-independent runs (calibration/bowl_sensitivity/) is the reference it is compared with.
+in it, and it matters: on the paper's scene, against long finite differences of independent
+runs, the truncated derivative agreed for mu_cs but was ~3x steeper for mu_cc and ~6x for the
+rod speed. It is the short-time response, not the derivative of the long-time mean.
 
 Parameters are named ``table.key`` as in the bowl's TOML (:data:`BOWL_PARAMETERS`); Young's
 moduli are the physical ones (the run uses them times ``run.stiffness_scale``).
