@@ -350,20 +350,33 @@ def walls_of(cfg: BowlConfig, r_min: float):
 def surfaces(cfg: BowlConfig, r_min: float, t: float) -> dict:
     """{"bowl": (T, 3, 3), "rod": (T, 3, 3)}: floor and wall, and the rod where it stands at
     time ``t``, as the facet model's (or the STL files') triangles in the lab frame (for
-    pictures and VTK files)."""
+    pictures and VTK files; the tessellation is made once per scene)."""
+    import json
+
+    bowl_corners, rod_body, motion = _surface_parts(
+        json.dumps(cfg.values, sort_keys=True, default=str), cfg, r_min)
+    rot, c = (np.asarray(a) for a in motion.pose(t))
+    return {"bowl": bowl_corners, "rod": rod_body @ rot.T + c}
+
+
+_SURFACES: dict = {}
+
+
+def _surface_parts(key: str, cfg: BowlConfig, r_min: float):
     from dataclasses import replace
 
-    if cfg["walls"]["model"] == "stl":
-        walls, _ = walls_of(cfg, r_min)
-    else:
-        facets = replace(cfg, values={**cfg.values,
-                                      "walls": {**cfg["walls"], "model": "facets"}})
-        walls, _ = walls_of(facets, r_min)
-    rod = walls[-1]
-    rot, c = (np.asarray(a) for a in rod.motion.pose(t))
-    body = np.asarray(rod.mesh.triangle_corners)
-    return {"bowl": np.concatenate([np.asarray(w.triangle_corners) for w in walls[:-1]]),
-            "rod": body @ rot.T + c}
+    if (key, r_min) not in _SURFACES:
+        if cfg["walls"]["model"] == "stl":
+            walls, _ = walls_of(cfg, r_min)
+        else:
+            facets = replace(cfg, values={**cfg.values,
+                                          "walls": {**cfg["walls"], "model": "facets"}})
+            walls, _ = walls_of(facets, r_min)
+        rod = walls[-1]
+        _SURFACES[(key, r_min)] = (
+            np.concatenate([np.asarray(w.triangle_corners) for w in walls[:-1]]),
+            np.asarray(rod.mesh.triangle_corners), rod.motion)
+    return _SURFACES[(key, r_min)]
 
 
 def build(cfg: BowlConfig, x: np.ndarray, r: np.ndarray):
