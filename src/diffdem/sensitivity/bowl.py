@@ -1,9 +1,9 @@
 """Sensitivities of the bowl's mean forces on the rod, by truncated windows.
 
 The bowl's flow is chaotic: the derivative of one trajectory's window mean with respect to a
-contact parameter grows exponentially with the window (benchmarks/gradient_horizon.py: over
-20 000 steps the reverse-mode derivative of the mean F_n by mu_cs was 1e9 N where the force is
-2 N). The estimator here keeps the derivative bounded by truncating it: the window is cut into
+contact parameter grows exponentially with the window and soon means nothing
+(benchmarks/results/gradient_horizon_cpu.md measures where). The estimator here keeps the
+derivative bounded by truncating it: the window is cut into
 ``segments`` segments of ``length`` steps along one trajectory, and in each the derivative of
 the segment's mean force is taken with the state at the segment's start held fixed (forward
 mode, one tangent per parameter); the estimate is the mean over the segments and its standard
@@ -11,8 +11,9 @@ error their scatter / sqrt(segments). It measures the response of the force with
 steps of a change (the contact law's own response and the flow's short-time one); a response
 carried by the bed's structure over longer times (a packing that compacts differently) is not
 in it, and it matters: on the paper's scene, against long finite differences of independent
-runs, the truncated derivative agreed for mu_cs but was ~3x steeper for mu_cc and ~6x for the
-rod speed. It is the short-time response, not the derivative of the long-time mean.
+runs, the truncated derivative agreed for mu_cs but was several times steeper for mu_cc and
+for the rod speed (calibration/bowl_sensitivity/summary.md). It is the short-time response,
+not the derivative of the long-time mean.
 
 Parameters are named ``table.key`` as in the bowl's TOML (:data:`BOWL_PARAMETERS`); Young's
 moduli are the physical ones (the run uses them times ``run.stiffness_scale``).
