@@ -6,6 +6,7 @@ from pathlib import Path
 
 import pytest
 
+from diffdem.commands.calibrate import TABLES as CALIBRATE_TABLES
 from diffdem.config import TABLES, parse_drop_config
 from diffdem.errors import InputError
 from diffdem.scenes.bowl import BOWL_TABLES
@@ -47,7 +48,8 @@ def test_every_declared_key_is_in_the_docs_with_its_default_and_unit():
             assert key.unit in row.group(0), (table, name, key.unit)
 
 
-@pytest.mark.parametrize("name, tables", [("drop.md", TABLES), ("bowl.md", BOWL_TABLES)])
+@pytest.mark.parametrize("name, tables", [("drop.md", TABLES), ("bowl.md", BOWL_TABLES),
+                                          ("calibrate.md", CALIBRATE_TABLES)])
 def test_docs_key_tables_are_written_from_the_declarations(name, tables):
     text = (ROOT / "docs" / name).read_text()
     assert text.count("<!-- keys: ") == len(tables)

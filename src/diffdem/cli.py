@@ -19,6 +19,7 @@ COMMANDS = {
     "verify": "verify",
     "bowl": "bowl",
     "sensitivity": "sensitivity",
+    "calibrate": "calibrate",
 }
 
 

@@ -17,10 +17,13 @@ from typing import NamedTuple
 from diffdem.errors import InputError, plain
 
 NUMBER, INTEGER, STRING = "number", "integer", "string"
+#: lists of numbers or strings (each element checked as its scalar kind)
+NUMBERS, STRINGS = "numbers", "strings"
+_ELEMENT = {NUMBERS: NUMBER, STRINGS: STRING}
 
 
 class Key(NamedTuple):
-    kind: str  # NUMBER, INTEGER or STRING
+    kind: str  # NUMBER, INTEGER, STRING, or a list of them: NUMBERS, STRINGS
     default: object  # None: optional, no default (absent unless given)
     unit: str = "–"
     doc: str = ""
@@ -35,7 +38,7 @@ class Key(NamedTuple):
         if self.choices:
             return ", ".join(f'"{c}"' for c in self.choices)
         if self.lo is None and self.hi is None:
-            return "any" if self.kind == STRING else "finite"
+            return "any" if self.kind in (STRING, STRINGS) else "finite"
         lo = "" if self.lo is None else f"{'>' if self.open[0] else '>='} {self.lo:g}"
         hi = "" if self.hi is None else f"{'<' if self.open[1] else '<='} {self.hi:g}"
         return " and ".join(s for s in (lo, hi) if s)
@@ -46,6 +49,11 @@ Tables = Mapping[str, Mapping[str, Key]]
 
 def check(value, key: Key, where: str):
     """``value`` typed and bounded as ``key`` says; InputError naming ``where`` otherwise."""
+    if key.kind in _ELEMENT:
+        if not isinstance(value, list):
+            raise InputError(f"{where} must be a list, got {plain(value)}")
+        element = key._replace(kind=_ELEMENT[key.kind])
+        return [check(v, element, f"{where}[{i}]") for i, v in enumerate(value)]
     if key.kind in (NUMBER, INTEGER):
         if isinstance(value, bool) or not isinstance(value, int | float) or (
                 key.kind == INTEGER and not isinstance(value, int)):
@@ -94,6 +102,7 @@ def markdown_table(keys: Mapping[str, Key]) -> str:
     rows = ["| key | type | unit | default | allowed | meaning |", "|---|---|---|---|---|---|"]
     for k, key in keys.items():
         default = key.default_text or ("none" if key.default is None else
+                                       f"`{key.default}`" if key.kind in _ELEMENT else
                                        f'`"{key.default}"`' if key.kind == STRING
                                        else f"`{key.default:g}`" if key.kind == NUMBER
                                        else f"`{key.default}`")

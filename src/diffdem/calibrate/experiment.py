@@ -29,6 +29,7 @@ from collections.abc import Callable, Mapping
 from typing import NamedTuple
 
 import jax.numpy as jnp
+import numpy as np
 
 from diffdem.calibrate import least_squares
 
@@ -72,9 +73,72 @@ def joint(*experiments: Experiment, name: str = "joint") -> Experiment:
     return Experiment(name, bounds, start, residuals, shared, fixed)
 
 
+def rename(experiment: Experiment, names: Mapping[str, str]) -> Experiment:
+    """The experiment with parameters renamed (``names``: old -> new), so that a parameter
+    one experiment calls by its own name (the drop's ``e_n``) is shared with another's
+    (the bowl's ``contact.restitution_cs``)."""
+    def new(k):
+        return names.get(k, k)
+
+    def residuals(theta):
+        return experiment.residuals({k: theta[new(k)] for k in experiment.bounds})
+
+    return Experiment(experiment.name, {new(k): b for k, b in experiment.bounds.items()},
+                      {new(k): v for k, v in experiment.start.items()}, residuals,
+                      frozenset(new(k) for k in experiment.shared),
+                      frozenset(new(k) for k in experiment.fixed))
+
+
 def fit(experiment: Experiment, *, iterations: int = 40,
         max_chi2_red: float = 4.0) -> least_squares.Result:
     """Fit an experiment (or a :func:`joint` of several) by :func:`least_squares.fit`."""
     return least_squares.fit(experiment.residuals, experiment.start, experiment.bounds,
                              fixed=experiment.fixed, iterations=iterations,
                              max_chi2_red=max_chi2_red)
+
+
+def components(experiments) -> list[list[Experiment]]:
+    """The experiments grouped so that no two groups share a parameter."""
+    groups: list[list[Experiment]] = []
+    for e in experiments:
+        touching = [g for g in groups if any(e.shared & other.shared for other in g)]
+        merged = [e] + [x for g in touching for x in g]
+        groups = [g for g in groups if all(g is not t for t in touching)] + [merged]
+    return [list(reversed(g)) for g in groups]
+
+
+def fit_all(*experiments: Experiment, iterations: int = 40,
+            max_chi2_red: float = 4.0) -> least_squares.Result:
+    """Fit several experiments together: those that share parameters as one :func:`joint`
+    fit, the groups that share none apart (their likelihoods are independent, so this is the
+    same optimum, found without one group's curvature damping the other's steps). One Result
+    over every parameter: covariance block-diagonal, each group's error bars Birge-scaled by
+    its own misfit, chi^2 and dof summed; a value only if
+    every group converged and the whole's reduced chi^2 is below ``max_chi2_red``."""
+    parts = []
+    for g in components(experiments):
+        e = g[0] if len(g) == 1 else joint(*g, name="+".join(x.name for x in g))
+        if len(experiments) > 1 and len(g) == 1:  # a nuisance's name says its experiment
+            e = joint(e, name=e.name)
+        parts.append(fit(e, iterations=iterations, max_chi2_red=max_chi2_red))
+    if len(parts) == 1:
+        return parts[0]
+    names = tuple(k for r in parts for k in r.names)
+    cov = np.zeros((len(names), len(names)))
+    i = 0
+    for r in parts:
+        n = len(r.names)
+        cov[i:i + n, i:i + n] = r.covariance
+        i += n
+    chi2 = sum(r.chi2 for r in parts)
+    dof = sum(r.dof for r in parts)
+    chi2_red = chi2 / max(dof, 1.0)
+    reasons = [why for r in parts for why in r.reasons if not why.startswith("reduced chi^2")]
+    if chi2_red > max_chi2_red:
+        reasons.append(f"reduced chi^2 = {chi2_red:.3g} > max_chi2_red = {max_chi2_red:g}: "
+                       "the model does not describe the data")
+    return least_squares.Result(
+        {k: v for r in parts for k, v in r.values.items()},
+        {k: v for r in parts for k, v in r.std.items()}, cov, names, chi2, dof, chi2_red,
+        max(r.decrement for r in parts), not reasons, reasons,
+        np.concatenate([r.losses for r in parts]))

@@ -472,33 +472,18 @@ def plot_force(path: Path, series: dict, summary: dict):
     plt.close(fig)
 
 
-def run(args) -> int:
+def simulate(cfg, *, out: Path | None = None, progress=None, vtk_dir: Path | None = None
+             ) -> tuple[dict, dict]:
+    """Run the scene and analyse it: its summary (with ``warnings``) and the run. With ``out``
+    (FILE.h5): resumable from FILE.h5.resume (kept until the run ends), and FILE.h5, FILE.png
+    and FILE_network.png written at its end (``summary["outputs"]``)."""
     from diffdem import health
-    from diffdem.config import load_bowl_config
-    from diffdem.scenes import bowl
 
-    overrides = {}
-    for opt, target in OVERRIDES.items():  # checked by the config reader, which names the key
-        v = getattr(args, opt)
-        if isinstance(v, float) and not math.isfinite(v):
-            raise InputError(f"--{opt.replace('_', '-')} must be finite, got {plain(v)}")
-        if v is not None:
-            overrides[target] = v
-    cfg = load_bowl_config(args.config, overrides)
-    out = Path(args.out) if args.out else None
-    if out is not None and out.suffix.lower() not in (".h5", ".hdf5"):
-        raise InputError(f"--out {args.out}: the output is HDF5; name it .h5 or .hdf5")
     resume = None if out is None else out.with_name(out.name + ".resume")
     if out is not None:
         out.parent.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    vtk_dir = Path(args.vtk) if args.vtk else None
-    if vtk_dir is not None:
-        if vtk_dir.exists() and not vtk_dir.is_dir():
-            raise InputError(f"--vtk {args.vtk}: exists and is not a folder")
-        vtk_dir.mkdir(parents=True, exist_ok=True)
-    res = run_scene(cfg, progress=None if args.quiet else _progress(sys.stderr),
-                    resume_file=resume, vtk_dir=vtk_dir)
+    res = run_scene(cfg, progress=progress, resume_file=resume, vtk_dir=vtk_dir)
     wall = time.perf_counter() - t0
     summary = analyse(cfg, res)
     series = summary.pop("series")
@@ -546,6 +531,32 @@ def run(args) -> int:
         plot_network(network, replica(res, 0)["run"], res["params"], cfg)
         resume.unlink(missing_ok=True)
         summary["outputs"] = [str(out), str(out.with_suffix(".png")), str(network)]
+    return summary, res
+
+
+def run(args) -> int:
+    from diffdem.config import load_bowl_config
+    from diffdem.scenes import bowl
+
+    overrides = {}
+    for opt, target in OVERRIDES.items():  # checked by the config reader, which names the key
+        v = getattr(args, opt)
+        if isinstance(v, float) and not math.isfinite(v):
+            raise InputError(f"--{opt.replace('_', '-')} must be finite, got {plain(v)}")
+        if v is not None:
+            overrides[target] = v
+    cfg = load_bowl_config(args.config, overrides)
+    out = Path(args.out) if args.out else None
+    if out is not None and out.suffix.lower() not in (".h5", ".hdf5"):
+        raise InputError(f"--out {args.out}: the output is HDF5; name it .h5 or .hdf5")
+    vtk_dir = Path(args.vtk) if args.vtk else None
+    if vtk_dir is not None:
+        if vtk_dir.exists() and not vtk_dir.is_dir():
+            raise InputError(f"--vtk {args.vtk}: exists and is not a folder")
+        vtk_dir.mkdir(parents=True, exist_ok=True)
+    summary, res = simulate(cfg, out=out, progress=None if args.quiet else _progress(sys.stderr),
+                            vtk_dir=vtk_dir)
+    n, wall, warnings = summary["particles"], summary["wall_time_s"], summary["warnings"]
     if args.json:
         json.dump(summary, sys.stdout, indent=2)
         print()
