@@ -141,6 +141,29 @@ def test_overflowing_start_lists_are_rebuilt_not_trusted():
                                atol=1e-15)
 
 
+def test_refit_cuts_padded_lists_without_changing_the_run():
+    """Lists sized 3x the pairs (as a settling phase leaves them) refit mid-run to 1.15x:
+    smaller capacities that still hold every pair and wall contact, and the same trajectory
+    (an early rebuild changes no contact; only the order of the force sums may differ)."""
+    x, v, params = _scene(12, seed=1)
+    sim = engine.setup(x, params, np.zeros(len(x), int), [1, 1], Model(dt=2e-6), velocity=v,
+                       skin=2e-5, capacity_factor=3.0)
+    ref, _ = engine.simulate(sim, params, 4, 50, chunk_records=2)
+    cut, _ = engine.simulate(sim, params, 4, 50, chunk_records=2, refit_at=2)
+    before, after = sim.spec.lists, cut.spec.lists
+    assert after.pair_capacity < before.pair_capacity
+    assert all(a <= b for a, b in zip(after.facet_capacity, before.facet_capacity, strict=True))
+    assert int(cut.nbrs.max_pairs) <= after.pair_capacity and not engine.overflowed(cut)
+    assert int(cut.nbrs.builds) > int(ref.nbrs.builds)  # the refit's own rebuild
+    np.testing.assert_allclose(np.asarray(cut.state.position), np.asarray(ref.state.position),
+                               rtol=0, atol=1e-14)
+    np.testing.assert_allclose(np.asarray(cut.state.velocity), np.asarray(ref.state.velocity),
+                               rtol=1e-9, atol=1e-12)
+    # a refit never grows: lists already tight stay as they are
+    again = engine.refit(cut, params, 50.0)
+    assert again.spec.lists == after
+
+
 def test_listed_analytic_walls_give_the_forces_of_walls_that_see_every_sphere():
     """The engine lists the spheres within the skin of each analytic wall (a moving rod too,
     whose list goes stale in its own frame): the same trajectory and wall forces as evaluating

@@ -200,6 +200,18 @@ def _rebuilt(run: Run, params: Params, lists: nb.NeighborSpec, batched: bool) ->
     return Run(state, nbrs, run.layout, replace(run.spec, lists=lists))
 
 
+def refit(run: Run, params: Params, factor: float = 1.15, batched: bool = False) -> Run:
+    """``run`` with its lists rebuilt now and capacities cut to ``factor`` times the counts
+    they hold now, where that is smaller (never larger). Every padding slot of a list costs a
+    step as much as a pair does (the force law runs on all of them), and lists grown while a
+    bed settled keep the room of :func:`advance`'s ``grow_factor``: on the dragged bowl, pair
+    capacity 1.5x the pairs held ran 1.37x slower than 1.05x. An early rebuild changes no
+    contact; springs are carried over."""
+    fresh = _rebuilt(run, params, run.spec.lists, batched)  # counts of the lists as they are
+    lists = nb.shrink(run.spec.lists, nb.worst(fresh.nbrs), factor)
+    return fresh if lists == run.spec.lists else _rebuilt(run, params, lists, batched)
+
+
 def advance(run: Run, params: Params, n_records: int, record_every: int = 1, *,
             batched: bool = False, particles: bool = True, grow_factor: float = 1.5,
             max_redo: int = 8, max_pair_capacity: int | None = None
@@ -307,14 +319,17 @@ class Progress(NamedTuple):
 def simulate(run: Run, params: Params, n_records: int, record_every: int = 1,
              chunk_records: int | None = None, progress=None, on_chunk=None,
              grow_factor: float = 1.5, max_redo: int = 8, max_pair_capacity: int | None = None,
-             particles: bool = True, batched: bool = False) -> tuple[Run, Recorded]:
+             particles: bool = True, batched: bool = False, refit_at: int | None = None,
+             refit_factor: float = 1.15) -> tuple[Run, Recorded]:
     """Run ``n_records * record_every`` steps in chunks of ``chunk_records`` records, each an
     :func:`advance` (overflow: grown and redone, see there).
 
     After each chunk ``progress(Progress)`` and ``on_chunk(run, records)`` (the Run after the
     chunk, e.g. to save: ``simulate`` on it continues the run; the chunk's records as NumPy)
     are called if given. Returns the Run at the end (its spec grown if a list outgrew it) and
-    all records as NumPy arrays (with ``batched``, the batch axis first).
+    all records as NumPy arrays (with ``batched``, the batch axis first). ``refit_at``: after
+    the first chunk that reaches this many records, the lists are :func:`refit` (e.g. at the
+    end of a settling phase, whose growth left them padded), before ``on_chunk`` sees the run.
     """
     chunk_records = n_records if chunk_records is None else max(1, min(chunk_records, n_records))
     out, done, t0, redone, k = [], 0, _time.perf_counter(), 0, 0
@@ -326,6 +341,8 @@ def simulate(run: Run, params: Params, n_records: int, record_every: int = 1,
         rec = jax.tree_util.tree_map(np.asarray, rec)
         out.append(rec)
         redone += r
+        if refit_at is not None and done < refit_at <= done + m:
+            run = refit(run, params, refit_factor, batched)
         done += m
         k += 1
         if progress is not None:

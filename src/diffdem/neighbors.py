@@ -460,6 +460,16 @@ def _sized(spec: NeighborSpec, nbrs: Neighbors, factor: float) -> NeighborSpec:
                    pair_capacity=max(cap(nbrs.max_pairs, 16), 16), facet_capacity=facets)
 
 
+def shrink(spec: NeighborSpec, nbrs: Neighbors, factor: float) -> NeighborSpec:
+    """Capacities ``factor`` times the counts of ``nbrs`` where that is below ``spec``'s
+    (never larger)."""
+    new = _sized(spec, nbrs, factor)
+    return replace(spec, cell_capacity=min(spec.cell_capacity, new.cell_capacity),
+                   pair_capacity=min(spec.pair_capacity, new.pair_capacity),
+                   facet_capacity=tuple(min(a, b) for a, b in zip(
+                       spec.facet_capacity, new.facet_capacity, strict=True)))
+
+
 def grow(spec: NeighborSpec, nbrs: Neighbors, factor: float = 1.5,
          max_pair_capacity: int | None = None) -> NeighborSpec:
     """Capacities for a redo after an overflow: at least ``factor`` times the largest counts

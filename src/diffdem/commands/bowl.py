@@ -187,11 +187,14 @@ def run_scene(cfg, *, progress=None, resume_file: Path | None = None, stop_after
         progress(p._replace(steps_done=p.steps_done + start["done"] * record_every,
                             steps_total=n_records * record_every))
 
+    # the settled bed's lists cut to size once: the settling grew them with room to spare
+    settled = math.ceil(timing["settle_time"] / (dt * record_every))
     if done < n_records:
         run, _ = engine.simulate(run, run_params, n_records - done, record_every,
                                  chunk_records=chunk, on_chunk=on_chunk, particles=particles,
                                  batched=batched,
-                                 progress=None if progress is None else report)
+                                 progress=None if progress is None else report,
+                                 refit_at=settled - done if settled > done else None)
     axis = 1 if batched else 0
     recs = engine.Recorded(*(np.concatenate([getattr(p, f) for p in parts], axis=axis)
                              for f in engine.Recorded._fields))

@@ -1,0 +1,110 @@
+"""What padding in the neighbour lists costs: the bowl's step against the lists' capacity.
+
+The step evaluates the force law on every slot of the pair and wall lists, padding included, so
+a list with room for 1.5x its pairs costs about as much as 1.5x the pairs. A bowl run's lists
+grow while the bed settles (each overflow redoes a chunk with capacities ``grow_factor`` = 1.5
+times the counts); ``engine.refit`` cuts them back to 1.15x once the bed has settled (``diffdem
+bowl`` does so at the end of ``run.settle_time``). This measures the step on a dragged bed (the
+final state of a paper's-scene run, calibration/bowl_sensitivity/runs/mu_cs_0.18.h5, spins
+zero) with lists sized at several factors of the pairs they hold, the variants timed in turn
+in one process (the machine is shared: ratios, not absolute times). Writes
+benchmarks/results/capacity_<platform>.{json,md}.
+
+    python benchmarks/capacity.py [--steps 400] [--factors 1.5 1.15 1.05] [--repeats 5]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+STATE = HERE.parent / "calibration" / "bowl_sensitivity" / "runs" / "mu_cs_0.18.h5"
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--steps", type=int, default=400)
+    ap.add_argument("--factors", type=float, nargs="+", default=[1.5, 1.15, 1.05])
+    ap.add_argument("--repeats", type=int, default=5)
+    args = ap.parse_args(argv)
+
+    import h5py
+    import jax
+    import numpy as np
+
+    from diffdem import compilation, engine
+    from diffdem.config import load_bowl_config
+    from diffdem.integrate import Model
+    from diffdem.provenance import provenance
+    from diffdem.scenes import bowl
+
+    with h5py.File(STATE) as fh:
+        x = np.asarray(fh["final_state/position_m"])
+        v = np.asarray(fh["final_state/velocity_m_s"])
+        r = np.asarray(fh["final_state/radius_m"])
+        stored = dict(fh["parameters"].attrs)
+    cfg = load_bowl_config(None, {("contact", "friction_cs"): float(stored["contact.friction_cs"])})
+    params, wall_material, omega, _ = bowl.build(cfg, x, r)
+    dt, _ = bowl.time_step(cfg, r)
+    t = cfg["run"]["settle_time"] + cfg["run"]["revolutions"] * 2 * math.pi / omega
+    records = max(1, args.steps // 100)
+    variants = {}
+    for f in args.factors:
+        sim = engine.setup(x, params, np.zeros(len(r), int), list(wall_material), Model(dt=dt),
+                           velocity=v, domain=bowl.domain(cfg, r), time=t, capacity_factor=f)
+        run = jax.jit(lambda s, n, sim=sim: engine.rollout(
+            replace(sim, state=s, nbrs=n), params, records, args.steps // records, False,
+            False)[0], compiler_options=compilation.engine_options() or None)
+        end = jax.block_until_ready(run(sim.state, sim.nbrs))
+        if engine.overflowed(end):
+            sys.exit(f"capacity factor {f:g}: the lists overflowed within {args.steps} steps")
+        variants[f] = (run, sim)
+    times = {f: [] for f in variants}
+    for _ in range(args.repeats):
+        for f, (run, sim) in variants.items():
+            t0 = time.perf_counter()
+            jax.block_until_ready(run(sim.state, sim.nbrs).state.position)
+            times[f].append(time.perf_counter() - t0)
+    base = float(np.median(times[args.factors[0]]))
+    rows = []
+    for f, (_, sim) in variants.items():
+        med = float(np.median(times[f]))
+        lists = sim.spec.lists
+        rows.append({"capacity_factor": f, "pair_capacity": lists.pair_capacity,
+                     "pairs": int(sim.nbrs.max_pairs), "wall_capacity": list(lists.facet_capacity),
+                     "us_per_step": 1e6 * med / args.steps,
+                     "particle_steps_per_s": len(r) * args.steps / med,
+                     "speed_vs_first": base / med,
+                     "all_us_per_step": [1e6 * s / args.steps for s in times[f]]})
+    prov = provenance(argv if argv is not None else sys.argv)
+    prov["load_average_1min"] = os.getloadavg()[0]
+    doc = {"state": str(STATE.relative_to(HERE.parent)), "particles": len(r), "dt_s": dt,
+           "steps": args.steps, "repeats": args.repeats, "rows": rows, "provenance": prov}
+    out = HERE / "results" / f"capacity_{prov['machine']['jax_backend']}"
+    out.with_suffix(".json").write_text(json.dumps(doc, indent=2) + "\n")
+    lines = ["# Step cost against list capacity (written by benchmarks/capacity.py; do not edit)",
+             "", f"`{prov['command']}`, {prov['utc']}, {prov['machine']['cpu']}, "
+             f"{prov['machine']['cpu_count']} CPUs, jax {prov['versions']['jax']}; 1-minute "
+             f"load average {prov['load_average_1min']:.1f} (a shared machine: the ratios are "
+             "from alternating timings in one process)", "",
+             f"The paper's bowl ({len(r)} spheres, dragged bed, {doc['state']}), "
+             f"{args.steps} steps per timing, median of {args.repeats}:", "",
+             "| capacity / pairs held | pair slots | pairs | wall-list slots | us/step | "
+             "particle-steps/s | speed vs first |", "|---|---|---|---|---|---|---|"]
+    for row in rows:
+        lines.append(f"| {row['capacity_factor']:g} | {row['pair_capacity']} | {row['pairs']} | "
+                     f"{', '.join(map(str, row['wall_capacity']))} | {row['us_per_step']:.0f} | "
+                     f"{row['particle_steps_per_s']:.3g} | {row['speed_vs_first']:.2f} |")
+    out.with_suffix(".md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()
