@@ -57,6 +57,7 @@ def main(argv=None):
         n = len(res["r"])
         summary.update({"particles": n, "steps": res["steps"], "dt_s": res["dt"],
                         "rod_speed_m_s": v, "stiffness_scale": args.stiffness_scale,
+                        "revolutions": args.revolutions,
                         "wall_time_s": wall, "particle_steps_per_s": n * res["steps"] / wall,
                         "note": "wall time of this invocation (a resumed case counts only "
                                 "its last part)"})
@@ -118,8 +119,8 @@ CRITERIA = {"relative": 0.05, "sigmas": 2.0, "sem_relative": 0.025}
 
 
 def peer_comparison(results: dict) -> list[str]:
-    """Each case beside the peers' runs of the same scene (rod speed and stiffness, whole
-    revolutions run) from benchmarks/results/peers_cpu.json, against CRITERIA."""
+    """Each case beside the peers' runs of the same scene (rod speed, stiffness and steps, so
+    the same revolutions) from benchmarks/results/peers_cpu.json, against CRITERIA."""
     import math
 
     path = HERE.parent.parent / "benchmarks" / "results" / "peers_cpu.json"
@@ -131,7 +132,8 @@ def peer_comparison(results: dict) -> list[str]:
         for pname, p in peers.items():
             if (p.get("F_n_mean_N") is None or p.get("speed_only")
                     or p.get("rod_speed_m_s") != c.get("rod_speed_m_s")
-                    or p.get("stiffness_scale") != c.get("stiffness_scale")):
+                    or p.get("stiffness_scale") != c.get("stiffness_scale")
+                    or p.get("steps") != c.get("steps")):  # the same revolutions
                 continue
             diff = c["F_n_mean_N"] - p["F_n_mean_N"]
             sigma = math.hypot(c["F_n_sem_N"], p["F_n_sem_N"])
