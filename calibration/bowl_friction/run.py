@@ -48,7 +48,8 @@ def synthetic_cases(paper: dict) -> list[tuple[dict, Path]]:
     cases = []
     (HERE / "cases").mkdir(exist_ok=True)
     for k, r in enumerate(runs):
-        others = [Path(o["file"]).resolve() for j, o in enumerate(runs) if j != k]
+        others = [os.path.relpath(Path(o["file"]).resolve(), HERE / "cases")
+                  for j, o in enumerate(runs) if j != k]
         toml = HERE / "cases" / f"synthetic_{r['value']:g}.toml"
         toml.write_text(
             "# written by calibration/bowl_friction/run.py from the run files: the run at "
@@ -77,8 +78,8 @@ def main(argv=None):
 def _value(rep: dict) -> str:
     p = rep["parameters"][PARAMETER]
     if p["value"] is not None:
-        return f"{p['value']:.3f} ± {p['std']:.3f}"
-    return f"no value (last iterate {p['last_iterate']:.3f})"
+        return f"{p['value']:.6g} ± {p['std']:.2g}"
+    return f"no value (last iterate {p['last_iterate']:.3g})"
 
 
 def write_summary(results: Path):
