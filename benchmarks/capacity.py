@@ -7,7 +7,8 @@ times the counts); ``engine.refit`` cuts them back to 1.15x once the bed has set
 bowl`` does so at the end of ``run.settle_time``). This measures the step on a dragged bed (the
 final state of a paper's-scene run, calibration/bowl_sensitivity/runs/mu_cs_0.18.h5, spins
 zero) with lists sized at several factors of the pairs they hold, the variants timed in turn
-in one process (the machine is shared: ratios, not absolute times). Writes
+in one process (the machine is shared: ratios, not absolute times), and beside them other
+ways of evaluating the pair forces that were tried (:func:`pair_variants`). Writes
 benchmarks/results/capacity_<platform>.{json,md}.
 
     python benchmarks/capacity.py [--steps 400] [--factors 1.5 1.15 1.05] [--repeats 5]
@@ -26,6 +27,68 @@ from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
 STATE = HERE.parent / "calibration" / "bowl_sensitivity" / "runs" / "mu_cs_0.18.h5"
+
+
+def pair_variants():
+    """Other ways to evaluate the pair forces, tried against the shipped one (same physics,
+    except "none", which drops the pair law to show what the rest of the step costs)."""
+    import jax
+    import jax.numpy as jnp
+
+    from diffdem import forces
+    from diffdem.contact import PairProps, contact_force, safe_norm
+    from diffdem.materials import harmonic
+
+    barrier = jax.lax.optimization_barrier
+
+    def geometry(b, tab, i, j, g):
+        (xi, vi, wi, vdi, wdi, ri, mi), (xj, vj, wj, vdj, wdj, rj, mj) = g
+        d = xi - xj
+        dist = safe_norm(d)
+        n = d / jnp.where(dist > 0, dist, 1.0)[:, None]
+        delta = jnp.where(i != j, ri + rj - dist, -1.0)
+        li, lj = (ri - 0.5 * delta)[:, None], (rj - 0.5 * delta)[:, None]
+        v_rel = (vi - vj) + jnp.cross(n, li * wi + lj * wj)
+        v_damp = (vdi - vdj) + jnp.cross(n, li * wdi + lj * wdj)
+        twist = 0.5 * jnp.sum((wi + wj) * n, axis=-1)
+        a, c = b.material[i], b.material[j]
+        props = PairProps(tab.modulus[a, c], harmonic(ri, rj), harmonic(mi, mj),
+                          tab.tangential[a, c], tab.alpha[a, c], tab.friction[a, c])
+        return delta, n, v_rel, v_damp, twist, props, li, lj
+
+    def finish(i, j, spring, model, geo, cut):
+        delta, n, v_rel, v_damp, twist, props, li, lj = cut(geo)
+        res = cut(contact_force(delta, n, v_rel, twist, spring, props, model.dt, model.tension,
+                                v_damp))
+        arm = jnp.cross(res.tangential, n)
+        rows = [(i, jnp.concatenate([res.force, li * arm], 1)),
+                (j, jnp.concatenate([-res.force, lj * arm], 1))]
+        return forces.PairForces(rows, res.spring, res.normal)
+
+    def ends(b, k):
+        return (b.position[k], b.velocity[k], b.spin[k], b.damp_velocity[k], b.damp_spin[k],
+                b.radius[k], b.mass[k])
+
+    def with_barriers(b, tab, i, j, spring, model):
+        geo = geometry(b, tab, i, j, (ends(b, i), ends(b, j)))
+        return finish(i, j, spring, model, geo, barrier)
+
+    def packed(b, tab, i, j, spring, model):
+        table = jnp.concatenate([b.position, b.velocity, b.spin, b.damp_velocity, b.damp_spin,
+                                 b.radius[:, None], b.mass[:, None]], 1)
+
+        def split(g):
+            return (*(g[:, 3 * k:3 * k + 3] for k in range(5)), g[:, 15], g[:, 16])
+
+        geo = geometry(b, tab, i, j, (split(table[i]), split(table[j])))
+        return finish(i, j, spring, model, geo, lambda t: t)
+
+    def none(b, tab, i, j, spring, model):
+        return forces.PairForces([], spring, jnp.zeros(i.shape))
+
+    return {"optimization barriers between the pair geometry, the law and the rows":
+            with_barriers, "one gather of a packed (N, 17) table per pair end": packed,
+            "no pair forces (what the rest of the step costs)": none}
 
 
 def main(argv=None):
@@ -66,9 +129,26 @@ def main(argv=None):
         if engine.overflowed(end):
             sys.exit(f"capacity factor {f:g}: the lists overflowed within {args.steps} steps")
         variants[f] = (run, sim)
+    from diffdem import integrate
+
+    shipped = integrate.pair_forces
+    refit = min(args.factors, key=lambda f: abs(f - 1.15))
+    _, sim_refit = variants[refit]
+    tried = {}
+    for name, fn in pair_variants().items():
+        integrate.pair_forces = fn
+        try:
+            run = jax.jit(lambda s, n, sim=sim_refit: engine.rollout(
+                replace(sim, state=s, nbrs=n), params, records, args.steps // records, False,
+                False)[0], compiler_options=compilation.engine_options() or None)
+            jax.block_until_ready(run(sim_refit.state, sim_refit.nbrs))
+        finally:
+            integrate.pair_forces = shipped
+        tried[name] = (run, sim_refit)
     times = {f: [] for f in variants}
+    times.update({name: [] for name in tried})
     for _ in range(args.repeats):
-        for f, (run, sim) in variants.items():
+        for f, (run, sim) in {**variants, **tried}.items():
             t0 = time.perf_counter()
             jax.block_until_ready(run(sim.state, sim.nbrs).state.position)
             times[f].append(time.perf_counter() - t0)
@@ -83,10 +163,15 @@ def main(argv=None):
                      "particle_steps_per_s": len(r) * args.steps / med,
                      "speed_vs_first": base / med,
                      "all_us_per_step": [1e6 * s / args.steps for s in times[f]]})
+    ref = float(np.median(times[refit]))
+    others = [{"variant": name, "capacity_factor": refit,
+               "us_per_step": 1e6 * float(np.median(times[name])) / args.steps,
+               "speed_vs_shipped": ref / float(np.median(times[name]))} for name in tried]
     prov = provenance(argv if argv is not None else sys.argv)
     prov["load_average_1min"] = os.getloadavg()[0]
     doc = {"state": str(STATE.relative_to(HERE.parent)), "particles": len(r), "dt_s": dt,
-           "steps": args.steps, "repeats": args.repeats, "rows": rows, "provenance": prov}
+           "steps": args.steps, "repeats": args.repeats, "rows": rows,
+           "pair_force_variants": others, "provenance": prov}
     out = HERE / "results" / f"capacity_{prov['machine']['jax_backend']}"
     out.with_suffix(".json").write_text(json.dumps(doc, indent=2) + "\n")
     lines = ["# Step cost against list capacity (written by benchmarks/capacity.py; do not edit)",
@@ -102,6 +187,12 @@ def main(argv=None):
         lines.append(f"| {row['capacity_factor']:g} | {row['pair_capacity']} | {row['pairs']} | "
                      f"{', '.join(map(str, row['wall_capacity']))} | {row['us_per_step']:.0f} | "
                      f"{row['particle_steps_per_s']:.3g} | {row['speed_vs_first']:.2f} |")
+    lines += ["", f"Other ways to evaluate the pair forces, at capacity {refit:g}x (the shipped "
+              "one is the row above at that capacity):", "",
+              "| variant | us/step | speed vs shipped |", "|---|---|---|"]
+    for o in others:
+        lines.append(f"| {o['variant']} | {o['us_per_step']:.0f} | "
+                     f"{o['speed_vs_shipped']:.2f} |")
     out.with_suffix(".md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
 
