@@ -329,20 +329,24 @@ def simulate(run: Run, params: Params, n_records: int, record_every: int = 1,
     are called if given. Returns the Run at the end (its spec grown if a list outgrew it) and
     all records as NumPy arrays (with ``batched``, the batch axis first). ``refit_at``: after
     the first chunk that reaches this many records, the lists are :func:`refit` (e.g. at the
-    end of a settling phase, whose growth left them padded), before ``on_chunk`` sees the run.
+    end of a settling phase, whose growth left them padded), before ``on_chunk`` sees the run;
+    from then on an overflow grows them by ``refit_factor``, not ``grow_factor`` (on the bowl,
+    one overflow in the drag had put back the room of the settling).
     """
     chunk_records = n_records if chunk_records is None else max(1, min(chunk_records, n_records))
     out, done, t0, redone, k = [], 0, _time.perf_counter(), 0, 0
+    grow = grow_factor
     while done < n_records:
         m = min(chunk_records, n_records - done)
         run, rec, r = advance(run, params, m, record_every, batched=batched, particles=particles,
-                              grow_factor=grow_factor, max_redo=max_redo,
+                              grow_factor=grow, max_redo=max_redo,
                               max_pair_capacity=max_pair_capacity)
         rec = jax.tree_util.tree_map(np.asarray, rec)
         out.append(rec)
         redone += r
         if refit_at is not None and done < refit_at <= done + m:
             run = refit(run, params, refit_factor, batched)
+            grow = refit_factor  # an overflow after it grows by as little (1.5x would undo it)
         done += m
         k += 1
         if progress is not None:
