@@ -11,7 +11,8 @@ the script times, after compilation:
 
 Runs that would exceed the time budget are shortened or skipped, and the results file says so.
 The script runs unchanged on CPU or GPU (whatever jax.devices() gives) and writes
-``benchmarks/results/scaling_<platform>.json`` and ``.md`` with the machine and the command.
+``benchmarks/results/scaling_<platform>.json``, ``.md`` and ``.png`` (particle-steps/s against N)
+with the machine and the command; ``--report-only`` redraws the chart from the JSON.
 
     python benchmarks/scaling.py                      # N = 1e2 .. 1e5, ~10 min budget on CPU
     python benchmarks/scaling.py --budget 120 --sizes 100 1000
@@ -149,6 +150,29 @@ def bench(n: int, steps: int, grad_steps: int, budget: float, log) -> dict:
     return out
 
 
+def plot(info: dict, path: Path) -> None:
+    """Particle-steps/s against N, forward and forward+gradient (the chart of the results)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = [r for r in info["results"] if r.get("forward_particle_steps_per_s")]
+    fig, ax = plt.subplots(figsize=(5.5, 4))
+    ax.loglog([r["N"] for r in rows], [r["forward_particle_steps_per_s"] for r in rows], "o-",
+              label="forward")
+    grad = [r for r in rows if r.get("gradient_particle_steps_per_s")]
+    ax.loglog([r["N"] for r in grad], [r["gradient_particle_steps_per_s"] for r in grad],
+              "s-", label="forward + reverse-mode gradient (checkpointed)")
+    ax.set_xlabel("particles N")
+    ax.set_ylabel("particle-steps per second")
+    ax.set_title(f"settling column, {info['device']}, {info['precision']}")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sizes", type=int, nargs="+", default=[100, 1000, 10000, 100000])
@@ -159,8 +183,15 @@ def main(argv=None):
     ap.add_argument("--total", type=float, default=None,
                     help="stop starting new sizes after this many seconds (default 540 on CPU)")
     ap.add_argument("--out", default=str(Path(__file__).parent / "results"))
+    ap.add_argument("--report-only", action="store_true",
+                    help="redraw scaling_<platform>.png from the JSON a run wrote")
     args = ap.parse_args(argv)
     dev = jax.devices()[0]
+    if args.report_only:
+        stem = Path(args.out) / f"scaling_{dev.platform}"
+        plot(json.loads(stem.with_suffix(".json").read_text()), stem.with_suffix(".png"))
+        print(f"wrote {stem}.png")
+        return
     cpu = dev.platform == "cpu"
     budget = args.budget if args.budget is not None else (60.0 if cpu else 300.0)
     total = args.total if args.total is not None else (540.0 if cpu else 1e9)
@@ -218,7 +249,8 @@ def main(argv=None):
                   f"| {r['N']} | - | - | - | - | - | {note} |")
     md += ["", "Log:", "", "```", *lines, "```", ""]
     stem.with_suffix(".md").write_text("\n".join(md))
-    print(f"wrote {stem}.json and .md")
+    plot(info, stem.with_suffix(".png"))
+    print(f"wrote {stem}.json, .md and .png")
 
 
 if __name__ == "__main__":
