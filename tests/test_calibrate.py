@@ -12,7 +12,8 @@ from diffdem.calibrate import bowl as be
 from diffdem.calibrate.experiment import Experiment, components, fit, fit_all, joint, rename
 from diffdem.calibrate.least_squares import Interval, Shifted
 from diffdem.cli import main
-from diffdem.commands.calibrate import _flat, default_values
+from diffdem.commands.bowl import stored_parameters
+from diffdem.commands.calibrate import default_values
 from diffdem.config import load_bowl_config
 from diffdem.errors import InputError
 from diffdem.scenes.bowl import BOWL_TABLES
@@ -103,7 +104,7 @@ def test_fit_all_fits_unconnected_groups_apart_with_the_joint_optimum():
 def _write_run(path, cfg, value, f_n, sem, change=None):
     from diffdem.io.hdf5 import write_hdf5
 
-    params = _flat(cfg)
+    params = stored_parameters(cfg)
     params[MU] = value
     params.update(change or {})
     write_hdf5(path, {"parameters": {}}, group_attrs={"parameters": params},

@@ -331,18 +331,23 @@ def _analyse_one(cfg, res) -> dict:
     return out
 
 
+def stored_parameters(cfg) -> dict:
+    """The scene's parameters as ``--out`` stores them (``table.key`` and ``packing``)."""
+    out = {f"{table}.{k}": v for table, keys in cfg.values.items() for k, v in keys.items()}
+    out["packing"] = str(cfg.packing or "packaged")
+    return out
+
+
 def _write_h5(path: Path, cfg, res, summary: dict, series: dict):
     from diffdem.io.hdf5 import write_hdf5
     from diffdem.provenance import provenance
 
     force = {k: np.asarray(v) for k, v in series.items()}
     force["lab_N"] = res["records"].wall_force_mean[..., res["rod_wall"], :]
-    parameters = {f"{table}.{k}": v for table, keys in cfg.values.items() for k, v in keys.items()}
-    parameters["packing"] = str(cfg.packing or "packaged")
     final = {"position_m": np.asarray(res["state"].position),  # (replicas,) N, 3
              "velocity_m_s": np.asarray(res["state"].velocity), "radius_m": res["r"]}
     write_hdf5(path, {"force": force, "parameters": {}, "final_state": final},
-               group_attrs={"parameters": parameters},
+               group_attrs={"parameters": stored_parameters(cfg)},
                attrs={"summary_json": json.dumps(summary),
                       "provenance_json": json.dumps(provenance(), default=str)})
 

@@ -132,11 +132,6 @@ def drop_experiments(spec: dict) -> tuple[list, list]:
 
 
 # ---------------------------------------------------------------- the bowl
-def _flat(cfg) -> dict:
-    out = {f"{t}.{k}": v for t, keys in cfg.values.items() for k, v in keys.items()}
-    out["packing"] = str(cfg.packing or "packaged")
-    return out
-
 
 def _same(a, b) -> bool:
     if isinstance(a, int | float) and isinstance(b, int | float):
@@ -151,6 +146,7 @@ def read_run(path: Path, cfg, parameter: str):
     import numpy as np
 
     from diffdem.calibrate.bowl import Run
+    from diffdem.commands.bowl import stored_parameters
 
     try:
         with h5py.File(path, "r") as fh:
@@ -160,7 +156,7 @@ def read_run(path: Path, cfg, parameter: str):
             summary = json.loads(fh.attrs["summary_json"])
     except (OSError, KeyError, ValueError) as err:
         raise InputError(f"{path}: not a `diffdem bowl --out` file ({err})") from None
-    want = _flat(cfg)
+    want = stored_parameters(cfg)
     for k, v in want.items():
         if k == parameter:
             continue
