@@ -92,3 +92,33 @@ def test_float32_overlap_resolution_is_measured():
         h = health.health(single, params)
         assert lo < h.overlap_ulps < hi
     assert h.overlap_ulps < health.MIN_OVERLAP_ULPS
+
+
+@pytest.mark.parametrize("steps_per_contact", [5.0, 3.0])
+def test_a_contact_taken_in_a_few_steps_is_reported(steps_per_contact):
+    """Below the critical time step but with only a few steps per contact, the run is stable
+    and its energy plausible, yet the restitution is off by ~10-20 %: refused by its name."""
+    tc = _contact_time()
+    end, params, start = _drop(tc / steps_per_contact, steps=60, start=True)
+    assert health.contact_steps(end, params, 1.0) == pytest.approx(steps_per_contact)
+    with pytest.raises(SimulationError, match="resolves the shortest contact"):
+        health.check(end, params, reference=start)
+    health.check(end, params, reference=start, min_contact_steps=steps_per_contact / 2)
+
+
+def test_contact_steps_counts_sphere_pairs_head_on():
+    """Two spheres closing at twice the top speed: R_eq = r/2, m_eq = m/2 give a contact
+    (m_eq^2 / (k^2 v))^(1/5) ~ (2^-2 / (2^-1 * 2))^(1/5) = 2^-0.4 of the sphere on the wall's."""
+    from diffdem.integrate import Model, Params
+    from diffdem.walls import Plane
+
+    params = Params.of([R, R], (CERAMIC, CERAMIC), [[0.68, 0.68], [0.68, 0.68]],
+                       [[0.3, 0.3], [0.3, 0.3]], walls=(Plane.make(),))
+    x = np.array([[0.0, 0.0, 2 * R], [0.0, 0.0, 5 * R]])
+    one_params = Params.of([R], (CERAMIC, CERAMIC), [[0.68, 0.68], [0.68, 0.68]],
+                           [[0.3, 0.3], [0.3, 0.3]], walls=(Plane.make(),))
+    pair = engine.setup(x, params, [0, 0], [1], Model(dt=1e-7))
+    one = engine.setup(x[:1], one_params, [0], [1], Model(dt=1e-7))
+    ratio = (health.contact_steps(pair, params, 1.0)
+             / health.contact_steps(one, one_params, 1.0))
+    assert ratio == pytest.approx(2 ** -0.4, rel=1e-9)

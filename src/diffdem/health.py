@@ -5,6 +5,12 @@ A DEM integrator fails in a few known ways, and none of them may pass silently:
 * **time step above the critical one**: the explicit step blows up. A contact taken in one or
   two steps throws the sphere off with more energy than it came in with (at dt = t_c a 1 m/s
   impact leaves at 9 m/s); later the state turns non-finite;
+* **a time step too long to resolve a contact** (but below the critical one): the run stays
+  stable and every energy is plausible, yet each contact is taken in a few steps and the
+  restitution is off by tens of per cent (benchmarks/results/stability_cpu.md: -20 % at 3
+  steps per contact). :func:`contact_steps` gives the steps per Hertz contact of the stiffest,
+  lightest pair at the run's own speeds; :func:`check` refuses fewer than
+  :data:`MIN_CONTACT_STEPS` (the commands' input check refuses the same before a run);
 * **contacts too soft for the speeds** (or a time step too long to see a contact begin):
   spheres overlap by a large fraction of their radius, and may pass through a wall
   ("tunnelling") or through each other;
@@ -45,6 +51,9 @@ MAX_OVERLAP = 0.05
 #: median overlap, in units of the positions' float spacing, under which the contact forces
 #: are resolved to worse than ~1.5 % (1.5 / 100: F ~ delta^1.5)
 MIN_OVERLAP_ULPS = 100.0
+
+#: fewest steps per contact :func:`check` accepts (as ``scales.check_time_step`` at input)
+MIN_CONTACT_STEPS = 10
 
 #: energy growth accepted without moving walls (relative to the reference's mechanical energy)
 ENERGY_SLACK = 0.05
@@ -114,11 +123,39 @@ def health(run, params) -> Health:
                   ulps)
 
 
+def contact_steps(run, params, speed: float, wall_speed: float = 0.0) -> float:
+    """Steps of ``run``'s dt per undamped Hertz contact of its stiffest, lightest pair when
+    spheres move at up to ``speed`` and walls at up to ``wall_speed`` (m/s): the smallest sphere
+    (with the lightest particle material) against each particle material in use at 2 ``speed``
+    (head-on; R_eq = r/2, m_eq = m/2; with two spheres or more) and each wall material at
+    ``speed + wall_speed`` (R_eq = r, m_eq = m). inf when nothing moves."""
+    from diffdem.contact import hertz_stiffness
+    from diffdem.materials import effective_modulus, sphere_mass
+    from diffdem.scales import hertz_impact
+
+    E, nu = np.asarray(params.youngs_modulus, float), np.asarray(params.poisson_ratio, float)
+    mine = np.unique(np.asarray(run.layout.particle_material))
+    walls = np.unique(np.asarray(run.layout.wall_material)) if len(params.walls) else []
+    r = float(np.min(np.asarray(params.radius, float)))
+    m = float(sphere_mass(r, float(np.min(np.asarray(params.density, float)[mine]))))
+    shortest = float("inf")
+    others = mine if len(np.asarray(run.state.position)) > 1 else []
+    for a in mine:
+        for b, r_eq, m_eq, v in ([(b, r / 2, m / 2, 2 * speed) for b in others]
+                                 + [(b, r, m, speed + wall_speed) for b in walls]):
+            e_eq = float(effective_modulus(E[a], nu[a], E[b], nu[b]))
+            if v > 0 and np.isfinite(e_eq) and e_eq > 0:
+                kn = float(hertz_stiffness(e_eq, r_eq))
+                shortest = min(shortest, float(hertz_impact(m_eq, kn, v).duration))
+    return shortest / float(run.spec.model.dt)
+
+
 def check(run, params, max_overlap: float = MAX_OVERLAP, reference: Health | None = None,
-          wall_speed: float = 0.0) -> Health:
+          wall_speed: float = 0.0, min_contact_steps: float = MIN_CONTACT_STEPS) -> Health:
     """:func:`health`, raising SimulationError when the run cannot be trusted (``reference``:
     the health of an earlier state of the same run; ``wall_speed``: the fastest wall surface,
-    m/s)."""
+    m/s; ``min_contact_steps``: the fewest steps per contact accepted at the run's top speed,
+    :func:`contact_steps`)."""
     h = health(run, params)
     dt = run.spec.model.dt
     if not h.finite:
@@ -149,4 +186,14 @@ def check(run, params, max_overlap: float = MAX_OVERLAP, reference: Health | Non
             raise SimulationError(f"a sphere moves at {h.max_speed:.4g} m/s at t = {h.time:.6g} s,"
                                   f" more than {SPEED_FACTOR:g} x the run's speed scale "
                                   f"({scale:.3g} m/s): {blow_up}")
+    top = max(h.max_speed, reference.max_speed if reference is not None
+              and reference.finite else 0.0)
+    steps = contact_steps(run, params, top, wall_speed)
+    if steps < min_contact_steps:
+        raise SimulationError(f"dt = {dt:.4g} s resolves the shortest contact (spheres at up "
+                              f"to {top:.3g} m/s, walls at {wall_speed:.3g} m/s) with "
+                              f"{steps:.3g} steps, fewer than {min_contact_steps:g}: the "
+                              "restitution and the peak forces are then off by per cents to "
+                              "tens of per cents; choose dt <= "
+                              f"{dt * steps / min_contact_steps:.3g} s")
     return h
