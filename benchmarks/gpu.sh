@@ -6,7 +6,7 @@
 # each named after the platform (scaling_gpu.*, bowl_speed_gpu.*) and saying which device
 # produced it; copy them beside the CPU ones.
 #
-#     bash benchmarks/gpu.sh            # on the GPU machine: ~8 minutes
+#     bash benchmarks/gpu.sh            # on the GPU machine: ~12 minutes
 #     QUICK=1 bash benchmarks/gpu.sh    # a smoke test of the script itself, on any machine
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -20,8 +20,10 @@ command -v nvidia-smi >/dev/null && nvidia-smi --query-gpu=name,memory.total,dri
 if [ "${QUICK:-0}" = 1 ]; then
     sizes="100 1000"; total=20; bowl=(--settle-time 0.012 --revolutions 0.03 --steps 200
                                       --repeats 1)
+    accuracy=(--cases s0.01 --settle-time 0.012 --revolutions 0.03)
 else
     sizes="1000 10000 100000 1000000"; total=200; bowl=(--revolutions 1.25 --steps 20000)
+    accuracy=(--cases s0.01 s1 s0.001 s0.1 s0.01_float32 s0.01_dt2 s0.01_facets)
 fi
 # 1. scaling: particle-steps/s vs N, forward and forward + gradient (stops starting sizes
 #    after $total s)
@@ -31,4 +33,8 @@ timeout 300 python3 benchmarks/scaling.py --sizes $sizes --total "$total" --out 
 # 2. the bowl: the whole paper scene, then the engine variants (float32 included)
 timeout 270 python3 benchmarks/bowl_speed.py "${bowl[@]}" --out-dir "$dest" \
     || echo "bowl_speed: exit $?"
+# 3. speed against accuracy on the bowl: the stiffness scales and model choices, 1.25 rev at
+#    0.25 m/s each (resumable: a case cut off by the timeout continues on the next call)
+timeout 240 python3 benchmarks/speed_accuracy_bowl.py "${accuracy[@]}" --out-dir "$dest" \
+    || echo "speed_accuracy_bowl: exit $?"
 ls -l "$dest"
