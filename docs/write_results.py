@@ -63,7 +63,7 @@ def bowl_study(root: Path = ROOT) -> str:
                     f"{c['F_n_mean_N']:.3f} ± {c['F_n_sem_N']:.3f} | "
                     f"{_pct(c['F_n_sem_N'] / abs(c['F_n_mean_N']))} | "
                     f"{c['particle_steps_per_s']:.3g} | calibration/bowl, {name} |")
-        for code, p in sorted(same, key=lambda cp: cp[0]):
+        for _code, p in sorted(same, key=lambda cp: cp[0]):
             rows.append(f"| {c['rod_speed_m_s']:g} m/s | {rev} | {p['code']} (1 thread) | "
                         f"{p['F_n_mean_N']:.3f} ± {p['F_n_sem_N']:.3f} | "
                         f"{_pct(p['F_n_sem_N'] / abs(p['F_n_mean_N']))} | "

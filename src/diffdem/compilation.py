@@ -69,3 +69,20 @@ class _LazyJit:
 
     def _cache_size(self) -> int:
         return self.jitted._cache_size()
+
+
+def enable_persistent_cache():
+    """Keep compiled functions between runs (XLA's persistent cache under ~/.cache/diffdem/jax):
+    the first fit compiles for ~20 s, later ones do not.
+    ``DIFFDEM_COMPILE_CACHE=0`` turns it off (the test suite does: see tests/conftest.py)."""
+    if os.environ.get("DIFFDEM_COMPILE_CACHE", "1") == "0":
+        return
+
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    path = os.path.join(base, "diffdem", "jax")
+    try:
+        os.makedirs(path, exist_ok=True)
+    except OSError:
+        return
+    jax.config.update("jax_compilation_cache_dir", path)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)

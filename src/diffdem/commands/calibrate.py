@@ -110,7 +110,7 @@ def drop_experiments(spec: dict) -> tuple[list, list]:
     from diffdem.calibrate.drop import drop_experiment
     from diffdem.calibrate.drop.plan import SAMPLE_CONFIG, plan, run_plans, summary
     from diffdem.calibrate.experiment import rename
-    from diffdem.commands.fit_restitution import _enable_compile_cache
+    from diffdem.compilation import enable_persistent_cache
     from diffdem.config import load_drop_config
 
     plans, names = [], []
@@ -123,7 +123,7 @@ def drop_experiments(spec: dict) -> tuple[list, list]:
             name = Path(c).stem
         plans.append(plan(cfg))
         names.append(name if name not in names else f"{name}{len(names) + 1}")
-    _enable_compile_cache()
+    enable_persistent_cache()
     outs, _ = run_plans(plans, batch=True)
     reports = [summary(p, o) for p, o in zip(plans, outs, strict=True)]
     exps = [rename(drop_experiment(p, o, f"drop_{n}"), {"e_n": DROP_RESTITUTION})

@@ -7,7 +7,6 @@ Exit codes: 0 every fit converged; 2 bad input (nothing written); 3 a simulation
 from __future__ import annotations
 
 import json
-import os
 import sys
 from pathlib import Path
 
@@ -38,24 +37,6 @@ def add_arguments(p):
     p.add_argument("--compare-sequential", action="store_true",
                    help="with several CONFIGs, also fit them one after another and report the "
                         "batch speed-up")
-
-
-def _enable_compile_cache():
-    """Keep compiled fits between runs: the first fit compiles for ~20 s, later ones do not.
-    ``DIFFDEM_COMPILE_CACHE=0`` turns it off (the test suite does: see tests/conftest.py)."""
-    import jax
-
-    if os.environ.get("DIFFDEM_COMPILE_CACHE", "1") == "0":
-        return
-
-    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-    path = os.path.join(base, "diffdem", "jax")
-    try:
-        os.makedirs(path, exist_ok=True)
-    except OSError:
-        return
-    jax.config.update("jax_compilation_cache_dir", path)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 
 
 def _atomic_write(path: Path, write) -> None:
@@ -149,6 +130,7 @@ def run(args) -> int:
     from dataclasses import replace
 
     from diffdem.calibrate.drop.plan import SAMPLE_CONFIG, plan, run_plans, summary
+    from diffdem.compilation import enable_persistent_cache
     from diffdem.config import load_drop_config
 
     configs = list(args.configs) or [None]
@@ -165,7 +147,7 @@ def run(args) -> int:
     if out_dir is not None and out_dir.exists() and not out_dir.is_dir():
         raise InputError(f"--out {out_dir}: exists and is not a folder")
 
-    _enable_compile_cache()
+    enable_persistent_cache()
     outs, wall = run_plans(plans, batch=True)
     timing = {"fit_wall_s": wall, "records": len(plans)}
     if args.compare_sequential and len(plans) > 1:
