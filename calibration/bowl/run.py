@@ -127,14 +127,17 @@ def peer_comparison(results: dict) -> list[str]:
     if not path.is_file():
         return []
     peers = json.loads(path.read_text())["runs"]
-    rows = []
+    rows, missing = [], []
+    codes = sorted({p.get("code", pname.split("_")[0]) for pname, p in peers.items()})
     for name, c in results["cases"].items():
+        seen = set()
         for pname, p in peers.items():
             if (p.get("F_n_mean_N") is None or p.get("speed_only")
                     or p.get("rod_speed_m_s") != c.get("rod_speed_m_s")
                     or p.get("stiffness_scale") != c.get("stiffness_scale")
                     or p.get("steps") != c.get("steps")):  # the same revolutions
                 continue
+            seen.add(p.get("code", pname.split("_")[0]))
             diff = c["F_n_mean_N"] - p["F_n_mean_N"]
             sigma = math.hypot(c["F_n_sem_N"], p["F_n_sem_N"])
             rel = abs(diff) / abs(p["F_n_mean_N"])
@@ -146,22 +149,27 @@ def peer_comparison(results: dict) -> list[str]:
                         f"{'yes' if rel < CRITERIA['relative'] else 'no'} / "
                         f"{'yes' if abs(diff) < CRITERIA['sigmas'] * sigma else 'no'} / "
                         f"{'yes' if sem_ok else 'no'} |")
+        if seen and set(codes) - seen:
+            missing.append(f"- {name}: no run of this scene by "
+                           + ", ".join(sorted(set(codes) - seen)) + " yet.")
     if not rows:
         return []
     need = []
-    for name, c in results["cases"].items():  # SE ~ 1/sqrt(window): how much more to run
+    compared = {row.split(" | ")[1] for row in rows}
+    for name, c in [*results["cases"].items(),  # SE ~ 1/sqrt(window): how much more to run
+                    *((k, p) for k, p in peers.items() if k in compared)]:
         factor = (c["F_n_sem_N"] / (CRITERIA["sem_relative"] * abs(c["F_n_mean_N"]))) ** 2
         if factor > 1:
+            how = "revolutions" if name in peers else "revolutions, or replicas: `run.replicas`"
             need.append(f"- {name}: a standard error below {100 * CRITERIA['sem_relative']:g} % "
-                        f"needs about {factor:.1f}x the averaging window (revolutions, or "
-                        "replicas: `run.replicas`).")
+                        f"needs about {factor:.1f}x the averaging window ({how}).")
     return ["", "## Against the peers (benchmarks/results/peers_cpu.json, the same scene)", "",
             f"Criteria: the means within {100 * CRITERIA['relative']:g} % and within "
             f"{CRITERIA['sigmas']:g} combined standard errors of each other, each standard "
             f"error below {100 * CRITERIA['sem_relative']:g} % of its mean.", "",
             "| case | peer run | diffdem F_n [N] | peer F_n [N] | difference | in combined "
             "SE | within 5 % / 2 SE / both SE < 2.5 % |", "|---|---|---|---|---|---|---|",
-            *rows, "", *need, ""]
+            *rows, "", *missing, *need, ""]
 
 
 if __name__ == "__main__":
