@@ -385,6 +385,14 @@ def _colour(verdict: str) -> str:
     return COLOURS.get(verdict, "tab:gray")
 
 
+def _label(ax, xlabel: str, ylabel: str, title: str, legend: bool = False) -> None:
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.set_title(title, fontsize=9)
+    if legend:
+        ax.legend(fontsize=7)
+
+
 def plot(result: dict, path: Path) -> None:
     import matplotlib
 
@@ -401,9 +409,8 @@ def plot(result: dict, path: Path) -> None:
                   color=_colour(r["verdict"]))
     ax.axvspan(1e-1, c["input_refuses_below_steps_per_contact"], color="0.9")
     ax.text(0.15, 0.3, "refused at input", fontsize=7)
-    ax.set_xlabel("steps per contact time t_c / dt")
-    ax.set_ylabel("|restitution error| (x: no rebound)")
-    ax.set_title("time step (1 m/s, e = 0.68)", fontsize=9)
+    _label(ax, "steps per contact time t_c / dt", "|restitution error| (x: no rebound)",
+           "time step (1 m/s, e = 0.68)")
     ax = axes[0, 1]
     for r in result["soft"]:
         ax.loglog(r["hertz_overlap"], max(r.get("max_overlap") or 1e-6, 1e-6),
@@ -412,10 +419,8 @@ def plot(result: dict, path: Path) -> None:
            max(r["hertz_overlap"] for r in result["soft"]) * 2]
     ax.loglog(lim, lim, "k:", lw=0.8, label="undamped Hertz")
     ax.axhline(c["max_overlap"], color="tab:orange", lw=0.8, label="refused above")
-    ax.set_xlabel("Hertz largest overlap / r (closed form)")
-    ax.set_ylabel("largest overlap / r (records)")
-    ax.set_title("soft contacts (square: centre past the plane)", fontsize=9)
-    ax.legend(fontsize=7)
+    _label(ax, "Hertz largest overlap / r (closed form)", "largest overlap / r (records)",
+           "soft contacts (square: centre past the plane)", legend=True)
     ax = axes[0, 2]
     for (tension, n), mk in ((("allow", 50), "o-"), (("allow", 200), "o--"),
                              (("clamp", 50), "s-"), (("clamp", 200), "s--")):
@@ -424,10 +429,8 @@ def plot(result: dict, path: Path) -> None:
         ax.loglog([r["restitution"] for r in rows],
                   [max(abs(r["restitution_error"]), 1e-7) for r in rows], mk, ms=4,
                   label=f"{tension}, {n} steps")
-    ax.set_xlabel("target restitution e")
-    ax.set_ylabel("|measured / target - 1|")
-    ax.set_title("restitution e -> 0 and e -> 1", fontsize=9)
-    ax.legend(fontsize=7)
+    _label(ax, "target restitution e", "|measured / target - 1|",
+           "restitution e -> 0 and e -> 1", legend=True)
     ax = axes[1, 0]
     for x0 in sorted({r["distance_m"] for r in result["float32"]}):
         rows = [r for r in result["float32"] if r["distance_m"] == x0]
@@ -437,10 +440,8 @@ def plot(result: dict, path: Path) -> None:
     u = [1.0, 1e6]
     ax.loglog(u, [0.75 / v for v in u], "k:", lw=0.8, label="0.75 / ulps (half-ulp rounding)")
     ax.axvline(c["min_overlap_ulps"], color="tab:orange", lw=0.8, label="warned below")
-    ax.set_xlabel("overlap in float32 spacings (Health.overlap_ulps)")
-    ax.set_ylabel("|Hertz force error| float32 vs float64")
-    ax.set_title("float32 overlap resolution", fontsize=9)
-    ax.legend(fontsize=7)
+    _label(ax, "overlap in float32 spacings (Health.overlap_ulps)",
+           "|Hertz force error| float32 vs float64", "float32 overlap resolution", legend=True)
     ax = axes[1, 1]
     o = result["overflow"]
     names = ["tight", "ample"]
