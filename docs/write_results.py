@@ -16,8 +16,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _pct(x: float) -> str:
-    return f"{100 * x:.1f} %"
+def _pct(x: float, digits: int = 1) -> str:
+    return f"{100 * x:.{digits}f} %"
 
 
 def drop_study(root: Path = ROOT) -> str:
@@ -61,12 +61,12 @@ def bowl_study(root: Path = ROOT) -> str:
         rev = rev.group(1) if rev else "?"
         rows.append(f"| {c['rod_speed_m_s']:g} m/s | {rev} | diffdem (2 threads){flag} | "
                     f"{c['F_n_mean_N']:.3f} ± {c['F_n_sem_N']:.3f} | "
-                    f"{_pct(c['F_n_sem_N'] / abs(c['F_n_mean_N']))} | "
+                    f"{_pct(c['F_n_sem_N'] / abs(c['F_n_mean_N']), 2)} | "
                     f"{c['particle_steps_per_s']:.3g} | calibration/bowl, {name} |")
         for _code, p in sorted(same, key=lambda cp: cp[0]):
             rows.append(f"| {c['rod_speed_m_s']:g} m/s | {rev} | {p['code']} (1 thread) | "
                         f"{p['F_n_mean_N']:.3f} ± {p['F_n_sem_N']:.3f} | "
-                        f"{_pct(p['F_n_sem_N'] / abs(p['F_n_mean_N']))} | "
+                        f"{_pct(p['F_n_sem_N'] / abs(p['F_n_mean_N']), 2)} | "
                         f"{p['particle_steps_per_s']:.3g} | benchmarks/results/peers_cpu.json |")
     return ("The paper's scene (1422 spheres, stiffness x0.01, the same dt in every code; "
             "averaged from 0.25 revolutions to the end of the run; runs on this shared 2-core "
