@@ -156,7 +156,9 @@ def write(results: dict, speed: float, revolutions: float) -> None:
               f"{100 * r['relative_difference']:+.1f} % ± {100 * r['relative_se']:.1f} %")
         md.append(f"| {r['case']} | {r['F_n_mean_N']:.3f} | {r['F_n_sem_N']:.3f} | "
                   f"{r['dt_s']:.3g} | {r['steps']} | {r['wall_time_s']:.0f} | "
-                  f"{r['particle_steps_per_s']:.3g} | {vs} | {r.get('verdict', 'reference')} |")
+                  f"{r['particle_steps_per_s']:.3g} | {vs} | "
+                  + r.get("verdict", "reference" if r["case"] == REFERENCE else
+                          "no reference run yet") + " |")
     missing = [n for n in CASES if n not in {r["case"] for r in rows}]
     md += ["", ("Cheapest case within 5 % of the reference, resolved (difference plus two "
                 f"combined standard errors below 5 %): `{cheapest}`." if cheapest else
