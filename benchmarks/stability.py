@@ -61,8 +61,8 @@ def _materials(scale: float):
                  for m in (CERAMIC, STEEL))
 
 
-def contact_time(scale: float = 1.0, speed: float = 1.0) -> float:
-    """Undamped Hertz contact time of the sphere on the plane (closed form)."""
+def _impact(scale: float, speed: float):
+    """The undamped Hertz impact of the sphere on the plane (closed form: duration, overlap)."""
     from diffdem.contact import hertz_stiffness
     from diffdem.materials import effective_modulus, sphere_mass
     from diffdem.scales import hertz_impact
@@ -70,19 +70,17 @@ def contact_time(scale: float = 1.0, speed: float = 1.0) -> float:
     c, s = _materials(scale)
     kn = hertz_stiffness(effective_modulus(c.youngs_modulus, c.poisson_ratio,
                                            s.youngs_modulus, s.poisson_ratio), R)
-    return float(hertz_impact(sphere_mass(R, c.density), kn, speed).duration)
+    return hertz_impact(sphere_mass(R, c.density), kn, speed)
+
+
+def contact_time(scale: float = 1.0, speed: float = 1.0) -> float:
+    """Undamped Hertz contact time of the sphere on the plane, s."""
+    return float(_impact(scale, speed).duration)
 
 
 def hertz_overlap(scale: float, speed: float) -> float:
-    """Undamped Hertz largest overlap (closed form), m."""
-    from diffdem.contact import hertz_stiffness
-    from diffdem.materials import effective_modulus, sphere_mass
-    from diffdem.scales import hertz_impact
-
-    c, s = _materials(scale)
-    kn = hertz_stiffness(effective_modulus(c.youngs_modulus, c.poisson_ratio,
-                                           s.youngs_modulus, s.poisson_ratio), R)
-    return float(hertz_impact(sphere_mass(R, c.density), kn, speed).delta_max)
+    """Undamped Hertz largest overlap, m."""
+    return float(_impact(scale, speed).delta_max)
 
 
 def _verdict(err) -> str:
