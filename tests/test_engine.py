@@ -235,8 +235,7 @@ def test_vmapped_rollout_catches_the_overflow_of_one_member():
     advance redoes the whole batch with room, and every member then equals its own run."""
     run, params = _bounce()
     tight = replace(run.spec.lists, pair_capacity=1)
-    nbrs, state = nb.rebuild_into(tight, run.nbrs, run.state, params)
-    small = replace(run, spec=replace(run.spec, lists=tight), nbrs=nbrs, state=state)
+    small = engine._rebuilt(run, params, tight, False)
     es = (0.4, 0.6, 0.9)
     batch = engine.stack([_with_e_cs(params, e) for e in es])
     start = engine.broadcast(small, len(es))

@@ -28,6 +28,18 @@ def test_pair_list_equals_brute_force(seed, skin):
     assert nb.pair_set(nbrs) == nb.brute_force_pairs(x, r, skin)
 
 
+def test_allocated_lists_are_those_a_build_with_their_capacities_gives():
+    """allocate cuts the lists of its sizing build to the capacities it fixes (no second
+    build): the same arrays, padding included, as building with those capacities."""
+    x, r = _packing(300, 6)
+    walls = (Plane.make(), Cylinder.make(0.02, center=(0.015, 0.015, 0.0), inside=True))
+    for factor in (1.0, 4.0):  # capacities below and above the sizing build's
+        spec, nbrs = nb.allocate(x, r, walls, skin=3e-4, capacity_factor=factor)
+        fresh = nb._jit_build(spec, jnp.asarray(x), jnp.asarray(r), walls)
+        for a, b in zip(jax.tree.leaves(nbrs), jax.tree.leaves(fresh), strict=True):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
 def test_pair_list_at_domain_edges_and_outside():
     # particles on and beyond the grid boundary (clamped into border cells) and in its corners
     x, r = _packing(400, 3)

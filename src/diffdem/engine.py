@@ -189,15 +189,34 @@ def _resized(run: Run, seen: nb.Neighbors, lists: nb.NeighborSpec, batched: bool
     return Run(state, nbrs, run.layout, replace(run.spec, lists=lists))
 
 
-def _rebuilt(run: Run, params: Params, lists: nb.NeighborSpec, batched: bool) -> Run:
-    """Fresh lists sized ``lists`` at ``run``'s positions, springs carried over."""
-
+def _rebuild_states(state, nbrs, params, lists: nb.NeighborSpec, batched: bool):
     def one(state, nbrs, p):
         nbrs, state = nb.rebuild_into(lists, nbrs, state, p)
         return state, nbrs
 
-    state, nbrs = _map(one, batched)(run.state, run.nbrs, params)
+    return _map(one, batched)(state, nbrs, params)
+
+
+#: one compiled program (op by op, carrying the springs over cost a bowl's refit 25 s)
+_rebuild_jit = compilation.jit(_rebuild_states, static_argnames=("lists", "batched"))
+
+
+def _rebuilt(run: Run, params: Params, lists: nb.NeighborSpec, batched: bool) -> Run:
+    """Fresh lists sized ``lists`` at ``run``'s positions, springs carried over."""
+    state, nbrs = _rebuild_jit(run.state, run.nbrs, params, lists=lists, batched=batched)
     return Run(state, nbrs, run.layout, replace(run.spec, lists=lists))
+
+
+def _fresh_lists(run: Run, params: Params, batched: bool) -> nb.Neighbors:
+    """Lists built now at ``run``'s capacities (every member of a batch)."""
+
+    def one(state, p):
+        return nb.build(run.spec.lists, state.position, p.radius, tuple(p.walls), state.time)
+
+    return _map(one, batched)(run.state, params)
+
+
+_fresh_lists_jit = compilation.jit(_fresh_lists, static_argnames=("batched",))
 
 
 def refit(run: Run, params: Params, factor: float = 1.15, batched: bool = False) -> Run:
@@ -207,9 +226,9 @@ def refit(run: Run, params: Params, factor: float = 1.15, batched: bool = False)
     bed settled keep the room of :func:`advance`'s ``grow_factor``: on the dragged bowl, pair
     capacity 1.5x the pairs held ran 1.37x slower than 1.05x. An early rebuild changes no
     contact; springs are carried over."""
-    fresh = _rebuilt(run, params, run.spec.lists, batched)  # counts of the lists as they are
-    lists = nb.shrink(run.spec.lists, nb.worst(fresh.nbrs), factor)
-    return fresh if lists == run.spec.lists else _rebuilt(run, params, lists, batched)
+    counts = nb.worst(_fresh_lists_jit(run, params, batched=batched))  # as they are now
+    lists = nb.shrink(run.spec.lists, counts, factor)
+    return _rebuilt(run, params, lists, batched)
 
 
 def advance(run: Run, params: Params, n_records: int, record_every: int = 1, *,
@@ -242,6 +261,21 @@ def advance(run: Run, params: Params, n_records: int, record_every: int = 1, *,
     return out, rec, redone
 
 
+@jax.jit
+def _wall_depths(walls, wall_pairs, position, radius, t):
+    """Per wall, the overlap / radius of each sphere it sees (its listed entries, padding -1),
+    in one compiled program (evaluated op by op, the walls' geometry took seconds to set up)."""
+    out = []
+    for wall, pairs in zip(walls, wall_pairs, strict=True):
+        if pairs is None:
+            out.append(wall.contact(position, radius, t).delta / radius)
+        else:
+            p, tri = pairs
+            delta = wall.contact_listed(position[p], radius[p], tri, t).delta
+            out.append(jnp.where(tri >= 0, delta, -1.0) / radius[p])
+    return out
+
+
 def check_initial(run: Run, params: Params, tolerance: float = OVERLAP_TOLERANCE):
     """Raise InputError (one line) for non-finite positions/velocities or initial overlaps
     (sphere-sphere or sphere-wall) deeper than ``tolerance`` times the smaller radius."""
@@ -262,16 +296,11 @@ def check_initial(run: Run, params: Params, tolerance: float = OVERLAP_TOLERANCE
         if depth[k] > tolerance:
             raise InputError(f"particles {i[k]} and {j[k]} overlap by {depth[k]:.3g} of the "
                              f"smaller radius at the start (tolerance {tolerance:g})")
+    depths = _wall_depths(tuple(params.walls), tuple(nbrs.wall_pairs), state.position,
+                          params.radius, state.time)
     for w, wall in enumerate(params.walls):
-        if nbrs.wall_pairs[w] is not None:  # the geometry of the wall's listed entries
-            p, tri = nbrs.wall_pairs[w]
-            wc = wall.contact_listed(state.position[p], params.radius[p], tri, state.time)
-            depth = np.where(np.asarray(tri) >= 0, np.asarray(wc.delta), -1.0) / r[np.asarray(p)]
-            who = np.asarray(p)
-        else:
-            wc = wall.contact(state.position, params.radius, state.time)
-            depth = np.asarray(wc.delta) / r
-            who = np.arange(len(r))
+        depth = np.asarray(depths[w])
+        who = np.arange(len(r)) if nbrs.wall_pairs[w] is None else np.asarray(nbrs.wall_pairs[w][0])
         if depth.size and np.max(depth) > tolerance:
             k = int(np.argmax(depth))
             raise InputError(f"particle {who[k]} overlaps wall {w} ({type(wall).__name__}) by "
@@ -296,7 +325,7 @@ def setup(position, params: Params, particle_material, wall_material, model: Mod
                               domain, list_walls)
     state = initial_state(x, velocity, spin, n_pairs=lists.pair_capacity,
                           n_walls=len(params.walls))
-    state = replace(state, time=jnp.asarray(float(time)))
+    state = replace(state, time=jnp.asarray(float(time), dtype=state.time.dtype))
     state = nb.empty_history(lists, state)
     layout = make_layout(particle_material, wall_material, pairs=(np.zeros(0, np.int32),) * 2)
     run = Run(state, nbrs, layout, Spec(model, lists))

@@ -37,6 +37,7 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -76,6 +77,14 @@ class Health(NamedTuple):
     overlap_ulps: float = float("inf")
 
 
+@jax.jit
+def _wall_overlaps(walls, position, radius, t):
+    """Each analytic wall's overlap with every sphere (None for a mesh), as one compiled
+    program: op by op, the walls' geometry cost seconds at a run's first check."""
+    return [None if getattr(w, "is_mesh", False) else w.contact(position, radius, t).delta
+            for w in walls]
+
+
 def health(run, params) -> Health:
     """Measure a Run (host side)."""
     s = run.state
@@ -98,11 +107,11 @@ def health(run, params) -> Health:
                 worst, where = float(frac[k]), f"pair ({int(i[k])}, {int(j[k])})"
             touch = gap < 0
             resolved.append(-gap[touch] / np.maximum(ulp[i[touch]], ulp[j[touch]]))
-        t = jnp.asarray(s.time)
-        for w, wall in enumerate(params.walls):
-            if getattr(wall, "is_mesh", False):
+        overlaps = _wall_overlaps(tuple(params.walls), s.position, jnp.asarray(r), s.time)
+        for w, delta in enumerate(overlaps):
+            if delta is None:
                 continue
-            delta = np.asarray(wall.contact(jnp.asarray(x), jnp.asarray(r), t).delta)
+            delta = np.asarray(delta)
             resolved.append(delta[delta > 0] / ulp[delta > 0])
             frac = delta / r
             k = int(np.argmax(frac))

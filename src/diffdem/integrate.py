@@ -130,7 +130,9 @@ class State:
     #: per wall: (N, 3) spring of every sphere with a wall that sees every sphere, None for a
     #: listed wall (its springs are in listed_spring)
     wall_spring: tuple = ()
-    step: jnp.ndarray = field(default_factory=lambda: jnp.asarray(0))
+    #: time and step are strongly typed (a weak type would not survive a resume file, and
+    #: the resumed run would compile again)
+    step: jnp.ndarray = field(default_factory=lambda: jnp.asarray(0, dtype=int))
     #: per wall: None, or (F, 3) spring of each entry of its contact list (Layout.wall_pairs)
     listed_spring: tuple = ()
     acceleration: jnp.ndarray | None = None  # (N, 3) of the last step (gravity included)
@@ -174,7 +176,7 @@ def initial_state(position, velocity=None, spin=None, n_pairs=0, n_walls=0) -> S
     n = x.shape[0]
     zeros = jnp.zeros_like(x)
     return State(
-        time=jnp.asarray(0.0),
+        time=jnp.asarray(0.0, dtype=x.dtype),
         position=x,
         velocity=zeros if velocity is None else jnp.asarray(velocity, dtype=float),
         spin=zeros if spin is None else jnp.asarray(spin, dtype=float),

@@ -444,10 +444,26 @@ def allocate(position, radius, walls=(), t: float = 0.0, skin: float | None = No
     else:
         raise InputError("could not size the neighbour lists (overflow after 8 attempts)")
     spec = _sized(spec, nbrs, capacity_factor)
-    return spec, _jit_build(spec, jnp.asarray(x), jnp.asarray(r), tuple(walls), t)
+    return spec, _cut_to(spec, nbrs)
 
 
 _jit_build = compilation.jit(build, static_argnums=0)
+
+
+def _cut_to(spec: NeighborSpec, nbrs: Neighbors) -> Neighbors:
+    """The lists of a build that did not overflow, cut or padded (host side) to ``spec``'s
+    capacities, which hold every entry: what a build with ``spec`` gives (a list keeps its
+    entries in order and pads after them, and the cell capacity changes neither), without a
+    second compilation of the build (half of a small run's set-up time)."""
+
+    def fit(a, size, fill):
+        a = np.asarray(a)[:size]
+        return jnp.asarray(np.concatenate([a, np.full(size - a.shape[0], fill, a.dtype)]))
+
+    wp = tuple(None if w is None else (fit(w[0], cap, 0), fit(w[1], cap, -1))
+               for w, cap in zip(nbrs.wall_pairs, spec.facet_capacity, strict=True))
+    return replace(nbrs, pair_i=fit(nbrs.pair_i, spec.pair_capacity, 0),
+                   pair_j=fit(nbrs.pair_j, spec.pair_capacity, 0), wall_pairs=wp)
 
 
 def _sized(spec: NeighborSpec, nbrs: Neighbors, factor: float) -> NeighborSpec:
@@ -522,8 +538,9 @@ def resize(spec: NeighborSpec, nbrs: Neighbors, state):
 
 def rebuild_into(spec: NeighborSpec, nbrs: Neighbors, state, params):
     """Fresh lists with ``spec``'s capacities at the state's positions, springs carried over
-    (for a start list that itself overflowed, so that re-padding it would not be enough)."""
-    new = _jit_build(spec, state.position, params.radius, tuple(params.walls), state.time)
+    (for a start list that itself overflowed, so that re-padding it would not be enough).
+    Jittable (``spec`` static); jit it, as diffdem.engine does: op by op it is slow."""
+    new = build(spec, state.position, params.radius, tuple(params.walls), state.time)
     ps, ms = _remap_state(nbrs, new, state.pair_spring, state.listed_spring)
     new = replace(new, builds=nbrs.builds + 1)
     return new, replace(state, pair_spring=ps, listed_spring=ms)
