@@ -103,21 +103,36 @@ FEATURES = {
 PARAMS = {"restitution": 0.68, "youngs_modulus": 77e9, "radius": 3e-3}
 
 
-@pytest.mark.parametrize("name", list(PARAMS))
-@pytest.mark.parametrize("feature", list(FEATURES))
-def test_gradients_match_central_finite_differences(name, feature):
-    """Tolerance: 2e-4 relative (the FD step is 1e-4 of the value; both in float64)."""
+@pytest.fixture(scope="module")
+def derivatives():
+    """Reverse-mode derivatives of every feature with respect to every parameter (one jacrev,
+    one compilation) and their central differences (one compiled forward, six evaluations)."""
     setup = DropSetup(impacts=3)
 
-    def f(x):
-        return FEATURES[feature](simulate_drop(DropParams().replace(**{name: x}), setup))
+    def features(x):
+        r = simulate_drop(DropParams().replace(**dict(zip(PARAMS, x, strict=True))), setup)
+        return jnp.stack([f(r) for f in FEATURES.values()])
 
-    x0 = PARAMS[name]
-    grad = float(jax.jit(jax.grad(f))(x0))
-    h = 1e-4 * x0
-    fd = float((jax.jit(f)(x0 + h) - jax.jit(f)(x0 - h)) / (2 * h))
+    x0 = jnp.asarray(list(PARAMS.values()))
+    jac = np.asarray(jax.jit(jax.jacrev(features))(x0))
+    forward = jax.jit(features)
+    fd = np.zeros_like(jac)
+    for k, h in enumerate(1e-4 * np.asarray(x0)):
+        step = jnp.zeros(len(PARAMS)).at[k].set(h)
+        fd[:, k] = np.asarray(forward(x0 + step) - forward(x0 - step)) / (2 * h)
+    return jac, fd, np.asarray(forward(x0))
+
+
+@pytest.mark.parametrize("name", list(PARAMS))
+@pytest.mark.parametrize("feature", list(FEATURES))
+def test_gradients_match_central_finite_differences(derivatives, name, feature):
+    """Tolerance: 2e-4 relative (the FD step is 1e-4 of the value; both in float64)."""
+    jac, fd, value = derivatives
+    i, k = list(FEATURES).index(feature), list(PARAMS).index(name)
+    grad = float(jac[i, k])
     assert np.isfinite(grad)
-    assert grad == pytest.approx(fd, rel=2e-4, abs=1e-12 * abs(float(f(x0)) / x0))
+    assert grad == pytest.approx(float(fd[i, k]),
+                                 rel=2e-4, abs=1e-12 * abs(float(value[i]) / PARAMS[name]))
 
 
 def test_changing_traced_parameters_does_not_recompile():
