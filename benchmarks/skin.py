@@ -1,0 +1,125 @@
+"""What the Verlet skin costs: the bowl's step against the skin of its lists.
+
+A larger skin lists more pairs (the force law runs on every listed pair, touching or not) and
+rebuilds less often; a smaller one lists fewer and rebuilds more. The engine's default is
+0.3 r_max (``neighbors.allocate``). This times the dragged bed of the paper's bowl (the same
+state as benchmarks/capacity.py: calibration/bowl_sensitivity/runs/mu_cs_0.18.h5, rod turning)
+over ``--steps`` steps, long enough to hold several rebuilds at the smallest skin, with the lists
+sized at 1.15x their pairs (what ``diffdem bowl`` runs after its refit), each skin timed in turn
+in one process (the machine is shared: the ratios, not the absolute times). The physics does not
+change with the skin (a list holds every pair within it and an early rebuild changes no contact):
+the end states are compared. Writes benchmarks/results/skin_<platform>.{json,md}.
+
+    python benchmarks/skin.py [--skins 0.3 0.2 0.1 0.05] [--steps 3000] [--repeats 3]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--skins", type=float, nargs="+", default=[0.3, 0.2, 0.1, 0.05],
+                    help="skins as fractions of the largest radius")
+    ap.add_argument("--steps", type=int, default=3000)
+    ap.add_argument("--repeats", type=int, default=3)
+    args = ap.parse_args(argv)
+
+    import h5py
+    import jax
+    import numpy as np
+    from capacity import STATE
+
+    from diffdem import compilation, engine
+    from diffdem.config import load_bowl_config
+    from diffdem.integrate import Model
+    from diffdem.provenance import provenance
+    from diffdem.scenes import bowl
+
+    with h5py.File(STATE) as fh:
+        x = np.asarray(fh["final_state/position_m"])
+        v = np.asarray(fh["final_state/velocity_m_s"])
+        r = np.asarray(fh["final_state/radius_m"])
+        stored = dict(fh["parameters"].attrs)
+    cfg = load_bowl_config(None, {("contact", "friction_cs"): float(stored["contact.friction_cs"])})
+    params, wall_material, omega, _ = bowl.build(cfg, x, r)
+    dt, _ = bowl.time_step(cfg, r)
+    t = cfg["run"]["settle_time"] + cfg["run"]["revolutions"] * 2 * math.pi / omega
+    records = max(1, args.steps // 100)
+    steps = args.steps // records * records
+    r_max = float(np.max(r))
+    variants = {}
+    for s in args.skins:
+        sim = engine.setup(x, params, np.zeros(len(r), int), list(wall_material), Model(dt=dt),
+                           velocity=v, domain=bowl.domain(cfg, r), time=t, skin=s * r_max,
+                           capacity_factor=1.15)
+        run = jax.jit(lambda st, n, sim=sim: engine.rollout(
+            replace(sim, state=st, nbrs=n), params, records, steps // records, False,
+            False)[0], compiler_options=compilation.engine_options() or None)
+        end = jax.block_until_ready(run(sim.state, sim.nbrs))
+        if engine.overflowed(end):
+            sys.exit(f"skin {s:g} r_max: the lists overflowed within {steps} steps")
+        variants[s] = (run, sim, end)
+    times = {s: [] for s in variants}
+    for _ in range(args.repeats):
+        for s, (run, sim, _) in variants.items():
+            t0 = time.perf_counter()
+            jax.block_until_ready(run(sim.state, sim.nbrs).state.position)
+            times[s].append(time.perf_counter() - t0)
+    base_skin = args.skins[0]
+    base = float(np.median(times[base_skin]))
+    x_ref = np.asarray(variants[base_skin][2].state.position)
+    rows = []
+    for s, (_, sim, end) in variants.items():
+        med = float(np.median(times[s]))
+        rows.append({"skin_fraction_of_r_max": s, "skin_m": s * r_max,
+                     "pair_capacity": sim.spec.lists.pair_capacity,
+                     "pairs": int(sim.nbrs.max_pairs),
+                     "wall_capacity": list(sim.spec.lists.facet_capacity),
+                     "builds": int(end.nbrs.builds) - 1,
+                     "us_per_step": 1e6 * med / steps,
+                     "particle_steps_per_s": len(r) * steps / med,
+                     "speed_vs_first": base / med,
+                     "end_position_difference_m": float(np.max(np.abs(
+                         np.asarray(end.state.position) - x_ref))),
+                     "all_us_per_step": [1e6 * q / steps for q in times[s]]})
+    prov = provenance(argv if argv is not None else sys.argv)
+    prov["load_average_1min"] = os.getloadavg()[0]
+    doc = {"state": str(STATE.relative_to(HERE.parent)), "particles": len(r), "dt_s": dt,
+           "steps": steps, "repeats": args.repeats, "capacity_factor": 1.15, "rows": rows,
+           "provenance": prov}
+    out = HERE / "results" / f"skin_{prov['machine']['jax_backend']}"
+    out.with_suffix(".json").write_text(json.dumps(doc, indent=2) + "\n")
+    lines = ["# Step cost against the Verlet skin (written by benchmarks/skin.py; do not edit)",
+             "", f"`{prov['command']}`, {prov['utc']}, {prov['machine']['cpu']}, "
+             f"{prov['machine']['cpu_count']} CPUs, jax {prov['versions']['jax']}; 1-minute "
+             f"load average {prov['load_average_1min']:.1f} (a shared machine: the ratios are "
+             "from alternating timings in one process)", "",
+             f"The paper's bowl ({len(r)} spheres, dragged bed, {doc['state']}), lists at 1.15x "
+             f"their pairs, {steps} steps per timing, median of {args.repeats}:", "",
+             "| skin / r_max | pair slots | pairs | wall-list slots | list builds | us/step | "
+             "particle-steps/s | speed vs first | end state vs first [m] |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for row in rows:
+        lines.append(f"| {row['skin_fraction_of_r_max']:g} | {row['pair_capacity']} | "
+                     f"{row['pairs']} | {', '.join(map(str, row['wall_capacity']))} | "
+                     f"{row['builds']} | {row['us_per_step']:.0f} | "
+                     f"{row['particle_steps_per_s']:.3g} | {row['speed_vs_first']:.2f} | "
+                     f"{row['end_position_difference_m']:.2g} |")
+    out.with_suffix(".md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()
