@@ -91,21 +91,12 @@ def pair_variants():
             "no pair forces (what the rest of the step costs)": none}
 
 
-def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--steps", type=int, default=400)
-    ap.add_argument("--factors", type=float, nargs="+", default=[1.5, 1.15, 1.05])
-    ap.add_argument("--repeats", type=int, default=5)
-    args = ap.parse_args(argv)
-
+def dragged_bed():
+    """The dragged bed of STATE and its scene: (x, v, r, cfg, params, wall_material, dt, t)."""
     import h5py
-    import jax
     import numpy as np
 
-    from diffdem import compilation, engine
     from diffdem.config import load_bowl_config
-    from diffdem.integrate import Model
-    from diffdem.provenance import provenance
     from diffdem.scenes import bowl
 
     with h5py.File(STATE) as fh:
@@ -117,6 +108,25 @@ def main(argv=None):
     params, wall_material, omega, _ = bowl.build(cfg, x, r)
     dt, _ = bowl.time_step(cfg, r)
     t = cfg["run"]["settle_time"] + cfg["run"]["revolutions"] * 2 * math.pi / omega
+    return x, v, r, cfg, params, wall_material, dt, t
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--steps", type=int, default=400)
+    ap.add_argument("--factors", type=float, nargs="+", default=[1.5, 1.15, 1.05])
+    ap.add_argument("--repeats", type=int, default=5)
+    args = ap.parse_args(argv)
+
+    import jax
+    import numpy as np
+
+    from diffdem import compilation, engine
+    from diffdem.integrate import Model
+    from diffdem.provenance import provenance
+    from diffdem.scenes import bowl
+
+    x, v, r, cfg, params, wall_material, dt, t = dragged_bed()
     records = max(1, args.steps // 100)
     variants = {}
     for f in args.factors:

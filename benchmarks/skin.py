@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import sys
 import time
@@ -36,26 +35,16 @@ def main(argv=None):
     ap.add_argument("--repeats", type=int, default=3)
     args = ap.parse_args(argv)
 
-    import h5py
     import jax
     import numpy as np
-    from capacity import STATE
+    from capacity import STATE, dragged_bed
 
     from diffdem import compilation, engine
-    from diffdem.config import load_bowl_config
     from diffdem.integrate import Model
     from diffdem.provenance import provenance
     from diffdem.scenes import bowl
 
-    with h5py.File(STATE) as fh:
-        x = np.asarray(fh["final_state/position_m"])
-        v = np.asarray(fh["final_state/velocity_m_s"])
-        r = np.asarray(fh["final_state/radius_m"])
-        stored = dict(fh["parameters"].attrs)
-    cfg = load_bowl_config(None, {("contact", "friction_cs"): float(stored["contact.friction_cs"])})
-    params, wall_material, omega, _ = bowl.build(cfg, x, r)
-    dt, _ = bowl.time_step(cfg, r)
-    t = cfg["run"]["settle_time"] + cfg["run"]["revolutions"] * 2 * math.pi / omega
+    x, v, r, cfg, params, wall_material, dt, t = dragged_bed()
     records = max(1, args.steps // 100)
     steps = args.steps // records * records
     r_max = float(np.max(r))
