@@ -17,6 +17,8 @@ std and block-averaged standard error (``diffdem.statistics.block_sem``) over 0.
 revolutions after the start are written, with each run's code version, command, wall time, steps
 and dt, to ``benchmarks/results/peers_cpu.json``, and a table to ``peers_cpu.md``. Runs merge
 into those files under ``<code>_<run>`` names, so codes and speed-only runs can be run apart.
+Yade's long runs survive a stop: its script saves the scene every ``--checkpoint-every`` steps
+in its run directory, and the same command goes on from there (LIGGGHTS runs are short).
 
 Both peers get the same surfaces as triangles from diffdem.mesh: a square floor of two triangles
 (fewest edges), the bowl's wall and the rod's side as ``walls.segments`` (96) flats (they lie at
@@ -183,6 +185,7 @@ def run_yade(sc: dict, work: Path) -> dict:
     keys = ("dt", "omega", "record_every", "settle_steps", "drag_steps", "ceramic", "steel",
             "e_cc", "e_cs", "mu_cc", "mu_cs", "gravity")
     inp = {k: sc[k] for k in keys}
+    inp["checkpoint_every"] = sc.get("checkpoint_every", 100_000)
     inp.update(bowl_triangles=tri["bowl"].tolist(), rod_triangles=tri["rod"].tolist(),
                packing=np.column_stack([sc["x"], sc["r"]]).tolist())
     (work / "scene.json").write_text(json.dumps(inp))
@@ -196,6 +199,8 @@ def run_yade(sc: dict, work: Path) -> dict:
         "version": version([yade, "--version"], r"Yade version:\s*\S+", work),
         "command": " ".join(["OMP_NUM_THREADS=1"] + cmd), "wall_s": wall,
         "settle_s": out["settle_s"], "drag_s": out["drag_s"], "steps_done": out["steps"],
+        # a resumed run's process wall time is that of its last invocation only
+        "resumed": out.get("resumed", False),
         "time": rec[:, 0], "force": rec[:, 1:], "final_positions": out["final_positions"],
         "final_radii": sc["r"],
         "record": "mean over each record interval (sum of the rod facets' forces every step, "
@@ -421,11 +426,16 @@ def main(argv=None) -> int:
     ap.add_argument("--stiffness-scale", type=float, default=0.01)
     ap.add_argument("--rod-speed", type=float, default=None,
                     help="speed of the rod's axis, m/s (default: the scene's 0.5)")
+    ap.add_argument("--checkpoint-every", type=int, default=100_000,
+                    help="Yade saves its scene every this many steps; run again, it goes on "
+                         "from there (default 100000)")
     ap.add_argument("--steps", type=int, default=None,
                     help="run only this many steps in all (speed only: no window statistics)")
     args = ap.parse_args(argv)
     if args.steps is not None and args.steps < 1:
         ap.error("--steps must be positive")
+    if args.checkpoint_every < 1:
+        ap.error("--checkpoint-every must be positive")
 
     from diffdem.provenance import provenance
 
@@ -434,6 +444,7 @@ def main(argv=None) -> int:
         for code in args.codes:  # fail before any long run if one is missing
             require(code)
         sc = scene(args.stiffness_scale, args.revolutions, args.steps, args.rod_speed)
+        sc["checkpoint_every"] = args.checkpoint_every
         speed = sc["cfg"]["rod"]["speed"]
         label = (f"s{args.stiffness_scale:g}_" + ("" if speed == 0.5 else f"v{speed:g}_")
                  + (f"steps{args.steps}" if args.steps else f"rev{args.revolutions:g}"))

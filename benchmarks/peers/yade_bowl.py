@@ -7,10 +7,19 @@ the rod force records (each the mean over ``record_every`` steps of the total fo
 facets), the wall-clock seconds of the settle and drag phases, the final sphere positions, and
 how many facet contacts each sphere touching the rod had (Yade keeps one contact per touched
 facet, so a sphere over a shared edge or the cap's centre pushes more than once).
+
+A run of hours must survive being stopped: every ``checkpoint_every`` steps the script saves
+Yade's whole scene (bodies, interactions with their shear history, engines) to
+``checkpoint.yade.bin.gz`` and what it has recorded so far to ``checkpoint.json`` in its working
+directory, and prints its progress. Started again in the same directory with the same
+scene.json it loads the checkpoint and goes on; a different scene.json starts afresh. The
+checkpoint is removed once out.json is written.
 """
 
+import hashlib
 import json
 import math
+import os
 import sys
 import time
 
@@ -34,8 +43,11 @@ from yade import (
 )
 
 scene_file, out_file = sys.argv[1], sys.argv[2]
-with open(scene_file) as fh:
-    p = json.load(fh)
+with open(scene_file, "rb") as fh:
+    scene_bytes = fh.read()
+p = json.loads(scene_bytes)
+scene_hash = hashlib.sha256(scene_bytes).hexdigest()
+CHECKPOINT, CHECKPOINT_JSON = "checkpoint.yade.bin.gz", "checkpoint.json"
 c, s = p["ceramic"], p["steel"]
 
 ceramic = O.materials.append(FrictMat(young=c["E"], poisson=c["nu"], density=c["rho"],
@@ -111,12 +123,62 @@ def timed_run(steps):
     return time.perf_counter() - t0
 
 
-settle_s = timed_run(p["settle_steps"])
-turn.dead = False
-drag_s = timed_run(p["drag_steps"])
+def save_checkpoint(phase_s):
+    """The scene, then what was recorded, each written whole before it replaces the last."""
+    O.save(CHECKPOINT + ".tmp.bin.gz")
+    os.replace(CHECKPOINT + ".tmp.bin.gz", CHECKPOINT)
+    with open(CHECKPOINT_JSON + ".tmp", "w") as fh:
+        json.dump({"scene_sha256": scene_hash, "iter": O.iter, "phase_s": phase_s,
+                   "records": records, "contacts": contacts, "total": total,
+                   "hook_s": hook_s[0]}, fh)
+    os.replace(CHECKPOINT_JSON + ".tmp", CHECKPOINT_JSON)
+
+
+def load_checkpoint():
+    """Go on from this directory's checkpoint if it is of this scene: the phase times so far."""
+    if not (os.path.isfile(CHECKPOINT_JSON) and os.path.isfile(CHECKPOINT)):
+        return None
+    with open(CHECKPOINT_JSON) as fh:
+        ck = json.load(fh)
+    if ck["scene_sha256"] != scene_hash:
+        print("checkpoint of another scene.json: starting afresh", flush=True)
+        return None
+    O.load(CHECKPOINT)
+    if O.iter != ck["iter"]:
+        print(f"checkpoint files disagree (scene at step {O.iter}, records at step "
+              f"{ck['iter']}): starting afresh", flush=True)
+        return None
+    records[:], contacts[:], total[:] = ck["records"], ck["contacts"], ck["total"]
+    hook_s[0] = ck["hook_s"]
+    print(f"resumed at step {O.iter} from {CHECKPOINT}", flush=True)
+    return ck["phase_s"]
+
+
+every_ck = int(p.get("checkpoint_every", 100000))
+settle_end = p["settle_steps"]
+end = p["settle_steps"] + p["drag_steps"]
+phase_s = {"settle": 0.0, "drag": 0.0}
+resumed = load_checkpoint()
+if resumed is not None:
+    phase_s = resumed
+    # the loaded scene holds its own engines: the rotation engine is the one in O.engines
+    turn = next(e for e in O.engines if isinstance(e, RotationEngine))
+start_wall = time.perf_counter()
+start_iter = O.iter
+for phase, target in (("settle", settle_end), ("drag", end)):
+    if phase == "drag":
+        turn.dead = False
+    while O.iter < target:
+        phase_s[phase] += timed_run(min(every_ck, target - O.iter))
+        save_checkpoint(phase_s)
+        rate = (O.iter - start_iter) / (time.perf_counter() - start_wall)
+        print(f"step {O.iter} of {end} ({phase}), {rate * len(sphere_ids):.3g} particle-steps/s, "
+              f"{(end - O.iter) / rate / 60:.0f} min left", flush=True)
 
 with open(out_file, "w") as fh:
-    json.dump({"records": records, "settle_s": settle_s, "drag_s": drag_s, "steps": O.iter,
-               "record_hook_s": hook_s[0],
+    json.dump({"records": records, "settle_s": phase_s["settle"], "drag_s": phase_s["drag"],
+               "steps": O.iter, "record_hook_s": hook_s[0],
                "final_positions": [list(O.bodies[i].state.pos) for i in sphere_ids],
-               "rod_contacts": contacts}, fh)
+               "rod_contacts": contacts, "resumed": resumed is not None}, fh)
+for name in (CHECKPOINT, CHECKPOINT_JSON):
+    os.remove(name)
