@@ -12,7 +12,9 @@ sqrt(rho/(sE)) = 1.47 us, settle 0.25 s, then 1.25 revolutions of the rod: 436 4
    machine is shared: ratios come from one run, interleaved, never from two runs):
    the engine as shipped; compiled with XLA's default CPU fusions (YNNPACK); analytic walls
    evaluated against every sphere instead of listed; the dashpots at the half-step velocity;
-   float32 (a subprocess, DIFFDEM_PRECISION=float32).
+   the contact law on every listed pair instead of the touching ones only; float32 (a
+   subprocess, DIFFDEM_PRECISION=float32). Each starts from the lists refit to 1.15x their
+   counts, as the command runs its drag.
    With ``--float32`` the whole scene runs again in float32: its speed and its F_n beside
    float64's (the accuracy cost, as far as the statistics resolve it).
 3. ``peers`` (``--peers``): the same whole scene, same dt, in LIGGGHTS and Yade
@@ -46,8 +48,10 @@ HERE = Path(__file__).resolve().parent
 STATE = HERE / "results" / "bowl_speed_state.npz"
 
 
-def _setup(state_npz, list_walls=True, model_kw=None):
-    """The engine at a saved state of the bowl: (params, run, state, model)."""
+def _setup(state_npz, list_walls=True, model_kw=None, every_pair=False):
+    """The engine at a saved state of the bowl, its lists refit to 1.15x their counts as
+    `diffdem bowl` does after settling: (params, run, state, model). ``every_pair``: the
+    contact law on every listed pair instead of the touching ones only."""
     import numpy as np
 
     from diffdem import engine
@@ -63,16 +67,20 @@ def _setup(state_npz, list_walls=True, model_kw=None):
     sim = engine.setup(x, params, np.zeros(len(r), int), list(wall_material), model,
                        velocity=d["velocity"], spin=d["spin"], domain=bowl.domain(cfg, r),
                        list_walls=list_walls, time=float(d["time"]), overlap_tolerance=0.5)
+    sim = engine.refit(sim, params, 1.15)
+    if every_pair:
+        sim = replace(sim, spec=replace(sim.spec, lists=replace(sim.spec.lists,
+                                                                contact_capacity=0)))
     return params, sim, sim.state, model
 
 
-def _timer(state_npz, steps, list_walls=True, model_kw=None, options=None):
+def _timer(state_npz, steps, list_walls=True, model_kw=None, options=None, every_pair=False):
     """A function that runs ``steps`` steps from the saved state and returns the seconds."""
     import jax
 
     from diffdem import compilation, engine
 
-    params, sim, state, model = _setup(state_npz, list_walls, model_kw)
+    params, sim, state, model = _setup(state_npz, list_walls, model_kw, every_pair)
     records = max(1, steps // 100)
     opts = compilation.engine_options() if options is None else options
     run = jax.jit(lambda s, n: engine.rollout(replace(sim, state=s, nbrs=n), params, records,
@@ -97,6 +105,7 @@ def variants(state_npz, steps, repeats, log):
         "XLA default CPU fusions (YNNPACK)": {"options": {}},
         "analytic walls against every sphere": {"list_walls": False},
         "dashpots at the half-step velocity": {"model_kw": {"damping_velocity": "half-step"}},
+        "contact law on every listed pair": {"every_pair": True},
     }
     from diffdem import compilation
 

@@ -159,9 +159,57 @@ def test_refit_cuts_padded_lists_without_changing_the_run():
                                rtol=0, atol=1e-14)
     np.testing.assert_allclose(np.asarray(cut.state.velocity), np.asarray(ref.state.velocity),
                                rtol=1e-9, atol=1e-12)
-    # a refit never grows: lists already tight stay as they are
+    # a refit never grows: lists already tight stay as they are (the touching pairs, counted
+    # now, may get fewer slots, never more)
     again = engine.refit(cut, params, 50.0)
-    assert again.spec.lists == after
+    assert replace(again.spec.lists, contact_capacity=0) == replace(after, contact_capacity=0)
+    assert nb.contact_slots(again.spec.lists) <= nb.contact_slots(after)
+
+
+def test_contact_law_on_the_touching_pairs_only_is_the_law_on_every_listed_pair():
+    """The gathered contact law (NeighborSpec.contact_capacity) against the law on every
+    listed pair, on a cluster that collides: too few slots for the touching pairs is an
+    overflow that advance redoes with room, after which the trajectory is the same (the
+    pairs that do not touch add exact zeros), and so is a gradient through it."""
+    x, v, params = _scene(12, seed=1)
+    sim = engine.setup(x, params, np.zeros(len(x), int), [1, 1], Model(dt=2e-6), velocity=v,
+                       skin=2e-5)
+    every = replace(sim.spec.lists, contact_capacity=0)
+    assert sim.spec.lists.contact_capacity == 0  # chosen for 12 spheres: not worth it
+    ref, _ = engine.simulate(replace(sim, spec=replace(sim.spec, lists=every)), params, 4, 50)
+    touching = int(ref.nbrs.max_contacts)
+    assert 4 < touching < every.pair_capacity
+    tight = replace(sim, spec=replace(sim.spec, lists=replace(every, contact_capacity=4)))
+    end, _, redone = engine.advance(tight, params, 4, 50)
+    assert redone == 1 and not engine.overflowed(end)
+    assert nb.contact_slots(end.spec.lists) > 4  # grown (for 12 spheres: to every pair)
+    np.testing.assert_array_equal(np.asarray(end.state.position), np.asarray(ref.state.position))
+    np.testing.assert_array_equal(np.asarray(end.state.spin), np.asarray(ref.state.spin))
+
+    # the derivatives of one step's forces too, on a lattice of touching spheres whose lists
+    # (skin R / 2) also hold the diagonal pairs, which do not touch
+    g = (np.stack(np.meshgrid(np.arange(3), np.arange(2), np.arange(2), indexing="ij"), -1)
+         .reshape(-1, 3) * 2 * R * 0.996 + [0, 0, R * 1.002])
+    lat = engine.setup(g, replace(params, radius=jnp.full(12, R)), np.zeros(12, int), [1, 1],
+                       Model(dt=2e-6), velocity=v, skin=0.5 * R)
+    lists = lat.spec.lists
+    n_touch = int(lat.nbrs.max_contacts)
+    assert 0 < n_touch + 2 < lists.pair_capacity
+
+    def forces(pos, e, contact_capacity):
+        lay = nb.layout_with(lat.layout, lat.nbrs, replace(lists, contact_capacity=contact_capacity))
+        p = replace(params, radius=jnp.full(12, R), restitution=params.restitution.at[0, 0].set(e))
+        f = integrate.compute_forces(replace(lat.state, position=pos), p, lay, Model(dt=2e-6))
+        return f.force, f.pair_normal
+
+    x0 = jnp.asarray(g)
+    for cap in (0, n_touch + 2):
+        got = jax.jit(jax.jacfwd(forces, argnums=(0, 1)), static_argnums=2)(x0, 0.86, cap)
+        if cap == 0:
+            want = got
+    for a, b in zip(jax.tree_util.tree_leaves(got), jax.tree_util.tree_leaves(want), strict=True):
+        assert np.any(np.asarray(b) != 0)
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-12, atol=1e-9)
 
 
 def test_listed_analytic_walls_give_the_forces_of_walls_that_see_every_sphere():

@@ -106,9 +106,11 @@ class Run:
 def step(run: Run, params: Params, axis_name=None) -> tuple[Run, Forces]:
     """Update the lists if needed, then one integrate.step on them (``axis_name``: see
     :func:`diffdem.neighbors.update`)."""
-    nbrs, state = nb.update(run.spec.lists, run.nbrs, run.state, params, axis_name)
-    state, f = integrate.step(state, params, nb.layout_with(run.layout, nbrs), run.spec.model)
-    return replace(run, state=state, nbrs=nbrs), f
+    lists = run.spec.lists
+    nbrs, state = nb.update(lists, run.nbrs, run.state, params, axis_name)
+    state, f = integrate.step(state, params, nb.layout_with(run.layout, nbrs, lists),
+                              run.spec.model)
+    return replace(run, state=state, nbrs=nb.saw_contacts(lists, nbrs, f.touching)), f
 
 
 def rollout(run: Run, params: Params, n_records: int, record_every: int = 1,
@@ -181,7 +183,7 @@ def _resized(run: Run, seen: nb.Neighbors, lists: nb.NeighborSpec, batched: bool
 
     def one(state, nbrs, seen):
         nbrs = replace(nbrs, max_occupancy=seen.max_occupancy, max_pairs=seen.max_pairs,
-                       max_facets=seen.max_facets)
+                       max_facets=seen.max_facets, max_contacts=seen.max_contacts)
         nbrs, state = nb.resize(lists, nbrs, state)
         return state, nbrs
 

@@ -7,12 +7,20 @@ contact path its kind owns (``wall.contact`` against every sphere, or
 returns per-contact force and torque rows, and the caller (``integrate.compute_forces``) adds
 every listed row in one scatter, which was 1.4x faster than one scatter per array and end
 (measured, 7930 pairs).
+
+A Verlet list holds every pair within the skin, touching or not (on the dragged bowl 1261 of
+4840 listed pairs touched). With a ``capacity`` :func:`pair_forces` first finds the touching
+pairs by their distance alone and runs the contact law on those only, gathered into
+``capacity`` slots; a pair that does not touch has no force and a zero spring, so the result is
+the same. It reports how many pairs touched: more than ``capacity`` and the step is wrong (the
+engine flags it as an overflow and redoes the chunk with more room, as for the lists).
 """
 
 from __future__ import annotations
 
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
 
 from diffdem.contact import PairProps, contact_force, safe_norm
@@ -47,9 +55,10 @@ class Tables(NamedTuple):
 
 
 class PairForces(NamedTuple):
-    rows: list  # (particle (P,), (P, 6) force and torque) on i, then on j
+    rows: list  # (particle (C,), (C, 6) force and torque) on i, then on j
     spring: jnp.ndarray  # (P, 3) the pairs' new tangential springs
     normal: jnp.ndarray  # (P,) normal force of each pair (compression > 0)
+    touching: jnp.ndarray | None = None  # number of pairs in contact (with a capacity)
 
 
 class WallForces(NamedTuple):
@@ -61,16 +70,49 @@ class WallForces(NamedTuple):
     on_wall_torque: jnp.ndarray  # (3,) its torque about the lab origin
 
 
-def pair_forces(b: Bodies, tab: Tables, pair_i, pair_j, spring, model) -> PairForces:
-    """Sphere-sphere contacts of the candidate pairs (i < j; padding entries have i == j)."""
+def overlap(b: Bodies, pair_i, pair_j):
+    """(separation vector x_i - x_j, its length, overlap r_i + r_j - length; padding (i == j)
+    -1) of the candidate pairs."""
+    i, j = pair_i, pair_j
+    d = b.position[i] - b.position[j]
+    dist = safe_norm(d)
+    return d, dist, jnp.where(i != j, b.radius[i] + b.radius[j] - dist, -1.0)
+
+
+def pair_forces(b: Bodies, tab: Tables, pair_i, pair_j, spring, model,
+                capacity: int = 0) -> PairForces:
+    """Sphere-sphere contacts of the candidate pairs (i < j; padding entries have i == j).
+    ``capacity`` > 0 (static): the contact law runs on the touching pairs only, at most
+    ``capacity`` of them (``touching`` says how many there were)."""
     i, j = pair_i, pair_j
     if i.shape[0] == 0:
-        return PairForces([], spring, jnp.zeros(i.shape))
-    x, v, w, vd, wd, r = b.position, b.velocity, b.spin, b.damp_velocity, b.damp_spin, b.radius
-    d = x[i] - x[j]
-    dist = safe_norm(d)
+        return PairForces([], spring, jnp.zeros(i.shape), jnp.zeros((), jnp.int32))
+    if 0 < capacity < i.shape[0]:
+        return _touching_forces(b, tab, i, j, spring, model, capacity)
+    return _listed_forces(b, tab, i, j, spring, model)
+
+
+def _touching_forces(b: Bodies, tab: Tables, i, j, spring, model, capacity: int) -> PairForces:
+    """:func:`pair_forces` of the touching pairs, gathered into ``capacity`` slots and their
+    springs and normal forces put back into the list's slots (zero for every other pair)."""
+    p = i.shape[0]
+    touch = jax.lax.stop_gradient(overlap(b, i, j)[2]) > 0
+    count = jnp.sum(touch, dtype=jnp.int32)
+    (slot,) = jnp.nonzero(touch, size=capacity, fill_value=p)
+    used = slot < p
+    src = jnp.minimum(slot, p - 1)
+    ci, cj = jnp.where(used, i[src], 0), jnp.where(used, j[src], 0)  # unused: padding i == j
+    res = _listed_forces(b, tab, ci, cj, jnp.where(used[:, None], spring[src], 0.0), model)
+    back = jnp.zeros((p, 4), spring.dtype).at[slot].set(
+        jnp.concatenate([res.spring, res.normal[:, None]], 1), mode="drop")
+    return PairForces(res.rows, back[:, :3], back[:, 3], count)
+
+
+def _listed_forces(b: Bodies, tab: Tables, i, j, spring, model) -> PairForces:
+    """The contact law on every listed pair."""
+    v, w, vd, wd, r = b.velocity, b.spin, b.damp_velocity, b.damp_spin, b.radius
+    d, dist, delta = overlap(b, i, j)
     n = d / jnp.where(dist > 0, dist, 1.0)[:, None]
-    delta = jnp.where(i != j, r[i] + r[j] - dist, -1.0)  # i == j: padding of a pair list
     li = (r[i] - 0.5 * delta)[:, None]
     lj = (r[j] - 0.5 * delta)[:, None]
     # contact-point velocities v_i + w_i x (-l_i n) - v_j - w_j x (l_j n), one cross each
@@ -84,7 +126,7 @@ def pair_forces(b: Bodies, tab: Tables, pair_i, pair_j, spring, model) -> PairFo
     arm = jnp.cross(res.tangential, n)  # torques (-l_i n) x F_t on i, (l_j n) x (-F_t) on j
     rows = [(i, jnp.concatenate([res.force, li * arm], 1)),
             (j, jnp.concatenate([-res.force, lj * arm], 1))]
-    return PairForces(rows, res.spring, res.normal)
+    return PairForces(rows, res.spring, res.normal, jnp.sum(delta > 0, dtype=jnp.int32))
 
 
 def wall_forces(b: Bodies, tab: Tables, wall, material, pairs, spring, t, model) -> WallForces:

@@ -98,6 +98,9 @@ class Layout:
     # (F,)): a mesh's sphere-triangle pairs, an analytic wall's nearby spheres (triangle 0);
     # padding entries have triangle < 0
     wall_pairs: tuple = ()
+    #: static: evaluate the contact law on at most this many touching pairs (0: on every
+    #: listed pair); see diffdem.forces
+    contact_capacity: int = field(default=0, metadata=dict(static=True))
 
 
 DAMPING_VELOCITIES = ("full-step", "half-step")
@@ -148,6 +151,7 @@ class Forces(NamedTuple):
     pair_normal: jnp.ndarray  # (P,) normal force of each pair (compression > 0)
     wall_torque: jnp.ndarray | None = None  # (W, 3) torque on each wall about the lab origin
     listed_spring: tuple = ()  # as State.listed_spring
+    touching: jnp.ndarray | None = None  # () int: pairs in contact at this step
 
 
 class Snapshot(NamedTuple):
@@ -225,7 +229,8 @@ def compute_forces(state: State, params: Params, layout: Layout, model: Model) -
     x = state.position
     bodies = bodies_of(state, params, layout, model)
     tables = material_tables(params, model)
-    pairs = pair_forces(bodies, tables, layout.pair_i, layout.pair_j, state.pair_spring, model)
+    pairs = pair_forces(bodies, tables, layout.pair_i, layout.pair_j, state.pair_spring, model,
+                        layout.contact_capacity)
     # (particle, (F, 6) force and torque rows) of every listed contact, added by one scatter
     rows = list(pairs.rows)
     force, torque = jnp.zeros_like(x), jnp.zeros_like(x)
@@ -255,7 +260,7 @@ def compute_forces(state: State, params: Params, layout: Layout, model: Model) -
     has_list = any(s is not None for s in listed_spring)
     return Forces(force, torque, pairs.spring, tuple(wall_spring) if n_walls else
                   state.wall_spring, wall_force, pairs.normal, wall_torque,
-                  tuple(listed_spring) if has_list else state.listed_spring)
+                  tuple(listed_spring) if has_list else state.listed_spring, pairs.touching)
 
 
 def step(state: State, params: Params, layout: Layout, model: Model) -> tuple[State, Forces]:

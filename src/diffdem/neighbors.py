@@ -14,6 +14,12 @@ overflow flag on the host), with the bookkeeping DEM needs on top:
   pair starts at zero, and a pair that broke already had its spring zeroed by the contact law.
   Wall contacts are remapped the same way, by (sphere, triangle); an analytic wall's entries
   have triangle 0.
+* The pair list holds every pair within the skin; the contact law runs on the pairs that touch
+  (``NeighborSpec.contact_capacity`` slots, see :mod:`diffdem.forces`). Their number is
+  counted at every step (:func:`saw_contacts`) and sized like a list: more touching pairs
+  than slots is an overflow. A capacity of 0 runs the law on every listed pair (what
+  :func:`allocate` chooses where the touching pairs are most of the list: gathering them
+  would cost more than it saves).
 * A list that does not fit sets ``Neighbors.overflow`` (sticky): the results of that chunk are
   wrong and the host must redo it with :func:`grow` and :func:`resize` (``diffdem.engine`` does
   this, for a vmapped batch too: :func:`worst` gives the largest counts of any member); nothing
@@ -55,6 +61,15 @@ _OFFSETS = np.array([(dx, dy, dz) for dz in (-1, 0, 1) for dy in (-1, 0, 1) for 
 #: refuse grids with more cells than this (give a tighter ``domain``)
 MAX_CELLS = 50_000_000
 _BIG = np.iinfo(np.int32).max
+#: at allocation the touching pairs get at least this fraction of the listed pairs as room (a
+#: loose packing gains contacts as it settles; each overflow redoes a chunk and compiles again)
+CONTACT_ROOM = 0.5
+#: a contact capacity of this fraction of the pair capacity or more is not used (0: the law on
+#: every listed pair): on the dragged bowl (5582 slots) the gathered law took 0.64x the time of
+#: the listed one at 1860 slots and 0.89x at 2791 (one core)
+CONTACT_WORTH = 0.6
+#: nor below this many pair slots (a small system's step is its overhead, not its pairs)
+CONTACT_MIN_PAIRS = 256
 
 
 @dataclass(frozen=True)
@@ -87,6 +102,8 @@ class NeighborSpec:
     mesh_grids: tuple = ()  # per wall: None (analytic) or MeshGrid
     #: per wall: its contact-list length, 0 for an analytic wall that sees every sphere
     facet_capacity: tuple = ()
+    #: slots for the touching pairs the contact law runs on (0: every listed pair)
+    contact_capacity: int = 0
 
 
 @jax.tree_util.register_dataclass
@@ -106,6 +123,7 @@ class Neighbors:
     max_occupancy: jnp.ndarray  # int, largest cell occupancy seen
     max_pairs: jnp.ndarray  # int, largest pair count seen
     max_facets: tuple  # per wall: int, largest list length seen (0: not listed)
+    max_contacts: jnp.ndarray  # int, largest number of touching pairs seen
 
 
 # ---------------------------------------------------------------------------------------------
@@ -181,8 +199,16 @@ def build(spec: NeighborSpec, position, radius, walls=(), t=0.0) -> Neighbors:
         ref_body.append(xb)
         max_f.append(cnt)
         overflow = overflow | ovf
+    touching = _touching(x, radius, pair_i, pair_j)  # its overflow: saw_contacts, each step
     return Neighbors(pair_i, pair_j, tuple(wall_pairs), x, tuple(ref_body), overflow,
-                     jnp.asarray(1, jnp.int32), occ, n_pairs, tuple(max_f))
+                     jnp.asarray(1, jnp.int32), occ, n_pairs, tuple(max_f), touching)
+
+
+def _touching(x, radius, pair_i, pair_j):
+    """How many listed pairs overlap at ``x``."""
+    d = x[pair_i] - x[pair_j]
+    reach = radius[pair_i] + radius[pair_j]
+    return jnp.sum((pair_i != pair_j) & (jnp.sum(d * d, -1) < reach * reach), dtype=jnp.int32)
 
 
 def _build_pairs(spec, x, radius):
@@ -310,7 +336,8 @@ def update(spec: NeighborSpec, nbrs: Neighbors, state, params, axis_name=None):
                       max_occupancy=jnp.maximum(new.max_occupancy, nbrs.max_occupancy),
                       max_pairs=jnp.maximum(new.max_pairs, nbrs.max_pairs),
                       max_facets=tuple(jnp.maximum(a, b) for a, b in
-                                       zip(new.max_facets, nbrs.max_facets, strict=True)))
+                                       zip(new.max_facets, nbrs.max_facets, strict=True)),
+                      max_contacts=jnp.maximum(new.max_contacts, nbrs.max_contacts))
         return new, ps, ms
 
     def keep(_):
@@ -318,6 +345,17 @@ def update(spec: NeighborSpec, nbrs: Neighbors, state, params, axis_name=None):
 
     new, ps, ms = jax.lax.cond(need, rebuild, keep, None)
     return new, replace(state, pair_spring=ps, listed_spring=ms)
+
+
+def saw_contacts(spec: NeighborSpec, nbrs: Neighbors, touching) -> Neighbors:
+    """``nbrs`` after a step that found ``touching`` pairs in contact (jittable): the count
+    kept, and an overflow if they were more than the law had slots for."""
+    if touching is None:
+        return nbrs
+    over = nbrs.overflow
+    if 0 < spec.contact_capacity < spec.pair_capacity:
+        over = over | (touching > spec.contact_capacity)
+    return replace(nbrs, overflow=over, max_contacts=jnp.maximum(nbrs.max_contacts, touching))
 
 
 def did_overflow(nbrs: Neighbors) -> bool:
@@ -335,12 +373,16 @@ def worst(nbrs: Neighbors) -> Neighbors:
 
     return replace(nbrs, overflow=np.any(np.asarray(nbrs.overflow)),
                    max_occupancy=most(nbrs.max_occupancy), max_pairs=most(nbrs.max_pairs),
-                   max_facets=tuple(most(m) for m in nbrs.max_facets))
+                   max_facets=tuple(most(m) for m in nbrs.max_facets),
+                   max_contacts=most(nbrs.max_contacts))
 
 
-def layout_with(layout, nbrs: Neighbors):
-    """The integrate.Layout whose candidate pairs are the current lists."""
-    return replace(layout, pair_i=nbrs.pair_i, pair_j=nbrs.pair_j, wall_pairs=nbrs.wall_pairs)
+def layout_with(layout, nbrs: Neighbors, spec: NeighborSpec | None = None):
+    """The integrate.Layout whose candidate pairs are the current lists; with ``spec``, the
+    contact law runs on its ``contact_capacity`` slots of touching pairs (a step then has to
+    report them through :func:`saw_contacts`); without, on every listed pair."""
+    return replace(layout, pair_i=nbrs.pair_i, pair_j=nbrs.pair_j, wall_pairs=nbrs.wall_pairs,
+                   contact_capacity=0 if spec is None else spec.contact_capacity)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -428,8 +470,8 @@ def allocate(position, radius, walls=(), t: float = 0.0, skin: float | None = No
     if not any(listed):
         cap = NeighborSpec(skin, grid, occupancy, n_pairs, mesh_grids, (0,) * len(walls))
         probe = Neighbors(None, None, (), None, (), False, 1, occupancy, n_pairs,
-                          (0,) * len(walls))
-        spec = _sized(cap, probe, capacity_factor)
+                          (0,) * len(walls), len(brute_force_pairs(x, r, 0.0, tree=True)))
+        spec = _with_room(_sized(cap, probe, capacity_factor), probe)
         return spec, _jit_build(spec, jnp.asarray(x), jnp.asarray(r), tuple(walls), t)
     # first capacities: every sphere for an analytic wall (it cannot need more), generous room
     # for a mesh (a sphere can touch several triangles)
@@ -443,8 +485,27 @@ def allocate(position, radius, walls=(), t: float = 0.0, skin: float | None = No
         spec = grow(spec, nbrs, 2.0)
     else:
         raise InputError("could not size the neighbour lists (overflow after 8 attempts)")
-    spec = _sized(spec, nbrs, capacity_factor)
+    spec = _with_room(_sized(spec, nbrs, capacity_factor), nbrs)
     return spec, _cut_to(spec, nbrs)
+
+
+def _with_room(spec: NeighborSpec, nbrs: Neighbors) -> NeighborSpec:
+    """A first contact capacity of at least CONTACT_ROOM of the listed pairs."""
+    room = int(math.ceil(CONTACT_ROOM * int(nbrs.max_pairs)))
+    return _worth(replace(spec, contact_capacity=max(contact_slots(spec), room)))
+
+
+def contact_slots(spec: NeighborSpec) -> int:
+    """The pairs the contact law runs on (0 means every listed pair)."""
+    return spec.contact_capacity or spec.pair_capacity
+
+
+def _worth(spec: NeighborSpec) -> NeighborSpec:
+    """``spec`` with a contact capacity too close to the pair capacity to pay turned off."""
+    if (spec.contact_capacity >= CONTACT_WORTH * spec.pair_capacity
+            or spec.pair_capacity < CONTACT_MIN_PAIRS):
+        return replace(spec, contact_capacity=0)
+    return spec
 
 
 _jit_build = compilation.jit(build, static_argnums=0)
@@ -473,17 +534,20 @@ def _sized(spec: NeighborSpec, nbrs: Neighbors, factor: float) -> NeighborSpec:
     facets = tuple(0 if c == 0 else max(cap(m, 8), 8)
                    for c, m in zip(spec.facet_capacity, nbrs.max_facets, strict=True))
     return replace(spec, cell_capacity=max(cap(nbrs.max_occupancy, 1), 2),
-                   pair_capacity=max(cap(nbrs.max_pairs, 16), 16), facet_capacity=facets)
+                   pair_capacity=max(cap(nbrs.max_pairs, 16), 16), facet_capacity=facets,
+                   contact_capacity=max(cap(nbrs.max_contacts, 16), 16))
 
 
 def shrink(spec: NeighborSpec, nbrs: Neighbors, factor: float) -> NeighborSpec:
     """Capacities ``factor`` times the counts of ``nbrs`` where that is below ``spec``'s
     (never larger)."""
     new = _sized(spec, nbrs, factor)
-    return replace(spec, cell_capacity=min(spec.cell_capacity, new.cell_capacity),
-                   pair_capacity=min(spec.pair_capacity, new.pair_capacity),
-                   facet_capacity=tuple(min(a, b) for a, b in zip(
-                       spec.facet_capacity, new.facet_capacity, strict=True)))
+    return _worth(replace(
+        spec, cell_capacity=min(spec.cell_capacity, new.cell_capacity),
+        pair_capacity=min(spec.pair_capacity, new.pair_capacity),
+        facet_capacity=tuple(min(a, b) for a, b in zip(
+            spec.facet_capacity, new.facet_capacity, strict=True)),
+        contact_capacity=min(contact_slots(spec), new.contact_capacity)))
 
 
 def grow(spec: NeighborSpec, nbrs: Neighbors, factor: float = 1.5,
@@ -498,7 +562,8 @@ def grow(spec: NeighborSpec, nbrs: Neighbors, factor: float = 1.5,
                   pair_capacity=max(spec.pair_capacity, grown.pair_capacity),
                   facet_capacity=tuple(max(a, b) for a, b in
                                        zip(spec.facet_capacity, grown.facet_capacity,
-                                           strict=True)))
+                                           strict=True)),
+                  contact_capacity=max(contact_slots(spec), grown.contact_capacity))
     if int(nbrs.max_occupancy) > spec.cell_capacity:
         # the pair count was truncated by the cell overflow: do not trust it, leave room
         new = replace(new, pair_capacity=max(new.pair_capacity,
@@ -506,7 +571,7 @@ def grow(spec: NeighborSpec, nbrs: Neighbors, factor: float = 1.5,
     if max_pair_capacity is not None and new.pair_capacity > max_pair_capacity:
         raise InputError(f"the pair list needs {new.pair_capacity} entries, more than "
                          f"max_pair_capacity = {max_pair_capacity}")
-    return new
+    return _worth(new)
 
 
 def resize(spec: NeighborSpec, nbrs: Neighbors, state):

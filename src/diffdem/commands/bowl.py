@@ -25,7 +25,7 @@ OVERRIDES = {"stiffness_scale": ("run", "stiffness_scale"), "revolutions": ("run
 #: simulated seconds per chunk: progress, overflow check and a resumable save after each
 CHUNK_SECONDS = 0.005
 #: what a resume file holds (a file of another layout is ignored, as one of another scene)
-RESUME_FORMAT = 3
+RESUME_FORMAT = 4
 #: the settled bed's lists are cut to size (engine.refit) only when at least this many steps
 #: follow: the step then runs ~1.3x faster, but the refit compiles the step again (~10-15 s
 #: on a CPU, as long as ~50 000 steps of the paper's bowl take), which a short run never earns
@@ -216,7 +216,7 @@ def run_scene(cfg, *, progress=None, resume_file: Path | None = None, stop_after
 
 
 def _capacities(spec) -> tuple:
-    return spec.cell_capacity, spec.pair_capacity, spec.facet_capacity
+    return spec.cell_capacity, spec.pair_capacity, spec.facet_capacity, spec.contact_capacity
 
 
 def replica(res: dict, k: int) -> dict:
