@@ -7,9 +7,10 @@ Usage:
 Each case runs `diffdem bowl`'s library path (diffdem.commands.bowl.run_scene / analyse) with a
 resume file in runs/, so a killed study continues where it stopped; results.json and
 summary.md (written here, never by hand) hold every case with the machine, versions and
-command, and F_n_<case>.png its force trace. What the measurement and the peers give is
-compared in summary.md only as far as this script measured it: the peers' runs belong to
-benchmarks/peers/ (not built yet).
+command, and F_n_<case>.png its force trace. summary.md compares each case with the
+measurement and with the peers' runs of the same scene (benchmarks/peers/run.py writes them to
+benchmarks/results/peers_cpu.json): the means within 5 % and within two combined standard
+errors, each standard error below 2.5 %.
 """
 
 from __future__ import annotations

@@ -350,7 +350,7 @@ class Progress(NamedTuple):
 def simulate(run: Run, params: Params, n_records: int, record_every: int = 1,
              chunk_records: int | None = None, progress=None, on_chunk=None,
              grow_factor: float = 1.5, max_redo: int = 8, max_pair_capacity: int | None = None,
-             particles: bool = True, batched: bool = False, refit_at: int | None = None,
+             particles: bool = True, batched: bool = False, refit_at=None,
              refit_factor: float = 1.15) -> tuple[Run, Recorded]:
     """Run ``n_records * record_every`` steps in chunks of ``chunk_records`` records, each an
     :func:`advance` (overflow: grown and redone, see there).
@@ -358,15 +358,17 @@ def simulate(run: Run, params: Params, n_records: int, record_every: int = 1,
     After each chunk ``progress(Progress)`` and ``on_chunk(run, records)`` (the Run after the
     chunk, e.g. to save: ``simulate`` on it continues the run; the chunk's records as NumPy)
     are called if given. Returns the Run at the end (its spec grown if a list outgrew it) and
-    all records as NumPy arrays (with ``batched``, the batch axis first). ``refit_at``: after
-    the first chunk that reaches this many records, the lists are :func:`refit` (e.g. at the
-    end of a settling phase, whose growth left them padded), before ``on_chunk`` sees the run;
-    from then on an overflow grows them by ``refit_factor``, not ``grow_factor`` (on the bowl,
-    one overflow in the drag had put back the room of the settling).
+    all records as NumPy arrays (with ``batched``, the batch axis first). ``refit_at``: a
+    number of records, or several: after the first chunk that reaches each, the lists are
+    :func:`refit` (e.g. at the end of a settling phase, whose growth left them padded, and once
+    a stirred bed has fewer touching pairs than it had at rest), before ``on_chunk`` sees the
+    run; from then on an overflow grows them by ``refit_factor``, not ``grow_factor`` (on the
+    bowl, one overflow in the drag had put back the room of the settling).
     """
     chunk_records = n_records if chunk_records is None else max(1, min(chunk_records, n_records))
     out, done, t0, redone, k = [], 0, _time.perf_counter(), 0, 0
     grow = grow_factor
+    refits = () if refit_at is None else tuple(np.atleast_1d(refit_at).tolist())
     while done < n_records:
         m = min(chunk_records, n_records - done)
         run, rec, r = advance(run, params, m, record_every, batched=batched, particles=particles,
@@ -375,7 +377,7 @@ def simulate(run: Run, params: Params, n_records: int, record_every: int = 1,
         rec = jax.tree_util.tree_map(np.asarray, rec)
         out.append(rec)
         redone += r
-        if refit_at is not None and done < refit_at <= done + m:
+        if any(done < at <= done + m for at in refits):
             run = refit(run, params, refit_factor, batched)
             grow = refit_factor  # an overflow after it grows by as little (1.5x would undo it)
         done += m

@@ -26,9 +26,11 @@ OVERRIDES = {"stiffness_scale": ("run", "stiffness_scale"), "revolutions": ("run
 CHUNK_SECONDS = 0.005
 #: what a resume file holds (a file of another layout is ignored, as one of another scene)
 RESUME_FORMAT = 4
-#: the settled bed's lists are cut to size (engine.refit) only when at least this many steps
-#: follow: the step then runs ~1.3x faster, but the refit compiles the step again (~10-15 s
-#: on a CPU, as long as ~50 000 steps of the paper's bowl take), which a short run never earns
+#: the lists are cut to size (engine.refit) when the bed has settled, and again when the
+#: averaging window starts (a stirred bed has far fewer touching pairs than a bed at rest, and
+#: the contact law runs on slots sized for them), each only when at least this many steps
+#: follow: the step then runs faster, but a refit compiles the step again (~10-15 s on a CPU,
+#: as long as ~50 000 steps of the paper's bowl take), which a short run never earns
 REFIT_MIN_STEPS = 100_000
 
 
@@ -191,15 +193,19 @@ def run_scene(cfg, *, progress=None, resume_file: Path | None = None, stop_after
         progress(p._replace(steps_done=p.steps_done + start["done"] * record_every,
                             steps_total=n_records * record_every))
 
-    # the settled bed's lists cut to size once: the settling grew them with room to spare
+    # the lists cut to size when the bed has settled (the settling grew them with room to
+    # spare) and when the window starts (the stirred bed touches less than the bed at rest)
     settled = math.ceil(timing["settle_time"] / (dt * record_every))
-    refit = settled > done and (n_records - settled) * record_every >= REFIT_MIN_STEPS
+    stirred = math.ceil((timing["settle_time"] + timing["window_start"] * 2 * math.pi / omega)
+                        / (dt * record_every))
+    refit = tuple(at - done for at in sorted({settled, stirred})
+                  if at > done and (n_records - at) * record_every >= REFIT_MIN_STEPS)
     if done < n_records:
         run, _ = engine.simulate(run, run_params, n_records - done, record_every,
                                  chunk_records=chunk, on_chunk=on_chunk, particles=particles,
                                  batched=batched,
                                  progress=None if progress is None else report,
-                                 refit_at=settled - done if refit else None)
+                                 refit_at=refit or None)
     axis = 1 if batched else 0
     recs = engine.Recorded(*(np.concatenate([getattr(p, f) for p in parts], axis=axis)
                              for f in engine.Recorded._fields))
