@@ -69,11 +69,11 @@ def pair_variants():
         return (b.position[k], b.velocity[k], b.spin[k], b.damp_velocity[k], b.damp_spin[k],
                 b.radius[k], b.mass[k])
 
-    def with_barriers(b, tab, i, j, spring, model):
+    def with_barriers(b, tab, i, j, spring, model, capacity=0):  # every listed pair
         geo = geometry(b, tab, i, j, (ends(b, i), ends(b, j)))
         return finish(i, j, spring, model, geo, barrier)
 
-    def packed(b, tab, i, j, spring, model):
+    def packed(b, tab, i, j, spring, model, capacity=0):  # every listed pair
         table = jnp.concatenate([b.position, b.velocity, b.spin, b.damp_velocity, b.damp_spin,
                                  b.radius[:, None], b.mass[:, None]], 1)
 
@@ -83,7 +83,7 @@ def pair_variants():
         geo = geometry(b, tab, i, j, (split(table[i]), split(table[j])))
         return finish(i, j, spring, model, geo, lambda t: t)
 
-    def none(b, tab, i, j, spring, model):
+    def none(b, tab, i, j, spring, model, capacity=0):  # every listed pair
         return forces.PairForces([], spring, jnp.zeros(i.shape))
 
     return {"optimization barriers between the pair geometry, the law and the rows":
