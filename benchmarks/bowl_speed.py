@@ -188,6 +188,10 @@ def whole(args, log, save_state=True):
            "drag_particle_steps_per_s": _rate(n * (res["steps"] - s_steps), wall - s_wall),
            "F_n_mean_N": summary["F_n_mean_N"], "F_n_sem_N": summary["F_n_sem_N"],
            "window_s": summary["window_s"], "in_bowl": summary["in_bowl"],
+           # each enlargement or refit compiles the step again (~15 s on a CPU core)
+           "list_enlargements": res["list_enlargements"], "list_builds": res["list_builds"],
+           "capacities_at_end": {k: getattr(res["run"].spec.lists, k) for k in (
+               "cell_capacity", "pair_capacity", "facet_capacity", "contact_capacity")},
            "revolutions": args.revolutions, "stiffness_scale": args.stiffness_scale}
     log(f"whole scene: {res['steps']} steps in {wall:.0f} s = {out['particle_steps_per_s']:.3g} "
         f"particle-steps/s; F_n = {out['F_n_mean_N']:.3f} +/- {out['F_n_sem_N']:.3f} N")
