@@ -111,6 +111,16 @@ def dragged_bed():
     return x, v, r, cfg, params, wall_material, dt, t
 
 
+def results_header(title: str, script: str, prov: dict) -> list:
+    """The first lines of a results table of the dragged bed's timings: the title, the
+    command, the machine and its load (these timings alternate in one process)."""
+    return [f"# {title} (written by benchmarks/{script}; do not edit)", "",
+            f"`{prov['command']}`, {prov['utc']}, {prov['machine']['cpu']}, "
+            f"{prov['machine']['cpu_count']} CPUs, jax {prov['versions']['jax']}; 1-minute "
+            f"load average {prov['load_average_1min']:.1f} (a shared machine: the ratios are "
+            "from alternating timings in one process)", ""]
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=400)
@@ -184,11 +194,7 @@ def main(argv=None):
            "pair_force_variants": others, "provenance": prov}
     out = HERE / "results" / f"capacity_{prov['machine']['jax_backend']}"
     out.with_suffix(".json").write_text(json.dumps(doc, indent=2) + "\n")
-    lines = ["# Step cost against list capacity (written by benchmarks/capacity.py; do not edit)",
-             "", f"`{prov['command']}`, {prov['utc']}, {prov['machine']['cpu']}, "
-             f"{prov['machine']['cpu_count']} CPUs, jax {prov['versions']['jax']}; 1-minute "
-             f"load average {prov['load_average_1min']:.1f} (a shared machine: the ratios are "
-             "from alternating timings in one process)", "",
+    lines = results_header("Step cost against list capacity", "capacity.py", prov) + [
              f"The paper's bowl ({len(r)} spheres, dragged bed, {doc['state']}), "
              f"{args.steps} steps per timing, median of {args.repeats}:", "",
              "| capacity / pairs held | pair slots | pairs | wall-list slots | us/step | "

@@ -37,7 +37,7 @@ def main(argv=None):
 
     import jax
     import numpy as np
-    from capacity import STATE, dragged_bed
+    from capacity import STATE, dragged_bed, results_header
 
     from diffdem import compilation, engine
     from diffdem.integrate import Model
@@ -90,11 +90,7 @@ def main(argv=None):
            "provenance": prov}
     out = HERE / "results" / f"skin_{prov['machine']['jax_backend']}"
     out.with_suffix(".json").write_text(json.dumps(doc, indent=2) + "\n")
-    lines = ["# Step cost against the Verlet skin (written by benchmarks/skin.py; do not edit)",
-             "", f"`{prov['command']}`, {prov['utc']}, {prov['machine']['cpu']}, "
-             f"{prov['machine']['cpu_count']} CPUs, jax {prov['versions']['jax']}; 1-minute "
-             f"load average {prov['load_average_1min']:.1f} (a shared machine: the ratios are "
-             "from alternating timings in one process)", "",
+    lines = results_header("Step cost against the Verlet skin", "skin.py", prov) + [
              f"The paper's bowl ({len(r)} spheres, dragged bed, {doc['state']}), lists at 1.15x "
              f"their pairs, {steps} steps per timing, median of {args.repeats}:", "",
              "| skin / r_max | pair slots | pairs | wall-list slots | list builds | us/step | "
