@@ -5,8 +5,11 @@
 Writes benchmarks/results/drop_speed.json (and drop_speed_accuracy.png): times of one
 3-impact drop (forward) and of its gradient w.r.t. (e_n, E, r), their ratio measured in the
 same run; the error of peak force / restitution / second impact time against a 20000-step
-reference for several steps_per_contact (speed vs accuracy); and the float32 error, measured
-in a subprocess with DIFFDEM_PRECISION=float32. Absolute times are of this machine only.
+reference for several steps_per_contact (speed vs accuracy); the float32 error, measured
+in a subprocess with DIFFDEM_PRECISION=float32; and the same timings in a subprocess with
+DIFFDEM_XLA_DEFAULTS=1 (XLA's own line for compiling a loop into one kernel, which leaves the
+contact loops' derivatives in the thunk runtime: diffdem.compilation). Absolute times are of
+this machine only.
 """
 
 from __future__ import annotations
@@ -59,18 +62,25 @@ def features_and_timings(steps: int, repeats: int) -> dict:
             "features": [float(v) for v in fwd(x0)]}
 
 
-def child_float32() -> None:
-    """Run in a subprocess with DIFFDEM_PRECISION=float32: print features as JSON."""
-    print(json.dumps(features_and_timings(1000, 3)))
+def in_child(env: dict, repeats: int) -> dict:
+    """features_and_timings(1000, repeats) in a new process with ``env`` added."""
+    from diffdem.compilation import SMALL_LOOP_FLAG
+
+    env = dict(os.environ, **env)
+    if env.get("DIFFDEM_XLA_DEFAULTS") == "1":  # the flag diffdem added to this process's own
+        env["XLA_FLAGS"] = env.get("XLA_FLAGS", "").replace(SMALL_LOOP_FLAG, "").strip()
+    out = subprocess.run([sys.executable, __file__, "--child", str(repeats)],
+                         env=env, capture_output=True, text=True, check=True)
+    return json.loads(out.stdout.strip().splitlines()[-1])
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=20)
-    ap.add_argument("--child-float32", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--child", type=int, help=argparse.SUPPRESS)
     args = ap.parse_args()
-    if args.child_float32:
-        child_float32()
+    if args.child is not None:
+        print(json.dumps(features_and_timings(1000, args.child)))
         return
 
     import diffdem  # noqa: F401  (float64)
@@ -90,13 +100,14 @@ def main() -> None:
               f"max rel err {max(row['relative_error'].values()):.2e}")
     default = next(r for r in sweep if r["steps_per_contact"] == 1000)
 
-    env = dict(os.environ, DIFFDEM_PRECISION="float32")
-    out = subprocess.run([sys.executable, __file__, "--child-float32"], env=env,
-                         capture_output=True, text=True, check=True)
-    f32 = json.loads(out.stdout.strip().splitlines()[-1])
+    f32 = in_child({"DIFFDEM_PRECISION": "float32"}, 3)
     f64 = default["features"]
     f32_err = {n: abs(a / b - 1) for n, a, b in zip(names, f32["features"], f64, strict=True)}
     print(f"float32 vs float64 (1000 steps): {f32_err}")
+    xla = in_child({"DIFFDEM_XLA_DEFAULTS": "1"}, args.repeats)
+    xla = {k: v for k, v in xla.items() if k.endswith(("_s", "_over_forward"))}
+    print(f"XLA's default loop compilation (1000 steps): reverse x"
+          f"{xla['gradient_over_forward']:.1f}, forward-mode x{xla['forward_mode_over_forward']:.1f}")
 
     result = {
         "provenance": provenance(),
@@ -113,6 +124,9 @@ def main() -> None:
         "feature_names": names,
         "speed_vs_accuracy": sweep,
         "float32": {"forward_s": f32["forward_s"], "relative_error_vs_float64": f32_err},
+        "xla_default_small_loops": {
+            "what": "the default case in a process with DIFFDEM_XLA_DEFAULTS=1 (XLA's 1 KiB line "
+                    "for compiling a while loop into one kernel)", **xla},
     }
     RESULTS.mkdir(exist_ok=True)
     (RESULTS / "drop_speed.json").write_text(json.dumps(result, indent=2) + "\n")

@@ -28,3 +28,50 @@ def test_compile_clock_counts_a_compile_and_not_a_cached_call():
     assert compiled > 0.0
     f(x).block_until_ready()  # the same shapes: no new program
     assert clock() == compiled
+
+
+def test_small_loop_option_is_added_once_and_never_over_the_users_own():
+    env = {"XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
+    assert compilation.configure_small_loops(env)
+    assert env["XLA_FLAGS"].startswith("--xla_force_host_platform_device_count=2 ")
+    assert env["XLA_FLAGS"].endswith(compilation.SMALL_LOOP_FLAG)
+    assert not compilation.configure_small_loops(env)  # already there: not added twice
+    own = {"XLA_FLAGS": "--xla_backend_extra_options=xla_cpu_disable_loop_unrolling"}
+    assert not compilation.configure_small_loops(own)
+    assert own["XLA_FLAGS"] == "--xla_backend_extra_options=xla_cpu_disable_loop_unrolling"
+    off = {"DIFFDEM_XLA_DEFAULTS": "1"}
+    assert not compilation.configure_small_loops(off) and "XLA_FLAGS" not in off
+
+
+def _entry(text: str) -> str:
+    return text[text.index("\nENTRY"):].split("\n}\n")[0]
+
+
+def test_the_drop_jacobians_contact_loops_run_as_single_kernels():
+    """The cost of the drop's derivatives: each contact loop one kernel, not a fusion per op.
+
+    With XLA's default line (1 KiB per iteration) the Jacobian's loops stay in the thunk
+    runtime and the entry computation holds a ``while``; with diffdem's option each is hoisted
+    into a call compiled as one kernel (benchmarks/drop_speed.py measures what that saves)."""
+    import os
+
+    from diffdem.scenes.drop import DropParams, DropSetup, simulate_drop
+
+    if jax.default_backend() != "cpu" or os.environ.get("DIFFDEM_XLA_DEFAULTS") == "1":
+        return
+    setup = DropSetup(impacts=2, steps_per_contact=200)
+
+    def peaks(e):
+        return simulate_drop(DropParams().replace(restitution=e[0], youngs_modulus=e[1]),
+                             setup).peak_force
+
+    for f in (jax.jacfwd(peaks), jax.jacrev(peaks)):
+        entry = _entry(jax.jit(f).lower(jnp.array([0.68, 77e9])).compile().as_text())
+        assert " while(" not in entry and 'xla_cpu_small_call="true"' in entry
+
+
+def test_the_docs_name_the_flag_diffdem_adds():
+    from pathlib import Path
+
+    docs = (Path(__file__).resolve().parents[1] / "docs" / "cli.md").read_text()
+    assert compilation.SMALL_LOOP_FLAG in docs

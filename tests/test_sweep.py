@@ -40,7 +40,10 @@ def test_sweep_over_two_devices_gives_the_numbers_of_one():
     assert r["devices"] == 2
     one, both = np.array(r["one"]), np.array(r["all"])
     assert one.shape == (7, 2)
-    np.testing.assert_array_equal(one, both)
+    # each device runs the program compiled for its shard's size, which XLA may vectorise
+    # differently: the same numbers to a few units in the last place (a padding or sharding
+    # error would be of order one)
+    np.testing.assert_allclose(one, both, rtol=1e-14, atol=0)
     assert np.all(np.diff(one[:, 1]) > 0)  # a livelier ball hits harder the second time
 
 

@@ -21,6 +21,10 @@ if PRECISION not in ("float64", "float32"):
     raise _InputError(_message)
 _jax.config.update("jax_enable_x64", PRECISION == "float64")
 
+from diffdem.compilation import configure_small_loops as _configure_small_loops  # noqa: E402
+
+_configure_small_loops()  # before any backend starts: XLA reads XLA_FLAGS once
+
 from diffdem.errors import InputError, SimulationError  # noqa: E402
 from diffdem.materials import CERAMIC, STEEL, Material  # noqa: E402
 

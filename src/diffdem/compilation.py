@@ -9,6 +9,16 @@ scene's fit they are faster. So the option is set per jitted function, not globa
 and this jaxlib accepts them (an older one that does not compiles without them; on a GPU none
 are added).
 
+XLA:CPU compiles a while loop whose iteration touches fewer than 1 KiB of buffers into one
+kernel; a larger one runs each of its fusions through the thunk runtime, one dispatch per
+fusion per step. The drop scene's contact loops (scalar state, per-step records of 1000
+samples) sit just above that line, and their derivatives (primal and tangents) far above it,
+which made the drop's Jacobians cost tens of forward runs (benchmarks/results/drop_speed.json
+records the ratios with and without). :func:`configure_small_loops`, called when diffdem is
+imported, raises the line to :data:`SMALL_LOOP_BYTES` through ``XLA_FLAGS`` (XLA reads it when
+the backend starts; the option cannot be set per function). The engine's step loops contain
+scatters, which XLA never compiles that way, so they are unchanged.
+
 ``DIFFDEM_XLA_DEFAULTS=1`` in the environment turns the options off (to measure their effect).
 
 A run that grows a list compiles its step again (~20 s for the bowl on one CPU core):
@@ -22,6 +32,24 @@ import functools
 import os
 
 import jax
+
+#: a while loop whose iteration touches fewer bytes than this is compiled into one kernel
+SMALL_LOOP_BYTES = 16 << 20
+#: the flag :func:`configure_small_loops` adds to ``XLA_FLAGS``
+SMALL_LOOP_FLAG = ("--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold="
+                   f"{SMALL_LOOP_BYTES}")
+
+
+def configure_small_loops(environ=os.environ) -> bool:
+    """Add :data:`SMALL_LOOP_FLAG` to ``XLA_FLAGS`` in ``environ``; True if added. Left alone where the user already passes
+    backend extra options (XLA takes one such flag) or ``DIFFDEM_XLA_DEFAULTS=1``. Takes
+    effect only if no JAX backend has started yet (diffdem calls it on import)."""
+    flags = environ.get("XLA_FLAGS", "")
+    if environ.get("DIFFDEM_XLA_DEFAULTS") == "1" or "xla_backend_extra_options" in flags:
+        return False
+    environ["XLA_FLAGS"] = f"{flags} {SMALL_LOOP_FLAG}".strip()
+    return True
+
 
 #: XLA debug options for the particle engine on CPU: no YNNPACK fusions
 ENGINE_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": ""}

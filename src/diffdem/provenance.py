@@ -42,4 +42,5 @@ def provenance(argv: list[str] | None = None) -> dict:
         "versions": {"python": platform.python_version(), "jax": jax.__version__,
                      "numpy": np.__version__},
         "x64": bool(jax.config.jax_enable_x64),
+        "xla_flags": os.environ.get("XLA_FLAGS", ""),
     }
