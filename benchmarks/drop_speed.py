@@ -107,7 +107,8 @@ def main() -> None:
     xla = in_child({"DIFFDEM_XLA_DEFAULTS": "1"}, args.repeats)
     xla = {k: v for k, v in xla.items() if k.endswith(("_s", "_over_forward"))}
     print(f"XLA's default loop compilation (1000 steps): reverse x"
-          f"{xla['gradient_over_forward']:.1f}, forward-mode x{xla['forward_mode_over_forward']:.1f}")
+          f"{xla['gradient_over_forward']:.1f}, "
+          f"forward-mode x{xla['forward_mode_over_forward']:.1f}")
 
     result = {
         "provenance": provenance(),

@@ -41,9 +41,11 @@ SMALL_LOOP_FLAG = ("--xla_backend_extra_options=xla_cpu_small_while_loop_byte_th
 
 
 def configure_small_loops(environ=os.environ) -> bool:
-    """Add :data:`SMALL_LOOP_FLAG` to ``XLA_FLAGS`` in ``environ``; True if added. Left alone where the user already passes
-    backend extra options (XLA takes one such flag) or ``DIFFDEM_XLA_DEFAULTS=1``. Takes
-    effect only if no JAX backend has started yet (diffdem calls it on import)."""
+    """Add :data:`SMALL_LOOP_FLAG` to ``XLA_FLAGS`` in ``environ``; True if added.
+
+    Left alone where the user already passes backend extra options (XLA takes one such flag)
+    or ``DIFFDEM_XLA_DEFAULTS=1``. Takes effect only if no JAX backend has started yet
+    (diffdem calls it on import)."""
     flags = environ.get("XLA_FLAGS", "")
     if environ.get("DIFFDEM_XLA_DEFAULTS") == "1" or "xla_backend_extra_options" in flags:
         return False
