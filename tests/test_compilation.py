@@ -55,10 +55,12 @@ def test_the_drop_jacobians_contact_loops_run_as_single_kernels():
     into a call compiled as one kernel (benchmarks/drop_speed.py measures what that saves)."""
     import os
 
+    import pytest
+
     from diffdem.scenes.drop import DropParams, DropSetup, simulate_drop
 
     if jax.default_backend() != "cpu" or os.environ.get("DIFFDEM_XLA_DEFAULTS") == "1":
-        return
+        pytest.skip("the option applies to XLA:CPU only, and DIFFDEM_XLA_DEFAULTS=1 drops it")
     setup = DropSetup(impacts=2, steps_per_contact=200)
 
     def peaks(e):

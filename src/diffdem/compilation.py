@@ -11,13 +11,14 @@ are added).
 
 XLA:CPU compiles a while loop whose iteration touches fewer than 1 KiB of buffers into one
 kernel; a larger one runs each of its fusions through the thunk runtime, one dispatch per
-fusion per step. The drop scene's contact loops (scalar state, per-step records of 1000
-samples) sit just above that line, and their derivatives (primal and tangents) far above it,
-which made the drop's Jacobians cost tens of forward runs (benchmarks/results/drop_speed.json
-records the ratios with and without). :func:`configure_small_loops`, called when diffdem is
-imported, raises the line to :data:`SMALL_LOOP_BYTES` through ``XLA_FLAGS`` (XLA reads it when
-the backend starts; the option cannot be set per function). The engine's step loops contain
-scatters, which XLA never compiles that way, so they are unchanged.
+fusion per step. The drop scene's forward contact loops (scalar state, per-step records of 1000
+samples) fit under that line; their derivatives (primal and tangents, and the records of both)
+do not, which made the drop's Jacobians cost tens of forward runs
+(benchmarks/results/drop_speed.json records the ratios with and without).
+:func:`configure_small_loops`, called when diffdem is imported, raises the line to
+:data:`SMALL_LOOP_BYTES` through ``XLA_FLAGS`` (XLA reads it when the backend starts; the
+option cannot be set per function). The engine's step loops contain scatters, which XLA never
+compiles that way, so they are unchanged.
 
 ``DIFFDEM_XLA_DEFAULTS=1`` in the environment turns the options off (to measure their effect).
 
