@@ -64,13 +64,9 @@ def features_and_timings(steps: int, repeats: int) -> dict:
 
 def in_child(env: dict, repeats: int) -> dict:
     """features_and_timings(1000, repeats) in a new process with ``env`` added."""
-    from diffdem.compilation import SMALL_LOOP_FLAG
-
-    env = dict(os.environ, **env)
-    if env.get("DIFFDEM_XLA_DEFAULTS") == "1":  # the flag diffdem added to this process's own
-        env["XLA_FLAGS"] = env.get("XLA_FLAGS", "").replace(SMALL_LOOP_FLAG, "").strip()
     out = subprocess.run([sys.executable, __file__, "--child", str(repeats)],
-                         env=env, capture_output=True, text=True, check=True)
+                         env=dict(os.environ, **env), capture_output=True, text=True,
+                         check=True)
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 

@@ -41,6 +41,10 @@ def test_small_loop_option_is_added_once_and_never_over_the_users_own():
     assert own["XLA_FLAGS"] == "--xla_backend_extra_options=xla_cpu_disable_loop_unrolling"
     off = {"DIFFDEM_XLA_DEFAULTS": "1"}
     assert not compilation.configure_small_loops(off) and "XLA_FLAGS" not in off
+    # a child of a diffdem process inherits the flag; asked for XLA's defaults, it drops it
+    child = {"DIFFDEM_XLA_DEFAULTS": "1", "XLA_FLAGS": env["XLA_FLAGS"]}
+    assert not compilation.configure_small_loops(child)
+    assert child["XLA_FLAGS"] == "--xla_force_host_platform_device_count=2"
 
 
 def _entry(text: str) -> str:

@@ -44,11 +44,16 @@ SMALL_LOOP_FLAG = ("--xla_backend_extra_options=xla_cpu_small_while_loop_byte_th
 def configure_small_loops(environ=os.environ) -> bool:
     """Add :data:`SMALL_LOOP_FLAG` to ``XLA_FLAGS`` in ``environ``; True if added.
 
-    Left alone where the user already passes backend extra options (XLA takes one such flag)
-    or ``DIFFDEM_XLA_DEFAULTS=1``. Takes effect only if no JAX backend has started yet
-    (diffdem calls it on import)."""
+    Left alone where the user already passes backend extra options (XLA takes one such flag).
+    Under ``DIFFDEM_XLA_DEFAULTS=1`` not added, and taken out where a parent diffdem process
+    left it in the environment it handed down (so a child asked for XLA's defaults gets
+    them). Takes effect only if no JAX backend has started yet (diffdem calls it on import)."""
     flags = environ.get("XLA_FLAGS", "")
-    if environ.get("DIFFDEM_XLA_DEFAULTS") == "1" or "xla_backend_extra_options" in flags:
+    if environ.get("DIFFDEM_XLA_DEFAULTS") == "1":
+        if SMALL_LOOP_FLAG in flags:
+            environ["XLA_FLAGS"] = " ".join(flags.replace(SMALL_LOOP_FLAG, "").split())
+        return False
+    if "xla_backend_extra_options" in flags:
         return False
     environ["XLA_FLAGS"] = f"{flags} {SMALL_LOOP_FLAG}".strip()
     return True
