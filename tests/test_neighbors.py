@@ -219,3 +219,65 @@ def test_bad_inputs_raise_one_clear_input_error():
         nb.allocate(x, params.radius, skin=-1.0)
     with pytest.raises(InputError, match="cells"):
         nb.allocate(x, params.radius, domain=((-1e3, -1e3, -1e3), (1e3, 1e3, 1e3)))
+
+
+def _hex_layer(lo, hi, spacing, z):
+    """Sphere centres of a close-packed layer at height ``z`` covering the square [lo, hi]^2."""
+    rows = []
+    for k, y in enumerate(np.arange(lo, hi, spacing * np.sqrt(3) / 2)):
+        xs = np.arange(lo + (spacing / 2 if k % 2 else 0.0), hi, spacing)
+        rows.append(np.stack([xs, np.full_like(xs, y), np.full_like(xs, z)], axis=1))
+    return np.concatenate(rows)
+
+
+def test_monolayer_bounds_a_close_packed_layer_on_a_wall_and_matches_its_area():
+    """The room allocate gives an analytic wall: a close-packed layer over the surface the
+    centres lie on. A real hexagonal layer resting on a plane, and one lifted by the skin, fit
+    in it; the bound is the closed form for a plane and for the inside of a cylinder."""
+    r, skin = 1e-3, 3e-4
+    grid = nb.Grid((0.0, 0.0, -0.004), 2 * r + skin, (13, 13, 8))  # a 0.0299 m square floor
+    side = 13 * (2 * r + skin)
+    per_sphere = np.sqrt(3) / 2 * (4 * r**2 - skin**2)
+    bound = nb.monolayer(Plane.make(), grid, r, skin)
+    assert bound == pytest.approx(side**2 / per_sphere, rel=0.02)
+    for spacing in (2 * r, np.sqrt(4 * r**2 - skin**2)):  # touching; as close as the skin allows
+        layer = _hex_layer(r, side - r, spacing, r + 0.5 * skin)  # spheres within the square
+        assert len(layer) <= bound
+    # the inside of a bowl wall: centres on a cylinder of radius R - r - skin/2
+    R = 0.012
+    wall = Cylinder.make(R, center=(side / 2, side / 2, 0.0), lower=-0.004, upper=0.0104,
+                         inside=True)
+    expected = 2 * np.pi * (R - r - skin / 2) * 0.0144 / per_sphere
+    assert nb.monolayer(wall, grid, r, skin) == pytest.approx(expected, rel=0.05)
+    # a skin of a diameter or more lets spheres stack within it: no layer bounds the list
+    assert nb.monolayer(Plane.make(), grid, r, 2 * r) > 10**9
+
+
+def test_a_layer_landing_on_a_floor_fits_the_list_allocated_before_it_landed():
+    """A close-packed layer held above a floor, out of the skin: allocate gives the floor's
+    list room for a layer over all of it (capped at the sphere count), not 1.5 x the spheres
+    within the skin now (none), so the same layer at rest on the floor fits the list."""
+    r, skin = 1e-3, 3e-4
+    layer = _hex_layer(0.0, 0.02, 2 * r, r + 3 * skin)
+    radius = np.full(len(layer), r)
+    walls = (Plane.make(),)
+    spec, nbrs = nb.allocate(layer, radius, walls, skin=skin)
+    assert int(nbrs.max_facets[0]) == 0
+    bound = nb.monolayer(walls[0], spec.grid, r, skin)
+    assert spec.facet_capacity[0] == min(len(layer), bound + 8)
+    landed = layer - [0.0, 0.0, 3 * skin]
+    out = nb._jit_build(spec, jnp.asarray(landed), jnp.asarray(radius), walls)
+    assert int(out.max_facets[0]) == len(layer) and not nb.did_overflow(out)
+
+
+def test_a_compacting_bed_whose_pair_list_grows_runs_the_law_on_every_listed_pair():
+    """While a packing settles (compacting), an enlarged pair list turns the touching-pair
+    slots off (the law on every listed pair) rather than growing them by their own count;
+    otherwise, and when only the slots overflow, they grow by the factor."""
+    spec = nb.NeighborSpec(1e-4, nb.Grid((0.0, 0.0, 0.0), 1.0, (1, 1, 1)), 4, 1000, (None,),
+                           (50,), 300)
+    seen = nb.Neighbors(None, None, (None,), None, (None,), True, 1, 3, 1200, (40,), 350)
+    assert nb.grow(spec, seen, 1.5, compacting=True).contact_capacity == 0
+    assert nb.grow(spec, seen, 1.5).contact_capacity == 541  # 1.5 x 350 + 16
+    slots_only = replace(seen, max_pairs=600)
+    assert nb.grow(spec, slots_only, 1.5, compacting=True).contact_capacity == 541

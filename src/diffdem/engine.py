@@ -235,14 +235,15 @@ def refit(run: Run, params: Params, factor: float = 1.15, batched: bool = False)
 
 def advance(run: Run, params: Params, n_records: int, record_every: int = 1, *,
             batched: bool = False, particles: bool = True, grow_factor: float = 1.5,
-            max_redo: int = 8, max_pair_capacity: int | None = None
-            ) -> tuple[Run, Recorded, int]:
+            max_redo: int = 8, max_pair_capacity: int | None = None,
+            compacting: bool = False) -> tuple[Run, Recorded, int]:
     """The rollout on the host, trusted: jitted (with ``batched``, vmapped over the leading axis
     of ``run`` and ``params``), and while the lists of any member overflowed, redone from
     ``run`` with capacities grown to ``grow_factor`` times the largest counts any member saw (at
     most ``max_redo`` times, then SimulationError; more than ``max_pair_capacity`` pairs:
-    InputError). Start lists that themselves overflowed are rebuilt first. Returns the Run after
-    the steps (its spec grown if needed), the records (device arrays) and the number of redos."""
+    InputError). Start lists that themselves overflowed are rebuilt first. ``compacting``: see
+    :func:`diffdem.neighbors.grow`. Returns the Run after the steps (its spec grown if
+    needed), the records (device arrays) and the number of redos."""
     redone = 0
     if overflowed(run):  # the start lists are themselves incomplete: rebuild them
         lists = nb.grow(run.spec.lists, nb.worst(run.nbrs), grow_factor, max_pair_capacity)
@@ -255,7 +256,8 @@ def advance(run: Run, params: Params, n_records: int, record_every: int = 1, *,
         if enlarged == max_redo:
             raise SimulationError(f"neighbour lists still overflow after {max_redo} "
                                   "enlargements")
-        lists = nb.grow(run.spec.lists, nb.worst(out.nbrs), grow_factor, max_pair_capacity)
+        lists = nb.grow(run.spec.lists, nb.worst(out.nbrs), grow_factor, max_pair_capacity,
+                        compacting)
         run = _resized(run, out.nbrs, lists, batched)
         redone += 1
         enlarged += 1
@@ -351,7 +353,7 @@ def simulate(run: Run, params: Params, n_records: int, record_every: int = 1,
              chunk_records: int | None = None, progress=None, on_chunk=None,
              grow_factor: float = 1.5, max_redo: int = 8, max_pair_capacity: int | None = None,
              particles: bool = True, batched: bool = False, refit_at=None,
-             refit_factor: float = 1.15) -> tuple[Run, Recorded]:
+             refit_factor: float = 1.15, settling: int = 0) -> tuple[Run, Recorded]:
     """Run ``n_records * record_every`` steps in chunks of ``chunk_records`` records, each an
     :func:`advance` (overflow: grown and redone, see there).
 
@@ -363,7 +365,9 @@ def simulate(run: Run, params: Params, n_records: int, record_every: int = 1,
     :func:`refit` (e.g. at the end of a settling phase, whose growth left them padded, and once
     a stirred bed has fewer touching pairs than it had at rest), before ``on_chunk`` sees the
     run; from then on an overflow grows them by ``refit_factor``, not ``grow_factor`` (on the
-    bowl, one overflow in the drag had put back the room of the settling).
+    bowl, one overflow in the drag had put back the room of the settling). ``settling``: the
+    first this many records are a packing settling under gravity, whose lists are grown as
+    ``compacting`` (:func:`diffdem.neighbors.grow`).
     """
     chunk_records = n_records if chunk_records is None else max(1, min(chunk_records, n_records))
     out, done, t0, redone, k = [], 0, _time.perf_counter(), 0, 0
@@ -373,7 +377,8 @@ def simulate(run: Run, params: Params, n_records: int, record_every: int = 1,
         m = min(chunk_records, n_records - done)
         run, rec, r = advance(run, params, m, record_every, batched=batched, particles=particles,
                               grow_factor=grow, max_redo=max_redo,
-                              max_pair_capacity=max_pair_capacity)
+                              max_pair_capacity=max_pair_capacity,
+                              compacting=done < settling)
         rec = jax.tree_util.tree_map(np.asarray, rec)
         out.append(rec)
         redone += r

@@ -486,7 +486,42 @@ def allocate(position, radius, walls=(), t: float = 0.0, skin: float | None = No
     else:
         raise InputError("could not size the neighbour lists (overflow after 8 attempts)")
     spec = _with_room(_sized(spec, nbrs, capacity_factor), nbrs)
+    # an analytic wall's list gets room for a layer over all of it: a loose packing settling
+    # onto a wall fills its list in steps, each an overflow, a redone chunk and a compilation
+    layers = tuple(cap if g is not None or cap == 0
+                   else max(cap, min(len(x), monolayer(w, grid, float(r.min()), skin, t) + 8))
+                   for w, g, cap in zip(walls, mesh_grids, spec.facet_capacity, strict=True))
+    spec = replace(spec, facet_capacity=layers)
     return spec, _cut_to(spec, nbrs)
+
+
+#: at most this many points sample the cell grid's box for :func:`monolayer`
+AREA_SAMPLES = 1_000_000
+
+
+def monolayer(wall, grid: Grid, radius: float, skin: float, t: float = 0.0) -> int:
+    """At most how many spheres of ``radius`` (the smallest, for a mixture) lie within ``skin``
+    of an analytic ``wall`` inside the box of ``grid`` (host side; for a moving wall at time
+    ``t``): a close-packed layer over the surface their centres lie on. Two spheres whose gaps
+    to the wall differ by less than the skin are at least sqrt(4 r^2 - skin^2) apart across it,
+    so the layer holds at most its area / (sqrt(3)/2 (4 r^2 - skin^2)). The area is that of the
+    surface at r + skin/2 from the wall, measured by counting sample points of the box within
+    half a sample spacing of it. A skin of 2 r or more lets spheres stack within it: then there
+    is no such bound and the answer is a number no list needs (2**31 - 1)."""
+    if not skin < 2.0 * radius:
+        return _BIG
+    lo = np.asarray(grid.lo, dtype=float)
+    size = np.asarray(grid.shape, dtype=float) * grid.cell
+    h = max(grid.cell / 4.0, float(np.prod(size) / AREA_SAMPLES) ** (1.0 / 3.0))
+    n = np.maximum(np.ceil(size / h).astype(int), 1)
+    step = size / n
+    axes = [lo[k] + (np.arange(n[k]) + 0.5) * step[k] for k in range(3)]
+    points = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+    delta = np.asarray(wall.contact(jnp.asarray(points),
+                                    jnp.full(len(points), radius + 0.5 * skin), t).delta)
+    width = float(np.cbrt(np.prod(step)))
+    area = np.count_nonzero(np.abs(delta) <= 0.5 * width) * float(np.prod(step)) / width
+    return int(math.ceil(area / (0.5 * math.sqrt(3.0) * (4.0 * radius ** 2 - skin ** 2))))
 
 
 def _with_room(spec: NeighborSpec, nbrs: Neighbors) -> NeighborSpec:
@@ -551,9 +586,16 @@ def shrink(spec: NeighborSpec, nbrs: Neighbors, factor: float) -> NeighborSpec:
 
 
 def grow(spec: NeighborSpec, nbrs: Neighbors, factor: float = 1.5,
-         max_pair_capacity: int | None = None) -> NeighborSpec:
+         max_pair_capacity: int | None = None, compacting: bool = False) -> NeighborSpec:
     """Capacities for a redo after an overflow: at least ``factor`` times the largest counts
-    seen (and never smaller than now). Raises InputError if ``max_pair_capacity`` is exceeded."""
+    seen (and never smaller than now). Raises InputError if ``max_pair_capacity`` is exceeded.
+
+    ``compacting``: the packing is still settling, so listed and touching pairs grow together;
+    an enlarged pair list then runs the contact law on every listed pair (contact capacity 0)
+    instead of growing the touching-pair slots by their own count, which the settling bowl
+    overflowed again a few chunks later (each time a redone chunk and a compilation). In its
+    settled bed 0.54 of the listed pairs touched, where gathering them saves little (see
+    CONTACT_WORTH); :func:`shrink` (a refit) gathers them again where that pays."""
     grown = _sized(spec, nbrs, factor)
     new = replace(spec,
                   cell_capacity=max(spec.cell_capacity, grown.cell_capacity,
@@ -568,6 +610,8 @@ def grow(spec: NeighborSpec, nbrs: Neighbors, factor: float = 1.5,
         # the pair count was truncated by the cell overflow: do not trust it, leave room
         new = replace(new, pair_capacity=max(new.pair_capacity,
                                              int(spec.pair_capacity * factor)))
+    if compacting and new.pair_capacity > spec.pair_capacity:
+        new = replace(new, contact_capacity=0)
     if max_pair_capacity is not None and new.pair_capacity > max_pair_capacity:
         raise InputError(f"the pair list needs {new.pair_capacity} entries, more than "
                          f"max_pair_capacity = {max_pair_capacity}")

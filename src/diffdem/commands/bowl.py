@@ -205,7 +205,7 @@ def run_scene(cfg, *, progress=None, resume_file: Path | None = None, stop_after
                                  chunk_records=chunk, on_chunk=on_chunk, particles=particles,
                                  batched=batched,
                                  progress=None if progress is None else report,
-                                 refit_at=refit or None)
+                                 refit_at=refit or None, settling=settled - done)
     axis = 1 if batched else 0
     recs = engine.Recorded(*(np.concatenate([getattr(p, f) for p in parts], axis=axis)
                              for f in engine.Recorded._fields))
