@@ -400,8 +400,8 @@ def matched_onsets(res, d: FitData, offset, centres, half):
         slope = (pulse(s + eps) - pulse(s - eps)) / (2.0 * eps)
         return s, d.sigma / jnp.sqrt(jnp.maximum(jnp.sum(slope**2), 1e-300))
 
-    out = [one(k) for k in range(d.times.shape[0])]
-    return jnp.stack([o[0] for o in out]), jnp.stack([o[1] for o in out])
+    # one program for all impacts (vmapped over the impact index), not one copy per impact
+    return jax.vmap(one)(jnp.arange(d.times.shape[0]))
 
 
 def fit_core(d: FitData, opts: FitOptions) -> FitOutput:
