@@ -250,7 +250,8 @@ def test_coverage_small():
 
 @pytest.mark.slow  # ~70 s: a second vmapped fit compiled (the module batch covers vmap)
 def test_cli_several_configs_are_fitted_together(tmp_path, capsys):
-    """Two CONFIGs in one call: one vmapped fit, each its own report and folder."""
+    """Two CONFIGs in one call: one compiled fit (vmapped on an accelerator, one after another
+    on a CPU), each its own report and folder."""
     (tmp_path / "a").mkdir()
     a = _write_case(tmp_path / "a", name="a.toml")
     rec, _ = _record(10, restitution=0.55, sample_rate=250e3, noise=0.2, offset=-0.2)
@@ -265,5 +266,6 @@ def test_cli_several_configs_are_fitted_together(tmp_path, capsys):
     assert doc["converged"] and [f["config"] for f in doc["fits"]] == [str(a), str(b)]
     assert abs(doc["fits"][0]["e_n"] - 0.75) < 0.01 and abs(doc["fits"][1]["e_n"] - 0.55) < 0.01
     assert doc["timing"]["records"] == 2 and doc["timing"]["speedup"] > 0
+    assert doc["timing"]["batched"] == (jax.default_backend() != "cpu")
     assert sorted(p.name for p in out.iterdir()) == ["01_a", "02_b"]
     assert (out / "02_b" / "fit.json").exists()

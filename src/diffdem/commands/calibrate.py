@@ -124,7 +124,7 @@ def drop_experiments(spec: dict) -> tuple[list, list]:
         plans.append(plan(cfg))
         names.append(name if name not in names else f"{name}{len(names) + 1}")
     enable_persistent_cache()
-    outs, _ = run_plans(plans, batch=True)
+    outs, _ = run_plans(plans)
     reports = [summary(p, o) for p, o in zip(plans, outs, strict=True)]
     exps = [rename(drop_experiment(p, o, f"drop_{n}"), {"e_n": DROP_RESTITUTION})
             for p, o, n in zip(plans, outs, names, strict=True)]

@@ -22,8 +22,9 @@ EXIT_NOT_CONVERGED = 4
 def add_arguments(p):
     p.add_argument("configs", nargs="*", metavar="CONFIG.toml",
                    help="experiment TOMLs (every key, [fit] too: docs/drop.md); several are "
-                        "fitted together (one vmapped, jitted fit). None: the packaged sample "
-                        "record")
+                        "fitted with one compiled program (one vmapped call on a GPU, one "
+                        "after another on a CPU, where that is faster). None: the packaged "
+                        "sample record")
     p.add_argument("--data", metavar="FILE",
                    help="record to fit (CSV, .csv.gz or HDF5; overrides data.file; one CONFIG)")
     p.add_argument("--no-tension", action="store_true",
@@ -35,8 +36,8 @@ def add_arguments(p):
                         "when several)")
     p.add_argument("--json", action="store_true", help="print one JSON object to stdout")
     p.add_argument("--compare-sequential", action="store_true",
-                   help="with several CONFIGs, also fit them one after another and report the "
-                        "batch speed-up")
+                   help="with several CONFIGs, time them one after another and as one "
+                        "vmapped batch and report the batch speed-up")
 
 
 def _atomic_write(path: Path, write) -> None:
@@ -129,7 +130,7 @@ def _print_report(r: dict) -> None:
 def run(args) -> int:
     from dataclasses import replace
 
-    from diffdem.calibrate.drop.plan import SAMPLE_CONFIG, plan, run_plans, summary
+    from diffdem.calibrate.drop.plan import SAMPLE_CONFIG, batch_pays, plan, run_plans, summary
     from diffdem.compilation import enable_persistent_cache
     from diffdem.config import load_drop_config
 
@@ -148,10 +149,11 @@ def run(args) -> int:
         raise InputError(f"--out {out_dir}: exists and is not a folder")
 
     enable_persistent_cache()
-    outs, wall = run_plans(plans, batch=True)
-    timing = {"fit_wall_s": wall, "records": len(plans)}
+    outs, wall = run_plans(plans)
+    timing = {"fit_wall_s": wall, "records": len(plans), "batched": batch_pays()}
     if args.compare_sequential and len(plans) > 1:
-        run_plans(plans, batch=False)  # compile outside the timing
+        for batch in (False, True):  # compile both outside the timing
+            run_plans(plans, batch=batch)
         _, wall_seq = run_plans(plans, batch=False)
         _, wall = run_plans(plans, batch=True)
         timing.update(fit_wall_s=wall, sequential_wall_s=wall_seq, speedup=wall_seq / wall)
@@ -181,10 +183,12 @@ def run(args) -> int:
         for r in reports:
             _print_report(r)
         if len(reports) > 1:
-            line = f"{len(reports)} records fitted together (vmap) in {timing['fit_wall_s']:.2f} s"
+            how = "as one vmapped batch" if timing["batched"] else "one after another"
+            line = f"{len(reports)} records fitted {how} in {timing['fit_wall_s']:.2f} s"
             if "speedup" in timing:
-                line += (f"; one after another {timing['sequential_wall_s']:.2f} s: speed-up "
-                         f"{timing['speedup']:.1f}x")
+                line = (f"{len(reports)} records fitted as one vmapped batch in "
+                        f"{timing['fit_wall_s']:.2f} s, one after another in "
+                        f"{timing['sequential_wall_s']:.2f} s: speed-up {timing['speedup']:.2f}x")
             print(line)
         if out_dir is not None:
             print(f"outputs written to {out_dir}")

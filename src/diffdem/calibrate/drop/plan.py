@@ -215,12 +215,22 @@ def plan_record(cfg: DropConfig, record: Record, setup: DropSetup, start: float,
                 slope_start=slope)
 
 
-def run_plans(plans: list[Plan], batch: bool = True) -> tuple[list[FitOutput], float]:
+def batch_pays() -> bool:
+    """Whether several fits should run as one vmapped call: on an accelerator. On a CPU the
+    fits one after another were faster (benchmarks/fit_speed.py, 64 records on 2 AMD EPYC
+    cores: 34 s against 54 s for the batch, whose program also compiled 3.5x longer)."""
+    return jax.default_backend() != "cpu"
+
+
+def run_plans(plans: list[Plan], batch: bool | None = None) -> tuple[list[FitOutput], float]:
     """Fit all plans; returns the outputs (in order) and the wall time of the fits (s).
 
     With ``batch``, plans with equal options are fitted together by one vmapped, jitted call
-    (windows padded to a common length); otherwise one jitted call per plan.
+    (windows padded to a common length); otherwise one jitted call per plan (the same program
+    for plans with equal options). None: :func:`batch_pays`.
     """
+    if batch is None:
+        batch = batch_pays()
     outs: list[FitOutput | None] = [None] * len(plans)
     t0 = _time.perf_counter()
     groups: dict[tuple, list[int]] = {}
