@@ -254,14 +254,16 @@ def test_monolayer_bounds_a_close_packed_layer_on_a_wall_and_matches_its_area():
 
 
 def test_a_layer_landing_on_a_floor_fits_the_list_allocated_before_it_landed():
-    """A close-packed layer held above a floor, out of the skin: allocate gives the floor's
-    list room for a layer over all of it (capped at the sphere count), not 1.5 x the spheres
-    within the skin now (none), so the same layer at rest on the floor fits the list."""
+    """A close-packed layer held above a floor, out of the skin: allocated for settling, the
+    floor's list gets room for a layer over all of it (capped at the sphere count), not 1.5 x
+    the spheres within the skin now (none), so the same layer at rest on the floor fits it."""
     r, skin = 1e-3, 3e-4
     layer = _hex_layer(0.0, 0.02, 2 * r, r + 3 * skin)
     radius = np.full(len(layer), r)
     walls = (Plane.make(),)
-    spec, nbrs = nb.allocate(layer, radius, walls, skin=skin)
+    plain, _ = nb.allocate(layer, radius, walls, skin=skin)
+    assert plain.facet_capacity == (8,)  # 1.5 x none + 8: what a run that does not settle gets
+    spec, nbrs = nb.allocate(layer, radius, walls, skin=skin, settling=True)
     assert int(nbrs.max_facets[0]) == 0
     bound = nb.monolayer(walls[0], spec.grid, r, skin)
     assert spec.facet_capacity[0] == min(len(layer), bound + 8)

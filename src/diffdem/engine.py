@@ -315,10 +315,10 @@ def check_initial(run: Run, params: Params, tolerance: float = OVERLAP_TOLERANCE
 def setup(position, params: Params, particle_material, wall_material, model: Model,
           velocity=None, spin=None, skin: float | None = None, capacity_factor: float = 1.5,
           domain=None, overlap_tolerance: float = OVERLAP_TOLERANCE,
-          list_walls: bool = True, time: float = 0.0) -> Run:
+          list_walls: bool = True, time: float = 0.0, settling: bool = False) -> Run:
     """The host sizing pass: allocate the lists (every capacity fixed in the Run's spec), build
-    the initial state and check it (InputError on bad input). ``list_walls``: see
-    :func:`diffdem.neighbors.allocate`; ``time``: the time of the start state (moving walls
+    the initial state and check it (InputError on bad input). ``list_walls``, ``settling``:
+    see :func:`diffdem.neighbors.allocate`; ``time``: the time of the start state (moving walls
     stand where they are then)."""
     x = np.asarray(position, dtype=float)
     if x.ndim != 2 or x.shape[1] != 3:
@@ -326,7 +326,7 @@ def setup(position, params: Params, particle_material, wall_material, model: Mod
     if len(params.walls) != len(np.atleast_1d(wall_material)) and len(params.walls):
         raise InputError(f"{len(params.walls)} walls but {len(wall_material)} wall materials")
     lists, nbrs = nb.allocate(x, params.radius, params.walls, time, skin, capacity_factor,
-                              domain, list_walls)
+                              domain, list_walls, settling)
     state = initial_state(x, velocity, spin, n_pairs=lists.pair_capacity,
                           n_walls=len(params.walls))
     state = replace(state, time=jnp.asarray(float(time), dtype=state.time.dtype))

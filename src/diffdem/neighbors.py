@@ -422,15 +422,20 @@ def _mesh_grid(wall, cell: float, margin: float) -> MeshGrid:
 
 
 def allocate(position, radius, walls=(), t: float = 0.0, skin: float | None = None,
-             capacity_factor: float = 1.5, domain=None,
-             list_walls: bool = True) -> tuple[NeighborSpec, Neighbors]:
+             capacity_factor: float = 1.5, domain=None, list_walls: bool = True,
+             settling: bool = False) -> tuple[NeighborSpec, Neighbors]:
     """Measure the packing and fix the capacities (host side; not jittable).
 
     ``skin`` (m) defaults to 0.3 r_max; ``domain`` = (lo, hi) corners of the cell grid, default
     the particles' bounding box grown by one cell (particles leaving it stay correct, slower).
     Capacities are ``capacity_factor`` times the counts measured now (plus a little slack).
     ``list_walls=False`` evaluates analytic walls against every sphere instead of listing the
-    spheres within the skin (the same forces; meshes are always listed).
+    spheres within the skin (the same forces; meshes are always listed). ``settling``: the
+    packing will settle onto the walls, so each analytic wall's list gets room for a layer
+    over all of it (:func:`monolayer`, at most every sphere) rather than 1.5x the spheres
+    within its skin now: a settling bed fills its wall lists in steps, and each overflow
+    costs a redone chunk and a compilation (the paper's bowl: the wall's list outgrew its
+    room five times). Every slot costs a step work, so a settle is followed by a refit.
     """
     x = np.asarray(position, dtype=float)
     r = np.asarray(radius, dtype=float)
@@ -486,12 +491,11 @@ def allocate(position, radius, walls=(), t: float = 0.0, skin: float | None = No
     else:
         raise InputError("could not size the neighbour lists (overflow after 8 attempts)")
     spec = _with_room(_sized(spec, nbrs, capacity_factor), nbrs)
-    # an analytic wall's list gets room for a layer over all of it: a loose packing settling
-    # onto a wall fills its list in steps, each an overflow, a redone chunk and a compilation
-    layers = tuple(cap if g is not None or cap == 0
-                   else max(cap, min(len(x), monolayer(w, grid, float(r.min()), skin, t) + 8))
-                   for w, g, cap in zip(walls, mesh_grids, spec.facet_capacity, strict=True))
-    spec = replace(spec, facet_capacity=layers)
+    if settling:
+        spec = replace(spec, facet_capacity=tuple(
+            cap if g is not None or cap == 0
+            else max(cap, min(len(x), monolayer(w, grid, float(r.min()), skin, t) + 8))
+            for w, g, cap in zip(walls, mesh_grids, spec.facet_capacity, strict=True)))
     return spec, _cut_to(spec, nbrs)
 
 
@@ -517,11 +521,21 @@ def monolayer(wall, grid: Grid, radius: float, skin: float, t: float = 0.0) -> i
     step = size / n
     axes = [lo[k] + (np.arange(n[k]) + 0.5) * step[k] for k in range(3)]
     points = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
-    delta = np.asarray(wall.contact(jnp.asarray(points),
-                                    jnp.full(len(points), radius + 0.5 * skin), t).delta)
     width = float(np.cbrt(np.prod(step)))
-    area = np.count_nonzero(np.abs(delta) <= 0.5 * width) * float(np.prod(step)) / width
+    near = int(_near_surface(wall, jnp.asarray(points), radius + 0.5 * skin, 0.5 * width, t))
+    area = near * float(np.prod(step)) / width
     return int(math.ceil(area / (0.5 * math.sqrt(3.0) * (4.0 * radius ** 2 - skin ** 2))))
+
+
+def _count_near(wall, points, radius, half_width, t):
+    """How many ``points`` lie within ``half_width`` of the surface where a sphere of
+    ``radius`` centred there would just touch ``wall``."""
+    delta = wall.contact(points, jnp.full(points.shape[0], radius), t).delta
+    return jnp.count_nonzero(jnp.abs(delta) <= half_width)
+
+
+# one program per wall type and box (op by op, the rod's contact took 2.4 s to dispatch)
+_near_surface = compilation.jit(_count_near)
 
 
 def _with_room(spec: NeighborSpec, nbrs: Neighbors) -> NeighborSpec:

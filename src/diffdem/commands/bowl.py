@@ -134,7 +134,7 @@ def run_scene(cfg, *, progress=None, resume_file: Path | None = None, stop_after
     chunk = max(1, round(CHUNK_SECONDS / (dt * record_every)))
     model = Model(dt=dt, tension=cfg["contact"]["tension"])
     run = engine.setup(x, params, np.zeros(len(x), int), list(wall_material), model,
-                       domain=bowl.domain(cfg, r))
+                       domain=bowl.domain(cfg, r), settling=True)
     run_params = params
     if batched:
         run = engine.broadcast(run, replicas)
