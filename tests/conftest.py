@@ -7,7 +7,9 @@ Python floats or NumPy arrays only, and the guard below makes a JAX array passed
 a test failure on every version, instead of a failure on some versions only.
 """
 
+import atexit
 import os
+import shutil
 import tempfile
 
 os.environ.setdefault("DIFFDEM_PRECISION", "float64")
@@ -18,6 +20,7 @@ os.environ.setdefault("DIFFDEM_PRECISION", "float64")
 # (and, should anything still enable it, with a cache of its own)
 os.environ["DIFFDEM_COMPILE_CACHE"] = "0"
 os.environ["XDG_CACHE_HOME"] = tempfile.mkdtemp(prefix="diffdem-test-cache-")
+atexit.register(shutil.rmtree, os.environ["XDG_CACHE_HOME"], ignore_errors=True)  # each worker's
 
 import jax  # noqa: E402
 import numpy.testing  # noqa: E402
