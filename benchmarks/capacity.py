@@ -8,7 +8,9 @@ bowl`` does so at the end of ``run.settle_time``). This measures the step on a d
 final state of a paper's-scene run, calibration/bowl_sensitivity/runs/mu_cs_0.18.h5, spins
 zero) with lists sized at several factors of the pairs they hold, the variants timed in turn
 in one process (the machine is shared: ratios, not absolute times), and beside them other
-ways of evaluating the pair forces that were tried (:func:`pair_variants`). Writes
+ways of evaluating the pair forces that were tried (:func:`pair_variants`), and the room a
+settle runs on (:func:`room_variants`: wall lists with a layer's room, more touching-pair
+slots, the law on every listed pair) at the refit lists' counts. Writes
 benchmarks/results/capacity_<platform>.{json,md}.
 
     python benchmarks/capacity.py [--steps 400] [--factors 1.5 1.15 1.05] [--repeats 5]
@@ -24,6 +26,8 @@ import sys
 import time
 from dataclasses import replace
 from pathlib import Path
+
+import numpy as np
 
 HERE = Path(__file__).resolve().parent
 STATE = HERE.parent / "calibration" / "bowl_sensitivity" / "runs" / "mu_cs_0.18.h5"
@@ -89,6 +93,32 @@ def pair_variants():
     return {"optimization barriers between the pair geometry, the law and the rows":
             with_barriers, "one gather of a packed (N, 17) table per pair end": packed,
             "no pair forces (what the rest of the step costs)": none}
+
+
+def room_variants(sim, params):
+    """The refit lists of ``sim`` with the room a settle runs on: its wall lists at a layer's
+    room (``engine.setup(settling=True)``, as `diffdem bowl` allocates), its touching-pair
+    slots at 0.55 of the pair slots (what a settled bed's ~0.54 touching would need), and the
+    law on every listed pair (contact capacity 0: what a settle runs once its pair list grew)."""
+    from diffdem import neighbors as nb
+
+    lists = sim.spec.lists
+    rmin = float(np.min(np.asarray(params.radius)))
+    layer = tuple(cap if cap == 0 or w.mesh is not None else
+                  max(cap, min(len(params.radius),
+                               nb.monolayer(w, lists.grid, rmin, lists.skin,
+                                            float(sim.state.time)) + 8))
+                  for w, cap in zip(params.walls, lists.facet_capacity, strict=True))
+    specs = {"wall lists with a layer's room (a settle's)": replace(lists, facet_capacity=layer),
+             "touching-pair slots 0.55x the pair slots":
+                 replace(lists, contact_capacity=int(0.55 * lists.pair_capacity)),
+             "the law on every listed pair (a settle's once its pair list grew)":
+                 replace(lists, contact_capacity=0)}
+    out = {}
+    for name, spec in specs.items():
+        nbrs, state = nb.resize(spec, sim.nbrs, sim.state)
+        out[name] = replace(sim, spec=replace(sim.spec, lists=spec), nbrs=nbrs, state=state)
+    return out
 
 
 def dragged_bed():
@@ -165,10 +195,18 @@ def main(argv=None):
         finally:
             integrate.pair_forces = shipped
         tried[name] = (run, sim_refit)
+    rooms = {}
+    for name, sim in room_variants(sim_refit, params).items():
+        run = jax.jit(lambda s, n, sim=sim: engine.rollout(
+            replace(sim, state=s, nbrs=n), params, records, args.steps // records, False,
+            False)[0], compiler_options=compilation.engine_options() or None)
+        if engine.overflowed(jax.block_until_ready(run(sim.state, sim.nbrs))):
+            sys.exit(f"{name}: the lists overflowed within {args.steps} steps")
+        rooms[name] = (run, sim)
     times = {f: [] for f in variants}
-    times.update({name: [] for name in tried})
+    times.update({name: [] for name in {**tried, **rooms}})
     for _ in range(args.repeats):
-        for f, (run, sim) in {**variants, **tried}.items():
+        for f, (run, sim) in {**variants, **tried, **rooms}.items():
             t0 = time.perf_counter()
             jax.block_until_ready(run(sim.state, sim.nbrs).state.position)
             times[f].append(time.perf_counter() - t0)
@@ -187,11 +225,17 @@ def main(argv=None):
     others = [{"variant": name, "capacity_factor": refit,
                "us_per_step": 1e6 * float(np.median(times[name])) / args.steps,
                "speed_vs_shipped": ref / float(np.median(times[name]))} for name in tried]
+    room = [{"variant": name, "capacity_factor": refit,
+             "wall_capacity": list(sim.spec.lists.facet_capacity),
+             "contact_capacity": sim.spec.lists.contact_capacity,
+             "us_per_step": 1e6 * float(np.median(times[name])) / args.steps,
+             "speed_vs_shipped": ref / float(np.median(times[name]))}
+            for name, (_, sim) in rooms.items()]
     prov = provenance(argv if argv is not None else sys.argv)
     prov["load_average_1min"] = os.getloadavg()[0]
     doc = {"state": str(STATE.relative_to(HERE.parent)), "particles": len(r), "dt_s": dt,
            "steps": args.steps, "repeats": args.repeats, "rows": rows,
-           "pair_force_variants": others, "provenance": prov}
+           "pair_force_variants": others, "room_variants": room, "provenance": prov}
     out = HERE / "results" / f"capacity_{prov['machine']['jax_backend']}"
     out.with_suffix(".json").write_text(json.dumps(doc, indent=2) + "\n")
     lines = results_header("Step cost against list capacity", "capacity.py", prov) + [
@@ -208,6 +252,16 @@ def main(argv=None):
               "| variant | us/step | speed vs shipped |", "|---|---|---|"]
     for o in others:
         lines.append(f"| {o['variant']} | {o['us_per_step']:.0f} | "
+                     f"{o['speed_vs_shipped']:.2f} |")
+    ref_lists = sim_refit.spec.lists
+    lines += ["", f"The room a settle runs on, from the lists at {refit:g}x (wall-list slots "
+              f"{', '.join(map(str, ref_lists.facet_capacity))}, {ref_lists.contact_capacity} "
+              "touching-pair slots; 0: the law on every listed pair):", "",
+              "| lists | wall-list slots | touching-pair slots | us/step | speed vs shipped |",
+              "|---|---|---|---|---|"]
+    for o in room:
+        lines.append(f"| {o['variant']} | {', '.join(map(str, o['wall_capacity']))} | "
+                     f"{o['contact_capacity']} | {o['us_per_step']:.0f} | "
                      f"{o['speed_vs_shipped']:.2f} |")
     out.with_suffix(".md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
