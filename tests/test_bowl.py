@@ -80,6 +80,19 @@ def test_workpiece_frame_follows_the_rod():
     np.testing.assert_allclose(fz, [0.5, 0.5, 0.0])
 
 
+def test_a_run_resumed_after_a_refit_grows_its_lists_as_the_uninterrupted_run():
+    from diffdem.commands.bowl import REFIT_FACTOR, REFIT_MIN_STEPS, refit_plan
+
+    n = 3 * REFIT_MIN_STEPS  # records of one step each: refits at 1e5 and 2e5 are both due
+    points = (REFIT_MIN_STEPS, 2 * REFIT_MIN_STEPS)
+    assert refit_plan(points, 0, n, 1) == ((REFIT_MIN_STEPS, 2 * REFIT_MIN_STEPS), 1.5)
+    assert refit_plan(points, REFIT_MIN_STEPS + 7, n, 1) == ((REFIT_MIN_STEPS - 7,),
+                                                            REFIT_FACTOR)
+    assert refit_plan(points, n - 1, n, 1) == ((), REFIT_FACTOR)
+    # too few steps after a point: no refit there, so no refit's growth after it either
+    assert refit_plan((n - 10,), n - 5, n, 1) == ((), 1.5)
+
+
 def test_a_killed_run_resumes_to_the_uninterrupted_result(small, tmp_path):
     cfg, res, _ = small
     resume = tmp_path / "run.h5.resume"

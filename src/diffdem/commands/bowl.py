@@ -32,6 +32,8 @@ RESUME_FORMAT = 4
 #: follow: the step then runs faster, but a refit compiles the step again (~10-15 s on a CPU,
 #: as long as ~50 000 steps of the paper's bowl take), which a short run never earns
 REFIT_MIN_STEPS = 100_000
+#: a refit cuts the lists to this many times what they hold, and they grow by as much after it
+REFIT_FACTOR = 1.15
 
 
 def add_arguments(p):
@@ -198,14 +200,14 @@ def run_scene(cfg, *, progress=None, resume_file: Path | None = None, stop_after
     settled = math.ceil(timing["settle_time"] / (dt * record_every))
     stirred = math.ceil((timing["settle_time"] + timing["window_start"] * 2 * math.pi / omega)
                         / (dt * record_every))
-    refit = tuple(at - done for at in sorted({settled, stirred})
-                  if at > done and (n_records - at) * record_every >= REFIT_MIN_STEPS)
+    refit, grow = refit_plan((settled, stirred), done, n_records, record_every)
     if done < n_records:
         run, _ = engine.simulate(run, run_params, n_records - done, record_every,
                                  chunk_records=chunk, on_chunk=on_chunk, particles=particles,
                                  batched=batched,
                                  progress=None if progress is None else report,
-                                 refit_at=refit or None, settling=settled - done)
+                                 refit_at=refit or None, settling=settled - done,
+                                 grow_factor=grow, refit_factor=REFIT_FACTOR)
     axis = 1 if batched else 0
     recs = engine.Recorded(*(np.concatenate([getattr(p, f) for p in parts], axis=axis)
                              for f in engine.Recorded._fields))
@@ -219,6 +221,16 @@ def run_scene(cfg, *, progress=None, resume_file: Path | None = None, stop_after
             "wall_material": wall_material, "rod_wall": rod_wall, "list_enlargements": enlarged,
             "list_builds": int(np.max(run.nbrs.builds)), "max_overlap": worst,
             "overlap_ulps": start["ulps"]}
+
+
+def refit_plan(points, done: int, n_records: int, record_every: int) -> tuple[tuple, float]:
+    """(the refits still to come, in records from ``done``; the factor an overflow grows the
+    lists by now): a refit at each of ``points`` (records) that at least REFIT_MIN_STEPS
+    follow; a run resumed after one grows its lists by REFIT_FACTOR, as the uninterrupted run
+    does from then on (engine.simulate), not by 1.5."""
+    due = [at for at in sorted(set(points)) if (n_records - at) * record_every >= REFIT_MIN_STEPS]
+    return (tuple(at - done for at in due if at > done),
+            REFIT_FACTOR if any(at <= done for at in due) else 1.5)
 
 
 def _capacities(spec) -> tuple:
