@@ -435,7 +435,7 @@ def allocate(position, radius, walls=(), t: float = 0.0, skin: float | None = No
     over all of it (:func:`monolayer`, at most every sphere) rather than 1.5x the spheres
     within its skin now: a settling bed fills its wall lists in steps, and each overflow
     costs a redone chunk and a compilation (the paper's bowl: the wall's list outgrew its
-    room five times). Every slot costs a step work, so a settle is followed by a refit.
+    room three times). Every slot costs a step work, so a settle is followed by a refit.
     """
     x = np.asarray(position, dtype=float)
     r = np.asarray(radius, dtype=float)
