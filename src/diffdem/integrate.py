@@ -283,9 +283,10 @@ def rollout(state: State, params: Params, layout: Layout, model: Model, n_record
     """Advance ``n_records * record_every`` steps, recording a Snapshot every ``record_every``.
 
     With ``checkpoint=True`` each segment of ``record_every`` steps is wrapped in
-    ``jax.checkpoint``: reverse mode then stores one state per record and recomputes the steps
-    inside a segment, so memory grows with ``n_records + record_every``, not with their product
-    (choose both ~ sqrt(total steps) for long differentiable runs).
+    ``jax.checkpoint``, and each step within it: reverse mode then stores one state per record,
+    recomputes the states inside a segment and each step's intermediates from its state, so
+    memory grows with ``n_records + record_every`` states, not with their product (choose both
+    ~ sqrt(total steps) for long differentiable runs).
     """
 
     def segment(s, _):
@@ -293,7 +294,8 @@ def rollout(state: State, params: Params, layout: Layout, model: Model, n_record
             c2, f = step(c, params, layout, model)
             return c2, f.wall_force
 
-        s, wf = jax.lax.scan(body, s, None, length=record_every)
+        s, wf = jax.lax.scan(jax.checkpoint(body) if checkpoint else body, s, None,
+                             length=record_every)
         snap = Snapshot(s.time, s.position, s.velocity, s.spin, wf[-1], jnp.mean(wf, axis=0))
         return s, snap
 
