@@ -122,11 +122,12 @@ def rollout(run: Run, params: Params, n_records: int, record_every: int = 1,
     segment is rematerialised in reverse mode, and within it each step (the backward pass of a
     segment keeps one state per step and recomputes each step's intermediates next to their
     use: a settling column's gradient over 32 x 32 steps ran in 0.87x the time with 0.29x the
-    temporary memory of reading them back from a stacked store). With ``particles=False`` the records keep the
-    walls' forces only (positions, velocities and spins are (0, 3) per record): a long run then
-    stores kilobytes, not gigabytes. Vmapped, give the vmap an ``axis_name`` and pass it here:
-    the batch then rebuilds its lists together, as one branch (see
-    :func:`diffdem.neighbors.update`; without it every step rebuilds every member's lists)."""
+    temporary memory of reading them back from a stacked store). With ``particles=False`` the
+    records keep the walls' forces only (positions, velocities and spins are (0, 3) per
+    record): a long run then stores kilobytes, not gigabytes. Vmapped, give the vmap an
+    ``axis_name`` and pass it here: the batch then rebuilds its lists together, as one branch
+    (see :func:`diffdem.neighbors.update`; without it every step rebuilds every member's
+    lists)."""
 
     def segment(carry, _):
         def body(c, _):
