@@ -122,3 +122,25 @@ def test_contact_steps_counts_sphere_pairs_head_on():
     ratio = (health.contact_steps(pair, params, 1.0)
              / health.contact_steps(one, one_params, 1.0))
     assert ratio == pytest.approx(2 ** -0.4, rel=1e-9)
+
+
+def test_the_check_runs_beside_facet_walls_and_still_sees_the_analytic_ones():
+    """A scene with triangle-mesh walls (bare and moved, as the facet bowl's rod is) is
+    checked: the meshes are skipped (their contacts live in the lists), the analytic floor's
+    overlap is still found. (The facet bowl's first check once raised on its rod.)"""
+    from diffdem.mesh import Mesh
+    from diffdem.walls import Moving, Translation
+
+    square = Mesh.from_triangles([[-1, -1, 0], [1, -1, 0], [1, 1, 0], [-1, 1, 0]],
+                                 [[0, 1, 2], [0, 2, 3]])
+    lid = Mesh.from_triangles([[-1, -1, 0.05], [1, -1, 0.05], [1, 1, 0.05], [-1, 1, 0.05]],
+                              [[0, 2, 1], [0, 3, 2]])
+    walls = (Plane.make(), Moving(square, Translation.make((0.0, 0.0, 0.0),
+                                                           offset=(0.0, 0.0, 0.04))), lid)
+    params = Params.of([R], (CERAMIC, STEEL), [[0.68, 0.68], [0.68, 0.68]],
+                       [[0.3, 0.3], [0.3, 0.3]], walls=walls)
+    run = engine.setup(np.array([[0.0, 0.0, R - 2e-5]]), params, [0], [1, 1, 1], Model(dt=1e-7),
+                       domain=((-0.02, -0.02, -0.01), (0.02, 0.02, 0.06)))
+    h = health.health(run, params)
+    assert h.finite and h.where == "wall 0, sphere 0"
+    np.testing.assert_allclose(h.max_overlap, 2e-5 / R, rtol=1e-9)
