@@ -8,8 +8,8 @@ the mean height at the end, differentiated with respect to (E, e, mu) by reverse
 * **stored**: ``rollout(..., n_records=S, record_every=1, checkpoint=False)``: reverse mode
   keeps what every step needs for its backward pass, O(S);
 * **checkpointed**: ``n_records = record_every = sqrt(S)`` with ``checkpoint=True``: one state
-  per record is kept and the steps inside a record are recomputed in the backward pass,
-  O(sqrt(S)).
+  per record is kept, the states inside a record are recomputed in the backward pass and
+  each step's intermediates from its state, O(sqrt(S)).
 
 The memory is XLA's own account of the compiled gradient program (``memory_analysis()``: the
 temporary buffers it allocates, the arguments and outputs apart), so no program has to run
