@@ -129,6 +129,11 @@ def compare(results: dict, speed: float, revolutions: float) -> list[dict]:
                        "differs by more than 5 %" if abs(d) - 2 * se > TOLERANCE else
                        "not resolved")
             row.update(relative_difference=d, relative_se=se, verdict=verdict)
+            if verdict == "not resolved" and abs(d) < TOLERANCE:
+                # the standard errors fall as 1/sqrt(window): the window (both runs) that
+                # would resolve "within 5 %" if the difference stayed what it is
+                row["window_factor"] = (2 * se / (TOLERANCE - abs(d))) ** 2
+        row["utc"] = c.get("provenance", {}).get("utc", "")
         rows.append(row)
     return rows
 
@@ -148,24 +153,31 @@ def write(results: dict, speed: float, revolutions: float) -> None:
           "Written by `python benchmarks/speed_accuracy_bowl.py` (each case's command, machine "
           "and versions in speed_accuracy_bowl.json). Mean F_n over 0.25 rev to the end at "
           f"{speed:g} m/s, {revolutions:g} revolutions; the reference is `{REFERENCE}` "
-          "(physical stiffness).", "",
+          "(physical stiffness). Each case ran in its own invocation (its date below) on a "
+          "machine that may have been shared: its wall time is that run's cost, not a ratio "
+          "measured in one run.", "",
           "| case | F_n [N] | SE [N] | dt [s] | steps | wall [s] | particle-steps/s | "
-          "vs reference | verdict |", "|---|---|---|---|---|---|---|---|---|"]
+          "vs reference | verdict | ran |", "|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         vs = ("-" if "relative_difference" not in r else
               f"{100 * r['relative_difference']:+.1f} % ± {100 * r['relative_se']:.1f} %")
+        verdict = r.get("verdict", "reference" if r["case"] == REFERENCE else
+                        "no reference run yet")
+        if "window_factor" in r:
+            k = r["window_factor"]
+            verdict += f" (needs ~{k:.{0 if k >= 10 else 1}f}x the window)"
         md.append(f"| {r['case']} | {r['F_n_mean_N']:.3f} | {r['F_n_sem_N']:.3f} | "
                   f"{r['dt_s']:.3g} | {r['steps']} | {r['wall_time_s']:.0f} | "
-                  f"{r['particle_steps_per_s']:.3g} | {vs} | "
-                  + r.get("verdict", "reference" if r["case"] == REFERENCE else
-                          "no reference run yet") + " |")
+                  f"{r['particle_steps_per_s']:.3g} | {vs} | {verdict} | "
+                  f"{r['utc'][:10]} |")
     missing = [n for n in CASES if n not in {r["case"] for r in rows}]
     md += ["", ("Cheapest case within 5 % of the reference, resolved (difference plus two "
                 f"combined standard errors below 5 %): `{cheapest}`." if cheapest else
                 "No case is resolved within 5 % of the reference yet"
                 + (" (the reference has not run)" if REFERENCE not in
                    {r["case"] for r in rows} else
-                   ": the errors are too large to tell; run more revolutions") + ".")]
+                   ": the errors are too large to tell; run more revolutions (the "
+                   "factor beside a case assumes its difference stays as it is)") + ".")]
     if missing:
         md += ["", "Not run yet: " + ", ".join(f"`{n}`" for n in missing) + "."]
     (RESULTS / "speed_accuracy_bowl.md").write_text("\n".join(md) + "\n")
