@@ -15,6 +15,15 @@ def test_engine_jit_compiles_without_ynnpack_fusions_on_cpu():
         assert "__ynn_fusion" not in text
 
 
+def test_the_drop_fit_compiles_with_its_own_options_and_not_the_engines():
+    from diffdem.calibrate.drop.fit import fit_many, fit_one
+
+    assert fit_one._options is fit_many._options is compilation.FIT_OPTIONS
+    f = compilation.jit(lambda x: jnp.sum(x * x, axis=1), compilation.FIT_OPTIONS)
+    x = jnp.ones((64, 3))
+    assert float(f(x)[0]) == 3.0  # compiles and runs with them (or without, where unknown)
+
+
 def test_an_option_this_xla_does_not_know_is_left_out():
     assert not compilation._accepted((("xla_cpu_no_such_option_exists", ""),))
 

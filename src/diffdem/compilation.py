@@ -7,7 +7,8 @@ variant "XLA default CPU fusions" of benchmarks/results/bowl_speed_cpu.md); for 
 scene's fit they are faster. So the option is set per jitted function, not globally:
 :func:`jit` is ``jax.jit`` with :data:`ENGINE_OPTIONS` added when the default backend is a CPU
 and this jaxlib accepts them (an older one that does not compiles without them; on a GPU none
-are added).
+are added). The drop fit's program takes :data:`FIT_OPTIONS` instead (it compiles faster
+with XLA's older loop emitters).
 
 XLA:CPU compiles a while loop whose iteration touches fewer than 1 KiB of buffers into one
 kernel; a larger one runs each of its fusions through the thunk runtime, one dispatch per
@@ -61,6 +62,14 @@ def configure_small_loops(environ=os.environ) -> bool:
 
 #: XLA debug options for the particle engine on CPU: no YNNPACK fusions
 ENGINE_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": ""}
+#: for the drop fit's program on CPU: XLA's older loop emitters instead of its fusion
+#: emitters. The fit compiles a Levenberg-Marquardt loop around the drop's contact loops and
+#: their Jacobians; with the older emitters it compiles faster and runs as fast (measured
+#: on one core: ``diffdem fit-restitution`` without a compile cache 29.1 / 24.9 s -> 19.6 /
+#: 17.7 s, the same e_n; benchmarks/fit_speed.py --records 4: first call 19.6 -> 15.9 s, one
+#: fit 0.40 -> 0.37 s, four in a batch 1.43 -> 1.57 s). The engine's forward step ran 1.4x
+#: slower with them, so it keeps its own.
+FIT_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
 
 
 @functools.cache
@@ -75,29 +84,33 @@ def _accepted(options: tuple) -> bool:
     return True
 
 
-def engine_options() -> dict:
-    """The options :func:`jit` adds here (empty where they do not apply)."""
-    key = tuple(sorted(ENGINE_OPTIONS.items()))
+def engine_options(options: dict | None = None) -> dict:
+    """The options :func:`jit` adds here (empty where they do not apply): ``options``, by
+    default :data:`ENGINE_OPTIONS`."""
+    key = tuple(sorted((ENGINE_OPTIONS if options is None else options).items()))
     return dict(key) if _accepted(key) else {}
 
 
-def jit(fun, **jit_kwargs):
-    """``jax.jit(fun, **jit_kwargs)`` with :func:`engine_options`, decided at the first use
-    (so importing diffdem does not initialise a JAX backend)."""
-    return _LazyJit(fun, jit_kwargs)
+def jit(fun, options: dict | None = None, **jit_kwargs):
+    """``jax.jit(fun, **jit_kwargs)`` with :func:`engine_options` (of ``options``, by default
+    the engine's), decided at the first use (so importing diffdem does not initialise a JAX
+    backend)."""
+    return _LazyJit(fun, jit_kwargs, options)
 
 
 class _LazyJit:
     """A jitted function made at its first use; ``lower`` and the cache size as jax.jit's."""
 
-    def __init__(self, fun, jit_kwargs):
+    def __init__(self, fun, jit_kwargs, options=None):
         functools.update_wrapper(self, fun)
         self._fun, self._kwargs, self._jitted = fun, jit_kwargs, None
+        self._options = options
 
     @property
     def jitted(self):
         if self._jitted is None:
-            self._jitted = jax.jit(self._fun, compiler_options=engine_options() or None,
+            self._jitted = jax.jit(self._fun,
+                                   compiler_options=engine_options(self._options) or None,
                                    **self._kwargs)
         return self._jitted
 

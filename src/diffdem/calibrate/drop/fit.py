@@ -42,6 +42,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from diffdem import compilation
 from diffdem.calibrate import lm
 from diffdem.calibrate.drop.preprocess import Prepared, pad_to
 from diffdem.calibrate.least_squares import (
@@ -516,8 +517,9 @@ def fit_core(d: FitData, opts: FitOptions) -> FitOutput:
                      pulse_onset, pulse_onset_sigma)
 
 
-fit_one = jax.jit(fit_core, static_argnums=1)
-fit_many = jax.jit(jax.vmap(fit_core, in_axes=(0, None)), static_argnums=1)
+fit_one = compilation.jit(fit_core, compilation.FIT_OPTIONS, static_argnums=1)
+fit_many = compilation.jit(jax.vmap(fit_core, in_axes=(0, None)), compilation.FIT_OPTIONS,
+                           static_argnums=1)
 
 
 def stack(datas: list[FitData]) -> FitData:
