@@ -81,7 +81,7 @@ class Health(NamedTuple):
 def _wall_overlaps(walls, position, radius, t):
     """Each analytic wall's overlap with every sphere (None for a mesh), as one compiled
     program: op by op, the walls' geometry cost seconds at a run's first check."""
-    return [None if getattr(w, "mesh", None) is not None else w.contact(position, radius, t).delta
+    return [None if w.mesh is not None else w.contact(position, radius, t).delta
             for w in walls]
 
 
