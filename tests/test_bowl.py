@@ -202,11 +202,11 @@ def test_facet_bowl_matches_the_analytic_bowl_within_the_statistics(small):
                                                                      out["F_n_sem_N"])
 
 
-def _stl_scene(tmp_path, r_min=3.2e-3):
+def _stl_scene(tmp_path):
     """The facet model's own bowl (floor and wall) and rod written as STL files in mm."""
     from diffdem.io.stl import write_stl
 
-    surf = bowl.surfaces(load_bowl_config(None), r_min, 0.0)
+    surf = bowl.surfaces(load_bowl_config(None), 0.0)
     write_stl(tmp_path / "bowl.stl", 1e3 * surf["bowl"])
     write_stl(tmp_path / "rod.stl", 1e3 * surf["rod"], binary=False)
     cfg = tmp_path / "stl.toml"
@@ -220,8 +220,8 @@ def test_stl_walls_are_the_surfaces_of_the_files(tmp_path):
     stl_scale = 0.001), the rod turning about the z axis from where the file puts it; the
     census and the grid follow the STL bowl's bounding cylinder."""
     cfg = load_bowl_config(_stl_scene(tmp_path))
-    walls, rod_wall = bowl.walls_of(cfg, 3.2e-3)
-    surf = bowl.surfaces(load_bowl_config(None), 3.2e-3, 0.0)
+    walls, rod_wall = bowl.walls_of(cfg)
+    surf = bowl.surfaces(load_bowl_config(None), 0.0)
     assert rod_wall == 1 and len(walls) == 2
 
     def key(c):
@@ -231,8 +231,8 @@ def test_stl_walls_are_the_surfaces_of_the_files(tmp_path):
         np.testing.assert_allclose(np.sort(key(a), axis=0), np.sort(key(b), axis=0), atol=1e-9)
 
     same(np.asarray(walls[0].triangle_corners), surf["bowl"])
-    later = bowl.surfaces(cfg, 3.2e-3, cfg["run"]["settle_time"] + 0.01)
-    same(later["rod"], bowl.surfaces(load_bowl_config(None), 3.2e-3,
+    later = bowl.surfaces(cfg, cfg["run"]["settle_time"] + 0.01)
+    same(later["rod"], bowl.surfaces(load_bowl_config(None),
                                      cfg["run"]["settle_time"] + 0.01)["rod"])
     R, floor, rim = bowl.extent(cfg)
     assert R == pytest.approx(0.05, rel=1e-6) and floor == 0.0 and rim == pytest.approx(0.1)

@@ -76,11 +76,18 @@ def _progress(stream):
     return show
 
 
-def _fingerprint(cfg, x, r) -> str:
+def _fingerprint(cfg, x, r, walls) -> str:
+    """What a resume file must match: the config, the packing, the version and the walls'
+    geometry itself (a tessellation that changed between versions of the same scene must not
+    continue a run started on the other)."""
+    import jax
+
     from diffdem import __version__
 
     blob = json.dumps(cfg.values, sort_keys=True, default=str).encode()
-    return hashlib.sha256(blob + x.tobytes() + r.tobytes() + __version__.encode()).hexdigest()
+    geometry = b"".join(np.asarray(a).tobytes() for a in jax.tree_util.tree_leaves(walls))
+    return hashlib.sha256(blob + x.tobytes() + r.tobytes() + geometry
+                          + __version__.encode()).hexdigest()
 
 
 def replica_velocities(cfg, n: int) -> np.ndarray:
@@ -143,7 +150,7 @@ def run_scene(cfg, *, progress=None, resume_file: Path | None = None, stop_after
         run = replace(run, state=replace(run.state, velocity=jax.numpy.asarray(
             replica_velocities(cfg, len(x)))))
         run_params = engine.broadcast(params, replicas)
-    fingerprint = _fingerprint(cfg, x, r)
+    fingerprint = _fingerprint(cfg, x, r, params.walls)
     done, parts, tunnelled = 0, [], [set() for _ in range(replicas)]
     enlarged = 0  # list enlargements (each redoes a chunk and compiles the step again)
     worst = 0.0  # largest overlap (fraction of a radius) any chunk's end showed
@@ -160,9 +167,8 @@ def run_scene(cfg, *, progress=None, resume_file: Path | None = None, stop_after
              "health": [health.health(m, params) for m in members],
              "caps": _capacities(run.spec.lists), "chunks": 0, "ulps": math.inf}
 
-    r_min = float(np.min(r))
     if vtk_dir is not None and done == 0:
-        write_vtk_frame(vtk_dir, 0, members[0], params, cfg, r_min)
+        write_vtk_frame(vtk_dir, 0, members[0], params, cfg)
 
     def on_chunk(now, rec):  # census, health, resume file, the interruption a test asks for
         nonlocal done, enlarged, worst
@@ -178,7 +184,7 @@ def run_scene(cfg, *, progress=None, resume_file: Path | None = None, stop_after
         parts.append(rec)
         done += rec.time.shape[-1]
         if vtk_dir is not None:
-            write_vtk_frame(vtk_dir, math.ceil(done / chunk), now_members[0], params, cfg, r_min)
+            write_vtk_frame(vtk_dir, math.ceil(done / chunk), now_members[0], params, cfg)
         caps = _capacities(now.spec.lists)
         enlarged += caps != start["caps"]
         start.update(caps=caps, chunks=start["chunks"] + 1)
@@ -388,7 +394,7 @@ def network(snap):
     return points, seg, force, wall
 
 
-def write_vtk_frame(directory: Path, index: int, run1, params, cfg, r_min: float):
+def write_vtk_frame(directory: Path, index: int, run1, params, cfg):
     """One frame of the VTK series (replica 0): particles_NNNN.vtu (radius, velocity, spin,
     contact force, contact number), network_NNNN.vtu (a line per contact: sphere to sphere,
     or sphere to its contact point on a wall; normal force and the wall, -1 for none),
@@ -406,7 +412,7 @@ def write_vtk_frame(directory: Path, index: int, run1, params, cfg, r_min: float
     points, seg, force, wall = network(snap)
     vtk.write_network(directory / f"network_{index:04d}.vtu", points, seg[:, 0], seg[:, 1],
                       {"normal_force_N": force, "wall": wall})
-    surf = bowl.surfaces(cfg, r_min, snap.time)
+    surf = bowl.surfaces(cfg, snap.time)
     vtk.write_surface(directory / f"rod_{index:04d}.vtu", surf["rod"])
     if not (directory / "bowl.vtu").is_file():
         vtk.write_surface(directory / "bowl.vtu", surf["bowl"])

@@ -125,8 +125,12 @@ BOWL_TABLES = {
                        "about the z axis at rod.speed / rod.axis_distance", default_text="none"),
         "stl_scale": Key(NUMBER, 1.0, "–", "factor from the STL files' units to metres "
                          "(0.001 for files in mm)", **_POS),
-        "segments": Key(INTEGER, 96, "–", "facets around a circle (model = \"facets\"); the "
-                        "flats lie inside it by at most R (1 - cos(π/segments))", lo=8),
+        "segments": Key(INTEGER, 96, "–", "facets around the bowl's circle (model = "
+                        "\"facets\"); the flats lie inside it by at most R (1 - cos(π/segments))",
+                        lo=8),
+        "rod_segments": Key(INTEGER, None, "–", "facets around the rod (model = \"facets\")",
+                            lo=8, default_text="as many as make the rod's flats as deep as "
+                            "the bowl's (at least 8)"),
     },
 }
 
@@ -316,12 +320,9 @@ def time_step(cfg: BowlConfig, r: np.ndarray) -> tuple[float, float]:
     return dt, steps
 
 
-def walls_of(cfg: BowlConfig, r_min: float):
+def walls_of(cfg: BowlConfig):
     """(walls, index of the rod): analytic floor, bowl wall and rod; or floor, bowl wall and
-    rod as facets, in rings about one sphere radius ``r_min`` high; or the bowl and the rod of
-    the STL files."""
-    from diffdem.mesh import cylinder_mesh, rectangle
-
+    rod as facets (:func:`facet_walls`); or the bowl and the rod of the STL files."""
     bowl, rod = cfg["bowl"], cfg["rod"]
     turn = Rotation.make(omega=rod["speed"] / rod["axis_distance"],
                          start_time=cfg["run"]["settle_time"])
@@ -330,31 +331,52 @@ def walls_of(cfg: BowlConfig, r_min: float):
         bowl_mesh, rod_mesh = stl_walls(cfg)
         return (bowl_mesh, Moving(rod_mesh, turn)), 1
     if cfg["walls"]["model"] == "facets":
-        n = cfg["walls"]["segments"]
-        rings = max(1, round(bowl["height"] / r_min))
-        rod_rings = max(1, round((rod["top"] - rod["bottom"]) / r_min))
-        # the floor as a square grid of sphere-sized cells (a fan from the centre would make
-        # triangles as long as the radius, each binned into a whole row of cells)
-        R = bowl["radius"]
-        cells = max(1, round(2 * R / r_min))
-        return (rectangle((-R, -R), (R, R), cells, cells),
-                cylinder_mesh(R, 0.0, bowl["height"], n, rings, inside=True),
-                Moving(cylinder_mesh(rod["radius"], rod["bottom"], rod["top"], n, rod_rings,
-                                     inside=False, cap_lower=True, center=centre), turn)), 2
+        return facet_walls(cfg, turn), 2
     return (Plane.make(),
             Cylinder.make(bowl["radius"], lower=0.0, upper=bowl["height"], inside=True),
             Moving(SolidCylinder.make(rod["radius"], rod["bottom"], rod["top"], center=centre),
                    turn)), 2
 
 
-def surfaces(cfg: BowlConfig, r_min: float, t: float) -> dict:
+def rod_segments(cfg: BowlConfig) -> int:
+    """Facets around the rod: ``walls.rod_segments``, or as many as make the rod's flats lie as
+    deep inside its circle as the bowl's flats inside the bowl's (equal sagitta,
+    R (1 - cos(pi / n)); at least 8)."""
+    walls = cfg["walls"]
+    if walls.get("rod_segments"):
+        return walls["rod_segments"]
+    depth = cfg["bowl"]["radius"] * (1.0 - math.cos(math.pi / walls["segments"]))
+    return max(8, math.ceil(math.pi / math.acos(1.0 - depth / cfg["rod"]["radius"])))
+
+
+def facet_walls(cfg: BowlConfig, turn):
+    """Floor, bowl wall and rod (side and bottom cap) as triangles, as few as the surfaces
+    need: the cost of a mesh wall grows with the (sphere, triangle) entries of its list, and a
+    sphere lists every triangle within its radius plus the skin. The floor is one square of two
+    triangles (a flat surface's contacts are the plane's whatever the triangles' size); the
+    bowl's wall and the rod's side are one ring of full-height flats (the curvature is around
+    the axis only), ``walls.segments`` around the bowl and :func:`rod_segments` around the rod.
+    On the dragged bed this lists several times fewer entries than rings and floor cells one
+    sphere radius wide, for the same forces (benchmarks/facet_walls.py measures both)."""
+    from diffdem.mesh import cylinder_mesh, rectangle
+
+    bowl, rod = cfg["bowl"], cfg["rod"]
+    R = bowl["radius"]
+    centre = (rod["axis_distance"], 0.0, 0.0)
+    return (rectangle((-R, -R), (R, R), 1, 1),
+            cylinder_mesh(R, 0.0, bowl["height"], cfg["walls"]["segments"], 1, inside=True),
+            Moving(cylinder_mesh(rod["radius"], rod["bottom"], rod["top"], rod_segments(cfg),
+                                 1, inside=False, cap_lower=True, center=centre), turn))
+
+
+def surfaces(cfg: BowlConfig, t: float) -> dict:
     """{"bowl": (T, 3, 3), "rod": (T, 3, 3)}: floor and wall, and the rod where it stands at
     time ``t``, as the facet model's (or the STL files') triangles in the lab frame (for
     pictures and VTK files; the tessellation is made once per scene)."""
     import json
 
     bowl_corners, rod_body, motion = _surface_parts(
-        json.dumps(cfg.values, sort_keys=True, default=str), cfg, r_min)
+        json.dumps(cfg.values, sort_keys=True, default=str), cfg)
     rot, c = (np.asarray(a) for a in motion.pose(t))
     return {"bowl": bowl_corners, "rod": rod_body @ rot.T + c}
 
@@ -362,21 +384,21 @@ def surfaces(cfg: BowlConfig, r_min: float, t: float) -> dict:
 _SURFACES: dict = {}
 
 
-def _surface_parts(key: str, cfg: BowlConfig, r_min: float):
+def _surface_parts(key: str, cfg: BowlConfig):
     from dataclasses import replace
 
-    if (key, r_min) not in _SURFACES:
+    if key not in _SURFACES:
         if cfg["walls"]["model"] == "stl":
-            walls, _ = walls_of(cfg, r_min)
+            walls, _ = walls_of(cfg)
         else:
             facets = replace(cfg, values={**cfg.values,
                                           "walls": {**cfg["walls"], "model": "facets"}})
-            walls, _ = walls_of(facets, r_min)
+            walls, _ = walls_of(facets)
         rod = walls[-1]
-        _SURFACES[(key, r_min)] = (
+        _SURFACES[key] = (
             np.concatenate([np.asarray(w.triangle_corners) for w in walls[:-1]]),
             np.asarray(rod.mesh.triangle_corners), rod.motion)
-    return _SURFACES[(key, r_min)]
+    return _SURFACES[key]
 
 
 def build(cfg: BowlConfig, x: np.ndarray, r: np.ndarray):
@@ -386,7 +408,7 @@ def build(cfg: BowlConfig, x: np.ndarray, r: np.ndarray):
     c, s, k = cfg["ceramic"], cfg["steel"], cfg["contact"]
     e_c, e_s = moduli(cfg)
     omega = cfg["rod"]["speed"] / cfg["rod"]["axis_distance"]
-    walls, rod_wall = walls_of(cfg, float(np.min(r)))
+    walls, rod_wall = walls_of(cfg)
     e = [[k["restitution_cc"], k["restitution_cs"]], [k["restitution_cs"], k["restitution_cs"]]]
     mu = [[k["friction_cc"], k["friction_cs"]], [k["friction_cs"], k["friction_cs"]]]
     ceramic = Material(e_c, c["poisson_ratio"], c["density"], name="ceramic")
