@@ -51,9 +51,20 @@ def main(argv=None):
                                       ("rod", "speed"): v,
                                       ("run", "revolutions"): args.revolutions,
                                       ("run", "window_end"): args.revolutions})
+        # the wall time so far, kept beside the resume file, so that a case run over several
+        # invocations (killed and resumed) reports the sum of all of them
+        resume, clock = runs / f"{name}.resume", runs / f"{name}.wall.json"
+        kept = (json.loads(clock.read_text()) if clock.is_file() and resume.is_file()
+                else {"wall_s": 0.0, "invocations": 0})
         t0 = time.perf_counter()
-        res = run_scene(cfg, resume_file=runs / f"{name}.resume")
-        wall = time.perf_counter() - t0
+
+        def progress(p, kept=kept, clock=clock, t0=t0):
+            clock.write_text(json.dumps({"wall_s": kept["wall_s"] + time.perf_counter() - t0,
+                                         "invocations": kept["invocations"] + 1}))
+
+        res = run_scene(cfg, resume_file=resume, progress=progress)
+        wall = kept["wall_s"] + time.perf_counter() - t0
+        invocations = kept["invocations"] + 1
         summary = analyse(cfg, res)
         series = summary.pop("series")
         n = len(res["r"])
@@ -62,10 +73,13 @@ def main(argv=None):
                         "revolutions": args.revolutions,
                         "wall_time_s": wall, "particle_steps_per_s": n * res["steps"] / wall,
                         "cores_available": len(os.sched_getaffinity(0)),
-                        "note": "wall time of this invocation (a resumed case counts only "
-                                "its last part)"})
+                        "invocations": invocations,
+                        "note": "wall time summed over the invocations that ran the case "
+                                "(killed and resumed: each counts until its last saved "
+                                "chunk's progress report)"})
         plot_force(HERE / f"F_n_{name}.png", series, summary)
-        (runs / f"{name}.resume").unlink(missing_ok=True)
+        resume.unlink(missing_ok=True)
+        clock.unlink(missing_ok=True)
         summary["provenance"] = provenance(argv if argv is not None else sys.argv)
         results["cases"][name] = summary
         results["provenance"] = summary["provenance"]  # of the last invocation
