@@ -272,6 +272,37 @@ def test_a_layer_landing_on_a_floor_fits_the_list_allocated_before_it_landed():
     assert int(out.max_facets[0]) == len(layer) and not nb.did_overflow(out)
 
 
+@pytest.mark.parametrize("cells", [1, 15])
+def test_a_layer_landing_on_a_mesh_floor_fits_the_list_allocated_before_it_landed(cells):
+    """The same for a mesh floor, whose list holds (sphere, triangle) entries: allocated for
+    settling it gets room for a layer over the mesh times the triangles each sphere of it
+    lists (mesh_monolayer), so the layer at rest fits; the finer the cut, the more entries
+    each sphere lists and the larger the estimate; only the mesh inside the packing's box
+    counts."""
+    from diffdem.mesh import rectangle
+
+    r, skin = 1e-3, 3e-4
+    layer = _hex_layer(0.0, 0.02, 2 * r, r + 3 * skin)
+    radius = np.full(len(layer), r)
+    floor = rectangle((-0.002, -0.002), (0.022, 0.022), cells, cells)
+    spec, nbrs = nb.allocate(layer, radius, (floor,), skin=skin, settling=True)
+    assert int(nbrs.max_facets[0]) == 0
+    landed = layer - [0.0, 0.0, 3 * skin]
+    out = nb._jit_build(spec, jnp.asarray(landed), jnp.asarray(radius), (floor,))
+    assert not nb.did_overflow(out)
+    needed = int(out.max_facets[0])
+    assert needed >= len(layer)  # every sphere lists at least the triangle under it
+    assert spec.facet_capacity[0] <= 2 * needed + 8  # room, not every sphere times every cell
+    grid = spec.mesh_grids[0]
+    whole = nb.mesh_monolayer(floor, grid, r, skin)
+    half = nb.mesh_monolayer(floor, grid, r, skin, ((-1.0, -1.0, -1.0), (0.01, 1.0, 1.0)))
+    assert half == pytest.approx(whole * 12 / 24, rel=0.1)
+    coarse = rectangle((-0.002, -0.002), (0.022, 0.022), 1, 1)
+    spec_c, _ = nb.allocate(layer, radius, (coarse,), skin=skin, settling=True)
+    if cells > 1:
+        assert whole > 1.5 * nb.mesh_monolayer(coarse, spec_c.mesh_grids[0], r, skin)
+
+
 def test_a_compacting_bed_whose_pair_list_grows_runs_the_law_on_every_listed_pair():
     """While a packing settles (compacting), an enlarged pair list turns the touching-pair
     slots off (the law on every listed pair) rather than growing them by their own count;

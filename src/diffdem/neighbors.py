@@ -45,6 +45,7 @@ the forces computed on them are differentiable in positions and parameters.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, replace
 
@@ -431,11 +432,13 @@ def allocate(position, radius, walls=(), t: float = 0.0, skin: float | None = No
     Capacities are ``capacity_factor`` times the counts measured now (plus a little slack).
     ``list_walls=False`` evaluates analytic walls against every sphere instead of listing the
     spheres within the skin (the same forces; meshes are always listed). ``settling``: the
-    packing will settle onto the walls, so each analytic wall's list gets room for a layer
-    over all of it (:func:`monolayer`, at most every sphere) rather than 1.5x the spheres
-    within its skin now: a settling bed fills its wall lists in steps, and each overflow
-    costs a redone chunk and a compilation (the paper's bowl: the wall's list outgrew its
-    room three times). Every slot costs a step work, so a settle is followed by a refit.
+    packing will settle onto the walls, so each wall's list gets room for a layer over all of
+    it (an analytic wall: :func:`monolayer` spheres, at most every sphere; a mesh:
+    :func:`mesh_monolayer` entries) rather than 1.5x what is within its skin now: a settling
+    bed fills its wall lists in steps, and each overflow costs a redone chunk and a
+    compilation (the paper's bowl: the analytic wall's list outgrew its room three times, the
+    facet wall's, starting from 20 entries, every few milliseconds). Every slot costs a step
+    work, so a settle is followed by a refit.
     """
     x = np.asarray(position, dtype=float)
     r = np.asarray(radius, dtype=float)
@@ -492,9 +495,13 @@ def allocate(position, radius, walls=(), t: float = 0.0, skin: float | None = No
         raise InputError("could not size the neighbour lists (overflow after 8 attempts)")
     spec = _with_room(_sized(spec, nbrs, capacity_factor), nbrs)
     if settling:
+        r_min = float(r.min())
         spec = replace(spec, facet_capacity=tuple(
-            cap if g is not None or cap == 0
-            else max(cap, min(len(x), monolayer(w, grid, float(r.min()), skin, t) + 8))
+            cap if cap == 0
+            else max(cap, min(len(x), monolayer(w, grid, r_min, skin, t) + 8)) if g is None
+            else max(cap, min(len(x) * g.cell_triangles.array.shape[1],
+                              mesh_monolayer(w, g, r_min, skin, _body_box(w, x, r_max + skin, t))
+                              + 8))
             for w, g, cap in zip(walls, mesh_grids, spec.facet_capacity, strict=True)))
     return spec, _cut_to(spec, nbrs)
 
@@ -525,6 +532,72 @@ def monolayer(wall, grid: Grid, radius: float, skin: float, t: float = 0.0) -> i
     near = int(_near_surface(wall, jnp.asarray(points), radius + 0.5 * skin, 0.5 * width, t))
     area = near * float(np.prod(step)) / width
     return int(math.ceil(area / (0.5 * math.sqrt(3.0) * (4.0 * radius ** 2 - skin ** 2))))
+
+
+#: sample points on a mesh for :func:`mesh_monolayer`
+MESH_SAMPLES = 4096
+
+
+def _body_box(wall, x, margin: float, t: float):
+    """The box (lo, hi) of the positions ``x`` in ``wall``'s body frame at ``t``, grown by
+    ``margin``."""
+    xb = np.asarray(wall.to_body(jnp.asarray(x), t))
+    return xb.min(axis=0) - margin, xb.max(axis=0) + margin
+
+
+def mesh_monolayer(wall, mesh_grid: MeshGrid, radius: float, skin: float, box=None,
+                   seed: int = 0) -> int:
+    """About how many (sphere, triangle) entries a layer of spheres of ``radius`` resting on
+    a mesh wall puts in its list (host side): as many spheres as a close-packed layer over the
+    mesh's area holds (as :func:`monolayer`), times the mean number of triangles within
+    ``radius + skin`` of a sphere touching the surface, counting only spheres whose centre
+    lies in ``box`` (lo, hi corners in the body frame: the box a settling packing starts in;
+    it falls and spreads, it does not climb, and a wall it must fall far to reach gets no room
+    here). Sampled: sphere centres ``radius`` off random points of the surface (at rest)
+    (area-weighted, ``seed``) on each side, their triangles counted through the mesh's cell
+    table. Of the sides with at least half the most centres in the box, the one with fewer
+    triangles per sphere is taken (a sphere inside a thin rod would see all of it). An
+    estimate, not a bound: a list that outgrows it grows as any list does."""
+    if not skin < 2.0 * radius:
+        return _BIG
+    mesh = wall.mesh
+    corners = np.asarray(mesh.triangle_corners, dtype=float)  # (T, 3, 3) body frame
+    cross = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+    area2 = np.linalg.norm(cross, axis=1)
+    rng = np.random.default_rng(seed)
+    tri = rng.choice(len(corners), size=MESH_SAMPLES, p=area2 / area2.sum())
+    u, v = rng.random(MESH_SAMPLES), rng.random(MESH_SAMPLES)
+    flip = u + v > 1.0
+    u, v = np.where(flip, 1.0 - u, u), np.where(flip, 1.0 - v, v)
+    c = corners[tri]
+    point = c[:, 0] + u[:, None] * (c[:, 1] - c[:, 0]) + v[:, None] * (c[:, 2] - c[:, 0])
+    normal = cross[tri] / area2[tri, None]
+    off = radius  # resting: the most triangles within reach
+    table = np.asarray(mesh_grid.cell_triangles.array)
+    layer = 0.5 * float(area2.sum()) / (0.5 * math.sqrt(3.0) * (4.0 * radius ** 2 - skin ** 2))
+    sides = []
+    for side in (1.0, -1.0):
+        centre = point + side * off * normal
+        inside = (np.ones(len(centre), bool) if box is None
+                  else np.all((centre >= box[0]) & (centre <= box[1]), axis=1))
+        listed = np.asarray(_listed(mesh, mesh_grid.grid, jnp.asarray(table),
+                                    jnp.asarray(centre), radius + skin))
+        sides.append((float(np.mean(inside)), float(np.mean(listed)),
+                      float(np.mean(listed * inside))))
+    # the side the packing can be on (most of its centres in the box; a floor's underside
+    # has none), and of two such the one with fewer triangles per sphere
+    most = max(share for share, _, _ in sides)
+    _, entries = min((per, entries) for share, per, entries in sides if share >= 0.5 * most)
+    return int(math.ceil(layer * entries))
+
+
+@functools.partial(compilation.jit, static_argnums=1)
+def _listed(mesh, grid: Grid, table, centre, reach):
+    """How many triangles of ``mesh`` lie within ``reach`` of each point ``centre``."""
+    cand = table[_flat_cell(grid, _cell_ijk(grid, centre))]  # (M, K)
+    k = cand.shape[1]
+    dist = mesh.distance_listed(jnp.repeat(centre, k, axis=0), cand.reshape(-1))
+    return jnp.sum((cand >= 0) & (dist.reshape(-1, k) < reach), axis=1)
 
 
 def _count_near(wall, points, radius, half_width, t):
