@@ -82,15 +82,16 @@ def test_workpiece_frame_follows_the_rod():
 
 def test_a_run_resumed_after_a_refit_grows_its_lists_as_the_uninterrupted_run():
     from diffdem.commands.bowl import REFIT_FACTOR, REFIT_MIN_STEPS, refit_plan
+    from diffdem.engine import GROW_FACTOR
 
     n = 3 * REFIT_MIN_STEPS  # records of one step each: refits at 1e5 and 2e5 are both due
     points = (REFIT_MIN_STEPS, 2 * REFIT_MIN_STEPS)
-    assert refit_plan(points, 0, n, 1) == ((REFIT_MIN_STEPS, 2 * REFIT_MIN_STEPS), 1.5)
+    assert refit_plan(points, 0, n, 1) == ((REFIT_MIN_STEPS, 2 * REFIT_MIN_STEPS), GROW_FACTOR)
     assert refit_plan(points, REFIT_MIN_STEPS + 7, n, 1) == ((REFIT_MIN_STEPS - 7,),
                                                             REFIT_FACTOR)
     assert refit_plan(points, n - 1, n, 1) == ((), REFIT_FACTOR)
     # too few steps after a point: no refit there, so no refit's growth after it either
-    assert refit_plan((n - 10,), n - 5, n, 1) == ((), 1.5)
+    assert refit_plan((n - 10,), n - 5, n, 1) == ((), GROW_FACTOR)
 
 
 def test_a_killed_run_resumes_to_the_uninterrupted_result(small, tmp_path):

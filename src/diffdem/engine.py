@@ -65,6 +65,8 @@ from diffdem.integrate import Forces, Layout, Model, Params, State, initial_stat
 
 #: default largest initial overlap accepted, as a fraction of the smaller radius
 OVERLAP_TOLERANCE = 0.01
+#: lists that overflowed are redone with this many times the largest counts seen
+GROW_FACTOR = 1.5
 
 
 class Recorded(NamedTuple):
@@ -239,7 +241,7 @@ def refit(run: Run, params: Params, factor: float = 1.15, batched: bool = False)
 
 
 def advance(run: Run, params: Params, n_records: int, record_every: int = 1, *,
-            batched: bool = False, particles: bool = True, grow_factor: float = 1.5,
+            batched: bool = False, particles: bool = True, grow_factor: float = GROW_FACTOR,
             max_redo: int = 8, max_pair_capacity: int | None = None,
             compacting: bool = False) -> tuple[Run, Recorded, int]:
     """The rollout on the host, trusted: jitted (with ``batched``, vmapped over the leading axis
@@ -356,9 +358,10 @@ class Progress(NamedTuple):
 
 def simulate(run: Run, params: Params, n_records: int, record_every: int = 1,
              chunk_records: int | None = None, progress=None, on_chunk=None,
-             grow_factor: float = 1.5, max_redo: int = 8, max_pair_capacity: int | None = None,
-             particles: bool = True, batched: bool = False, refit_at=None,
-             refit_factor: float = 1.15, settling: int = 0) -> tuple[Run, Recorded]:
+             grow_factor: float = GROW_FACTOR, max_redo: int = 8,
+             max_pair_capacity: int | None = None, particles: bool = True,
+             batched: bool = False, refit_at=None, refit_factor: float = 1.15,
+             settling: int = 0) -> tuple[Run, Recorded]:
     """Run ``n_records * record_every`` steps in chunks of ``chunk_records`` records, each an
     :func:`advance` (overflow: grown and redone, see there).
 

@@ -233,10 +233,12 @@ def refit_plan(points, done: int, n_records: int, record_every: int) -> tuple[tu
     """(the refits still to come, in records from ``done``; the factor an overflow grows the
     lists by now): a refit at each of ``points`` (records) that at least REFIT_MIN_STEPS
     follow; a run resumed after one grows its lists by REFIT_FACTOR, as the uninterrupted run
-    does from then on (engine.simulate), not by 1.5."""
+    does from then on (engine.simulate), not by engine.GROW_FACTOR."""
+    from diffdem.engine import GROW_FACTOR
+
     due = [at for at in sorted(set(points)) if (n_records - at) * record_every >= REFIT_MIN_STEPS]
     return (tuple(at - done for at in due if at > done),
-            REFIT_FACTOR if any(at <= done for at in due) else 1.5)
+            REFIT_FACTOR if any(at <= done for at in due) else GROW_FACTOR)
 
 
 def _capacities(spec) -> tuple:
