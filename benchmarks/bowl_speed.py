@@ -92,7 +92,7 @@ def _timer(state_npz, steps, list_walls=True, model_kw=None, options=None, every
     from diffdem import compilation, engine
 
     records = max(1, steps // 100)
-    opts = compilation.engine_options() if options is None else options
+    opts = compilation.xla_options() if options is None else options
     factor = 1.15
     while True:
         params, sim, state, model = _setup(state_npz, list_walls, model_kw, every_pair, factor)
@@ -128,7 +128,7 @@ def variants(state_npz, steps, repeats, log):
     }
     from diffdem import compilation
 
-    if not compilation.engine_options():  # a GPU, or an XLA without the option: no variant
+    if not compilation.xla_options():  # a GPU, or an XLA without the option: no variant
         timers.pop("XLA default CPU fusions (YNNPACK)")
     made = {k: _timer(state_npz, steps, **kw) for k, kw in timers.items()}
     best = dict.fromkeys(made, math.inf)

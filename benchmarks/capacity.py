@@ -174,7 +174,7 @@ def main(argv=None):
                            velocity=v, domain=bowl.domain(cfg, r), time=t, capacity_factor=f)
         run = jax.jit(lambda s, n, sim=sim: engine.rollout(
             replace(sim, state=s, nbrs=n), params, records, args.steps // records, False,
-            False)[0], compiler_options=compilation.engine_options() or None)
+            False)[0], compiler_options=compilation.xla_options() or None)
         end = jax.block_until_ready(run(sim.state, sim.nbrs))
         if engine.overflowed(end):
             sys.exit(f"capacity factor {f:g}: the lists overflowed within {args.steps} steps")
@@ -190,7 +190,7 @@ def main(argv=None):
         try:
             run = jax.jit(lambda s, n, sim=sim_refit: engine.rollout(
                 replace(sim, state=s, nbrs=n), params, records, args.steps // records, False,
-                False)[0], compiler_options=compilation.engine_options() or None)
+                False)[0], compiler_options=compilation.xla_options() or None)
             jax.block_until_ready(run(sim_refit.state, sim_refit.nbrs))
         finally:
             integrate.pair_forces = shipped
@@ -199,7 +199,7 @@ def main(argv=None):
     for name, sim in room_variants(sim_refit, params).items():
         run = jax.jit(lambda s, n, sim=sim: engine.rollout(
             replace(sim, state=s, nbrs=n), params, records, args.steps // records, False,
-            False)[0], compiler_options=compilation.engine_options() or None)
+            False)[0], compiler_options=compilation.xla_options() or None)
         if engine.overflowed(jax.block_until_ready(run(sim.state, sim.nbrs))):
             sys.exit(f"{name}: the lists overflowed within {args.steps} steps")
         rooms[name] = (run, sim)

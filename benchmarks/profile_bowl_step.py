@@ -61,7 +61,7 @@ def main(argv=None):
     records = max(1, args.steps // 100)
     run = jax.jit(lambda s, n: engine.rollout(replace(sim, state=s, nbrs=n), params, records,
                                               args.steps // records, False, False)[0],
-                  compiler_options=compilation.engine_options() or None)
+                  compiler_options=compilation.xla_options() or None)
     jax.block_until_ready(run(state, sim.nbrs))
     t0 = time.perf_counter()
     jax.block_until_ready(run(state, sim.nbrs))

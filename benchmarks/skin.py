@@ -55,7 +55,7 @@ def main(argv=None):
                            capacity_factor=1.15)
         run = jax.jit(lambda st, n, sim=sim: engine.rollout(
             replace(sim, state=st, nbrs=n), params, records, steps // records, False,
-            False)[0], compiler_options=compilation.engine_options() or None)
+            False)[0], compiler_options=compilation.xla_options() or None)
         end = jax.block_until_ready(run(sim.state, sim.nbrs))
         if engine.overflowed(end):
             sys.exit(f"skin {s:g} r_max: the lists overflowed within {steps} steps")

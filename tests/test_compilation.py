@@ -11,7 +11,7 @@ def test_engine_jit_compiles_without_ynnpack_fusions_on_cpu():
     x = jnp.ones((64, 3))
     assert float(f(x)[0]) == 3.0
     text = f.lower(x).compile().as_text()
-    if jax.default_backend() == "cpu" and compilation.engine_options():
+    if jax.default_backend() == "cpu" and compilation.xla_options():
         assert "__ynn_fusion" not in text
 
 

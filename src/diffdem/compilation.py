@@ -84,7 +84,7 @@ def _accepted(options: tuple) -> bool:
     return True
 
 
-def engine_options(options: dict | None = None) -> dict:
+def xla_options(options: dict | None = None) -> dict:
     """The options :func:`jit` adds here (empty where they do not apply): ``options``, by
     default :data:`ENGINE_OPTIONS`."""
     key = tuple(sorted((ENGINE_OPTIONS if options is None else options).items()))
@@ -92,7 +92,7 @@ def engine_options(options: dict | None = None) -> dict:
 
 
 def jit(fun, options: dict | None = None, **jit_kwargs):
-    """``jax.jit(fun, **jit_kwargs)`` with :func:`engine_options` (of ``options``, by default
+    """``jax.jit(fun, **jit_kwargs)`` with :func:`xla_options` (of ``options``, by default
     the engine's), decided at the first use (so importing diffdem does not initialise a JAX
     backend)."""
     return _LazyJit(fun, jit_kwargs, options)
@@ -110,7 +110,7 @@ class _LazyJit:
     def jitted(self):
         if self._jitted is None:
             self._jitted = jax.jit(self._fun,
-                                   compiler_options=engine_options(self._options) or None,
+                                   compiler_options=xla_options(self._options) or None,
                                    **self._kwargs)
         return self._jitted
 
