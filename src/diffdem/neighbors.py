@@ -496,12 +496,16 @@ def allocate(position, radius, walls=(), t: float = 0.0, skin: float | None = No
     spec = _with_room(_sized(spec, nbrs, capacity_factor), nbrs)
     if settling:
         r_min = float(r.min())
+
+        def layer(w, g):  # the entries of a layer resting on the wall, at most every candidate
+            if g is None:
+                return min(len(x), monolayer(w, grid, r_min, skin, t) + 8)
+            box = _body_box(w, x, r_max + skin, t)
+            return min(len(x) * g.cell_triangles.array.shape[1],
+                       mesh_monolayer(w, g, r_min, skin, box) + 8)
+
         spec = replace(spec, facet_capacity=tuple(
-            cap if cap == 0
-            else max(cap, min(len(x), monolayer(w, grid, r_min, skin, t) + 8)) if g is None
-            else max(cap, min(len(x) * g.cell_triangles.array.shape[1],
-                              mesh_monolayer(w, g, r_min, skin, _body_box(w, x, r_max + skin, t))
-                              + 8))
+            cap if cap == 0 else max(cap, layer(w, g))
             for w, g, cap in zip(walls, mesh_grids, spec.facet_capacity, strict=True)))
     return spec, _cut_to(spec, nbrs)
 
@@ -553,8 +557,8 @@ def mesh_monolayer(wall, mesh_grid: MeshGrid, radius: float, skin: float, box=No
     ``radius + skin`` of a sphere touching the surface, counting only spheres whose centre
     lies in ``box`` (lo, hi corners in the body frame: the box a settling packing starts in;
     it falls and spreads, it does not climb, and a wall it must fall far to reach gets no room
-    here). Sampled: sphere centres ``radius`` off random points of the surface (at rest)
-    (area-weighted, ``seed``) on each side, their triangles counted through the mesh's cell
+    here). Sampled: sphere centres resting on random points of the surface (``radius`` off
+    it, area-weighted, ``seed``) on each side, their triangles counted through the mesh's cell
     table. Of the sides with at least half the most centres in the box, the one with fewer
     triangles per sphere is taken (a sphere inside a thin rod would see all of it). An
     estimate, not a bound: a list that outgrows it grows as any list does."""
