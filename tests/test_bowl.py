@@ -3,6 +3,7 @@ a killed run resumes to the same result, and bad input is one line with exit cod
 
 import json
 import math
+import time
 
 import numpy as np
 import pytest
@@ -10,6 +11,7 @@ import pytest
 from diffdem.cli import main
 from diffdem.commands.bowl import analyse, replica, replica_velocities, run_scene
 from diffdem.config import load_bowl_config
+from diffdem.io.checkpoint import load_checkpoint
 from diffdem.scenes import bowl
 
 SMALL = {("media", "count"): 150, ("rod", "bottom"): 0.004, ("run", "settle_time"): 0.02,
@@ -100,10 +102,17 @@ def test_a_killed_run_resumes_to_the_uninterrupted_result(small, tmp_path):
     with pytest.raises(KeyboardInterrupt):
         run_scene(cfg, resume_file=resume, stop_after=2, particles=True)
     assert resume.is_file()
+    first = load_checkpoint(resume)["wall_s"]  # the first invocation's time up to its kill
+    t0 = time.perf_counter()
     again = run_scene(cfg, resume_file=resume, particles=True)
+    second = time.perf_counter() - t0
     for field in ("time", "wall_force_mean", "position"):
         np.testing.assert_array_equal(getattr(again["records"], field),
                                       getattr(res["records"], field))
+    # the wall time reported is the whole run's: the part before the kill and the rest
+    assert again["invocations"] == 2
+    assert first + 0.5 * second < again["wall_s"] <= first + second
+    assert 0 <= again["compile_s"] <= again["wall_s"]
 
 
 def test_command_writes_json_and_hdf5(tmp_path, capsys):

@@ -24,8 +24,9 @@ OVERRIDES = {"stiffness_scale": ("run", "stiffness_scale"), "revolutions": ("run
              "walls": ("walls", "model"), "replicas": ("run", "replicas")}
 #: simulated seconds per chunk: progress, overflow check and a resumable save after each
 CHUNK_SECONDS = 0.005
-#: what a resume file holds (a file of another layout is ignored, as one of another scene)
-RESUME_FORMAT = 4
+#: what a resume file holds (a file of another layout is ignored, as one of another scene);
+#: format 4 is format 5 without the wall clock, and is continued with the time before unknown
+RESUME_FORMAT = 5
 #: the lists are cut to size (engine.refit) when the bed has settled, and again when the
 #: averaging window starts (a stirred bed has far fewer touching pairs than a bed at rest, and
 #: the contact law runs on slots sized for them), each only when at least this many steps
@@ -120,10 +121,13 @@ def run_scene(cfg, *, progress=None, resume_file: Path | None = None, stop_after
     0 at the start and after every chunk (:func:`write_vtk_frame`). After every chunk the
     health of each replica is checked (diffdem.health: a non-finite state, an overlap above
     5 % of a radius, a sphere faster than the run can make it): SimulationError, the resume
-    file kept."""
+    file kept. ``res["wall_s"]`` and ``res["compile_s"]``: the wall time of the run and the
+    part of it spent compiling, over all its invocations (each chunk's resume file carries
+    them so far; NaN when a resume file of format 4 did not), ``res["invocations"]``."""
     import jax
 
     from diffdem import engine, health
+    from diffdem.compilation import compile_clock
     from diffdem.integrate import Model
     from diffdem.io.checkpoint import load_checkpoint, save_checkpoint
     from diffdem.scenes import bowl
@@ -154,13 +158,18 @@ def run_scene(cfg, *, progress=None, resume_file: Path | None = None, stop_after
     done, parts, tunnelled = 0, [], [set() for _ in range(replicas)]
     enlarged = 0  # list enlargements (each redoes a chunk and compiles the step again)
     worst = 0.0  # largest overlap (fraction of a radius) any chunk's end showed
+    clock = {"t0": time.perf_counter(), "compiling": compile_clock(), "before": 0.0,
+             "compiled_before": 0.0, "invocations": 1}
     saved = None if resume_file is None else load_checkpoint(resume_file)
     if (saved is not None and saved.get("fingerprint") == fingerprint
-            and saved.get("format") == RESUME_FORMAT):
+            and saved.get("format") in (4, RESUME_FORMAT)):
         run = jax.tree_util.tree_map(jax.numpy.asarray, saved["run"])
         done, parts = saved["done"], saved["parts"]
         tunnelled = [set(t) for t in saved["tunnelled"]]
         enlarged, worst = saved["enlarged"], saved["max_overlap"]
+        clock.update(before=saved.get("wall_s", math.nan),
+                     compiled_before=saved.get("compile_s", math.nan),
+                     invocations=saved.get("invocations", 1) + 1)
     members = [member(run, k) for k in range(replicas)] if batched else [run]
     wall_speed = omega * bowl.rod_reach(cfg)
     start = {"done": done, "position": [np.asarray(m.state.position) for m in members],
@@ -169,6 +178,12 @@ def run_scene(cfg, *, progress=None, resume_file: Path | None = None, stop_after
 
     if vtk_dir is not None and done == 0:
         write_vtk_frame(vtk_dir, 0, members[0], params, cfg)
+
+    def elapsed():  # the wall time of the run so far, this invocation and those before it
+        return clock["before"] + time.perf_counter() - clock["t0"]
+
+    def compiled():  # the part of it spent compiling
+        return clock["compiled_before"] + clock["compiling"]()
 
     def on_chunk(now, rec):  # census, health, resume file, the interruption a test asks for
         nonlocal done, enlarged, worst
@@ -193,7 +208,9 @@ def run_scene(cfg, *, progress=None, resume_file: Path | None = None, stop_after
                                           "run": jax.tree_util.tree_map(np.asarray, now),
                                           "done": done, "parts": parts,
                                           "tunnelled": [sorted(t) for t in tunnelled],
-                                          "enlarged": enlarged, "max_overlap": worst})
+                                          "enlarged": enlarged, "max_overlap": worst,
+                                          "wall_s": elapsed(), "compile_s": compiled(),
+                                          "invocations": clock["invocations"]})
         if stop_after is not None and start["chunks"] >= stop_after and done < n_records:
             raise KeyboardInterrupt
 
@@ -226,7 +243,8 @@ def run_scene(cfg, *, progress=None, resume_file: Path | None = None, stop_after
             "tunnelled": [sorted(t) for t in tunnelled] if batched else sorted(tunnelled[0]),
             "wall_material": wall_material, "rod_wall": rod_wall, "list_enlargements": enlarged,
             "list_builds": int(np.max(run.nbrs.builds)), "max_overlap": worst,
-            "overlap_ulps": start["ulps"]}
+            "overlap_ulps": start["ulps"], "wall_s": elapsed(), "compile_s": compiled(),
+            "invocations": clock["invocations"]}
 
 
 def refit_plan(points, done: int, n_records: int, record_every: int) -> tuple[tuple, float]:
@@ -517,14 +535,12 @@ def simulate(cfg, *, out: Path | None = None, progress=None, vtk_dir: Path | Non
     (FILE.h5): resumable from FILE.h5.resume (kept until the run ends), and FILE.h5, FILE.png
     and FILE_network.png written at its end (``summary["outputs"]``)."""
     from diffdem import health
-    from diffdem.compilation import compile_clock
 
     resume = None if out is None else out.with_name(out.name + ".resume")
     if out is not None:
         out.parent.mkdir(parents=True, exist_ok=True)
-    t0, compiling = time.perf_counter(), compile_clock()
     res = run_scene(cfg, progress=progress, resume_file=resume, vtk_dir=vtk_dir)
-    wall = time.perf_counter() - t0
+    wall = res["wall_s"] if math.isfinite(res["wall_s"]) else None
     summary = analyse(cfg, res)
     series = summary.pop("series")
     n = len(res["r"])
@@ -533,14 +549,19 @@ def simulate(cfg, *, out: Path | None = None, progress=None, vtk_dir: Path | Non
                     "dt_s": res["dt"], "steps_per_contact": res["steps_per_contact"],
                     "stiffness_scale": cfg["run"]["stiffness_scale"],
                     "rod_speed_m_s": cfg["rod"]["speed"], "wall_time_s": wall,
-                    "compile_time_s": compiling(),
+                    "compile_time_s": wall and res["compile_s"],
+                    "invocations": res["invocations"],
                     "list_builds": res["list_builds"],
                     "list_enlargements": res["list_enlargements"],
                     "replicas_run": res["replicas"], "max_overlap_fraction": res["max_overlap"],
                     "overlap_float_steps": (res["overlap_ulps"]
                                             if math.isfinite(res["overlap_ulps"]) else None),
-                    "particle_steps_per_s": res["replicas"] * n * res["steps"] / wall})
+                    "particle_steps_per_s": (res["replicas"] * n * res["steps"] / wall
+                                             if wall else None)})
     warnings = []
+    if wall is None:
+        warnings.append("the run was resumed from a file of an earlier diffdem that kept no "
+                        "wall clock: its wall time and speed are unknown")
     if summary["under_floor"] or summary["through_wall"]:
         warnings.append(f"{summary['under_floor']} sphere(s) under the floor and "
                         f"{summary['through_wall']} through the bowl's wall: the time step or "
@@ -619,9 +640,13 @@ def run(args) -> int:
     m, sd = bowl.MEASURED_F_N
     print(f"  F_t = {summary['F_t_mean_N']:.3f} N, F_z = {summary['F_z_mean_N']:.3f} N; "
           f"measured F_n: {m} +/- {sd} N")
+    runs = (f" over {summary['invocations']} invocations" if summary["invocations"] > 1
+            else "")
     print(f"  bed height {1e3 * summary['bed_height_m']:.1f} mm; {summary['in_bowl']} spheres "
-          f"in the bowl; {wall:.0f} s ({summary['compile_time_s']:.0f} s of it compiling), "
-          f"{summary['particle_steps_per_s']:.3g} particle-steps/s")
+          "in the bowl; "
+          + (f"{wall:.0f} s{runs} ({summary['compile_time_s']:.0f} s of it compiling), "
+             f"{summary['particle_steps_per_s']:.3g} particle-steps/s" if wall is not None
+             else "wall time unknown"))
     for w in warnings:
         print(f"  warning: {w}")
     if out is not None:
