@@ -18,7 +18,9 @@ revolutions after the start are written, with each run's code version, command, 
 and dt, to ``benchmarks/results/peers_cpu.json``, and a table to ``peers_cpu.md``. Runs merge
 into those files under ``<code>_<run>`` names, so codes and speed-only runs can be run apart.
 Yade's long runs survive a stop: its script saves the scene every ``--checkpoint-every`` steps
-in its run directory, and the same command goes on from there (LIGGGHTS runs are short).
+in its run directory, and the same command goes on from there; LIGGGHTS runs in segments of
+``LIGGGHTS_SEGMENT_STEPS`` steps, each ending with a restart file, and the same command goes on
+from the last one (bit for bit the records of a run done in one invocation).
 
 Both peers get the same surfaces as triangles from diffdem.mesh: a square floor of two triangles
 (fewest edges), the bowl's wall and the rod's side as ``walls.segments`` (96) flats (they lie at
@@ -74,6 +76,11 @@ CODES = ("yade", "liggghts")
 #: rings of 20 mm keep every angle above 0.9 deg (its soft limit is 0.5 deg)
 YADE_RING_HEIGHT = math.inf
 LIGGGHTS_RING_HEIGHT = 0.020
+#: LIGGGHTS runs in segments of at most this many steps, each ending with a restart file, so
+#: that a long run survives a stop (at physical stiffness about 5 minutes each on this machine);
+#: measured: a run stopped after a segment and continued from its restart file gives the same
+#: rod force records and final positions, bit for bit, as the run done in one invocation
+LIGGGHTS_SEGMENT_STEPS = 500_000
 
 
 class PeerError(RuntimeError):
@@ -217,12 +224,37 @@ def num(value) -> str:
     return format(float(value), ".17g")
 
 
-def liggghts_input(sc: dict, skin: float) -> str:
+def liggghts_segments(sc: dict, size: int | None = None) -> list[tuple[str, int]]:
+    """(phase, steps) of the LIGGGHTS run's segments: the settle, then the drag, each cut into
+    pieces of at most ``size`` (default LIGGGHTS_SEGMENT_STEPS) steps, a multiple of the
+    record interval."""
+    e = sc["record_every"]
+    size = LIGGGHTS_SEGMENT_STEPS if size is None else size
+    size = max(e, size // e * e)
+    out = []
+    for phase, n in (("settle", sc["settle_steps"]), ("drag", sc["drag_steps"])):
+        while n > 0:
+            out.append((phase, min(size, n)))
+            n -= out[-1][1]
+    return out
+
+
+def liggghts_input(sc: dict, skin: float, segments: list, start: int = 0,
+                   records: str = "rod_force.txt") -> str:
+    """The input of one LIGGGHTS invocation that runs ``segments[start:]``: from the packing
+    (``start`` 0) or from the restart file the segment before ``start`` ended with. Each
+    segment ends with ``restart.<k>`` (k segments done; written to a temporary name and
+    renamed, so that a stop while writing leaves the previous one whole, which is removed)."""
     c, s, e = sc["ceramic"], sc["steel"], sc["record_every"]
-    lines = [
-        "# the drag-finishing bowl, written by benchmarks/peers/run.py (do not edit)",
-        "atom_style granular", "atom_modify map array", "boundary f f f", "newton off",
-        "communicate single vel yes", "units si", "read_data packing.data",
+    lines = ["# the drag-finishing bowl, written by benchmarks/peers/run.py (do not edit)"]
+    if start == 0:
+        lines += ["atom_style granular", "atom_modify map array", "boundary f f f",
+                  "newton off", "communicate single vel yes", "units si",
+                  "read_data packing.data"]
+    else:  # the restart holds the atoms, box, time step count and contact histories
+        lines += ["atom_modify map array", f"read_restart restart.{start}",
+                  "communicate single vel yes", "newton off"]
+    lines += [
         f"neighbor {num(skin)} bin", "neigh_modify delay 0", "hard_particles yes",
         f"fix m1 all property/global youngsModulus peratomtype {num(c['E'])} {num(s['E'])}",
         f"fix m2 all property/global poissonsRatio peratomtype {num(c['nu'])} {num(s['nu'])}",
@@ -232,19 +264,26 @@ def liggghts_input(sc: dict, skin: float) -> str:
         f"{num(sc['mu_cc'])} {num(sc['mu_cs'])} {num(sc['mu_cs'])} {num(sc['mu_cs'])}",
         "pair_style gran model hertz tangential history", "pair_coeff * *",
         f"timestep {num(sc['dt'])}", f"fix gravi all gravity {num(sc['gravity'])} vector 0 0 -1",
+        # the rod's mesh: read as at the start; after a restart, the restart's nodes (turned)
         "fix bowl all mesh/surface file bowl.stl type 2",
         "fix rod all mesh/surface/stress file rod.stl type 2",
         "fix walls all wall/gran model hertz tangential history mesh n_meshes 2 meshes bowl rod",
         "fix integr all nve/sphere",
         # the mean of the rod force over each record interval, written at its end
-        f"fix rodforce all ave/time 1 {e} {e} f_rod[1] f_rod[2] f_rod[3] file rod_force.txt",
+        f"fix rodforce all ave/time 1 {e} {e} f_rod[1] f_rod[2] f_rod[3] file {records}",
         "thermo_style custom step atoms ke cpu", f"thermo {100 * e}",
         "thermo_modify lost ignore norm no",
-        f"run {sc['settle_steps']}",
     ]
-    if sc["drag_steps"] > 0:
-        lines += [f"fix turn all move/mesh mesh rod rotate origin 0. 0. 0. axis 0. 0. 1. "
-                  f"period {num(sc['period'])}", f"run {sc['drag_steps']}"]
+    turning = start > 0 and segments[start - 1][0] == "drag"
+    for k in range(start, len(segments)):
+        phase, n = segments[k]
+        if phase == "drag" and not turning:
+            lines.append(f"fix turn all move/mesh mesh rod rotate origin 0. 0. 0. axis 0. 0. 1. "
+                         f"period {num(sc['period'])}")
+            turning = True
+        lines += [f"run {n}", "write_restart restart.tmp", f"shell mv restart.tmp restart.{k + 1}"]
+        if k > 0:
+            lines.append(f"shell rm restart.{k}")
     lines.append("write_dump all custom final.dump id x y z radius")
     return "\n".join(lines) + "\n"
 
@@ -263,32 +302,82 @@ def liggghts_data(sc: dict) -> str:
 
 
 def run_liggghts(sc: dict, work: Path) -> dict:
-    """LIGGGHTS: records (fix ave/time), loop times of settle and drag, final positions."""
+    """LIGGGHTS: records (fix ave/time), loop times of settle and drag, final positions. The
+    run goes in segments (:func:`liggghts_segments`), each ending with a restart file; started
+    again after a stop, it goes on from the last segment finished (``plan.json`` in ``work``
+    keeps the invocations; a plan of another scene, or of a run that finished, starts
+    afresh)."""
+    import hashlib
+
     from diffdem.io.stl import write_stl
 
     lmp = require("liggghts")
-    for name, corners in triangles(sc["cfg"], LIGGGHTS_RING_HEIGHT).items():
-        write_stl(work / f"{name}.stl", corners, binary=False, name=name)  # 3.8.0 reads ASCII
-    (work / "packing.data").write_text(liggghts_data(sc))
+    segments = liggghts_segments(sc)
     # skin half the smallest radius, as Yade's default verletDist
-    (work / "bowl.in").write_text(liggghts_input(sc, 0.5 * float(np.min(sc["r"]))))
-    for stale in ("rod_force.txt", "final.dump"):
-        (work / stale).unlink(missing_ok=True)
+    skin = 0.5 * float(np.min(sc["r"]))
+    fingerprint = hashlib.sha256("\n".join(
+        [liggghts_input(sc, skin, segments), liggghts_data(sc)]
+        + [np.asarray(c).tobytes().hex()
+           for c in triangles(sc["cfg"], LIGGGHTS_RING_HEIGHT).values()]).encode()).hexdigest()
+    plan_file = work / "plan.json"
+    plan = json.loads(plan_file.read_text()) if plan_file.is_file() else {}
+    done = max((int(p.suffix[1:]) for p in work.glob("restart.*") if p.suffix[1:].isdigit()),
+               default=0)
+    if plan.get("fingerprint") != fingerprint or done == 0 or plan.get("complete"):
+        for stale in [*work.glob("restart.*"), *work.glob("restart_forced_*"),
+                      *work.glob("rod_force*.txt"),
+                      *work.glob("log*.liggghts"), *work.glob("bowl*.in"),
+                      work / "final.dump"]:
+            stale.unlink(missing_ok=True)
+        plan, done = {"fingerprint": fingerprint, "invocations": []}, 0
+        for name, corners in triangles(sc["cfg"], LIGGGHTS_RING_HEIGHT).items():
+            write_stl(work / f"{name}.stl", corners, binary=False, name=name)  # 3.8.0: ASCII
+        (work / "packing.data").write_text(liggghts_data(sc))
+    for inv in plan["invocations"]:  # one stopped: it ended when its log was last written
+        if inv.get("t1") is None:
+            log = work / inv["log"]
+            inv["t1"] = log.stat().st_mtime if log.is_file() else inv["t0"]
+    i = len(plan["invocations"])
+    name, log = f"bowl.{i}.in", f"log.{i}.liggghts"
+    (work / name).write_text(liggghts_input(sc, skin, segments, done, f"rod_force.{i}.txt"))
+    plan["invocations"].append({"start": done, "t0": time.time(), "t1": None, "log": log,
+                                "records": f"rod_force.{i}.txt"})
+    plan_file.write_text(json.dumps(plan, indent=1))
+    (work / "final.dump").unlink(missing_ok=True)
     # no -screen none: 3.8.0 crashes writing a mesh warning to a closed screen
-    cmd = [lmp, "-in", "bowl.in", "-log", "log.liggghts"]
+    cmd = [lmp, "-in", name, "-log", log]
     if shutil.which("stdbuf"):  # line-buffered, so that an error reaches screen.txt
         cmd = ["stdbuf", "-oL"] + cmd
-    wall = execute(cmd, work, work / "screen.txt")
-    loops = [(float(t), int(n)) for t, n in re.findall(
-        r"Loop time of (\S+) on \d+ procs for (\d+) steps", (work / "log.liggghts").read_text())]
-    rec = np.loadtxt(work / "rod_force.txt", comments="#", ndmin=2)
+    execute(cmd, work, work / f"screen.{i}.txt")
+    plan["invocations"][-1]["t1"] = time.time()
+    plan_file.write_text(json.dumps(plan, indent=1))
+    # what each invocation did and the next did not redo: segments start .. next start
+    invs = plan["invocations"]
+    ends = [v["start"] for v in invs[1:]] + [len(segments)]
+    before = np.concatenate([[0], np.cumsum([n for _, n in segments])])
+    loops, recs = [], []
+    for inv, end in zip(invs, ends, strict=True):
+        times = [(float(t), int(n)) for t, n in re.findall(
+            r"Loop time of (\S+) on \d+ procs for (\d+) steps", (work / inv["log"]).read_text())]
+        loops += times[:end - inv["start"]]
+        if end > inv["start"]:
+            rec = np.loadtxt(work / inv["records"], comments="#", ndmin=2)
+            recs.append(rec[(rec[:, 0] > before[inv["start"]]) & (rec[:, 0] <= before[end])])
+    if len(loops) != len(segments):
+        raise PeerError(f"LIGGGHTS stopped after {len(loops)} of {len(segments)} segments "
+                        f"(logs in {work}): the same command goes on from there")
+    rec = np.concatenate(recs)
     dump = np.loadtxt(work / "final.dump", skiprows=9, ndmin=2)
-    settle_s = loops[0][0] if sc["settle_steps"] else 0.0
+    plan["complete"] = True  # the same command again runs it afresh
+    plan_file.write_text(json.dumps(plan, indent=1))
+    settle_s = sum(t for (t, _), (phase, _) in zip(loops, segments, strict=True)
+                   if phase == "settle")
     return {
         "version": version([lmp, "-log", "none", "-h"], r"LIGGGHTS \(Version [^)]*\)", work),
-        "command": " ".join(["OMP_NUM_THREADS=1"] + cmd), "wall_s": wall,
+        "command": " ".join(["OMP_NUM_THREADS=1"] + cmd), "invocations": len(invs),
+        "wall_s": sum(v["t1"] - v["t0"] for v in invs),
         "settle_s": settle_s, "drag_s": sum(t for t, _ in loops) - settle_s,
-        "steps_done": sum(n for _, n in loops),
+        "steps_done": sum(n for _, n in loops), "segments": len(segments),
         "time": (rec[:, 0] - 0.5 * (sc["record_every"] - 1)) * sc["dt"], "force": rec[:, 1:4],
         "final_positions": dump[:, 1:4], "final_radii": dump[:, 4],
         "record": "mean over each record interval (fix ave/time 1 N N of fix "
@@ -338,6 +427,7 @@ def summarise(code: str, sc: dict, raw: dict) -> dict:
            "stiffness_scale": sc["stiffness_scale"], "revolutions": sc["revolutions"],
            "rod_speed_m_s": sc["cfg"]["rod"]["speed"],
            "speed_only": sc["speed_only"], "threads": 1, "wall_s": raw["wall_s"],
+           "invocations": raw.get("invocations", 1),
            "run_s": run_s, "settle_s": raw["settle_s"], "drag_s": raw["drag_s"],
            "particle_steps_per_s": n * sc["steps"] / run_s,
            "particle_steps_per_s_settle": (n * sc["settle_steps"] / raw["settle_s"]
