@@ -1,5 +1,6 @@
 """Walls: facets vs analytic walls, cylinders, moving walls, wall force/torque, STL input."""
 
+import functools
 from dataclasses import replace
 
 import jax
@@ -374,3 +375,53 @@ def test_gradient_reaches_wall_kinematics():
     fd = (vg(w0 + h)[0] - vg(w0 - h)[0]) / (2 * h)
     assert float(g) == pytest.approx(float(fd), rel=1e-6)
     assert abs(float(g)) > 0
+
+
+def test_mesh_contacts_on_the_near_entries_only_equal_those_on_every_entry():
+    """forces.wall_forces with a capacity runs a mesh's rules and the contact law on the
+    entries near their triangle's plane (or holding a spring), gathered into slots: the same
+    forces, springs and wall force as on every entry, to round-off, and their gradients too;
+    with more near entries than slots it runs every entry (the same numbers)."""
+    from diffdem.forces import Bodies, wall_forces
+    from diffdem.integrate import material_tables
+
+    rng = np.random.default_rng(3)
+    mesh = rectangle((0.0, 0.0), (0.02, 0.02), 6, 6, jitter=0.2, seed=1)
+    wall = Moving(mesh, Rotation.make(3.0, center=(0.01, 0.01, 0.0)))
+    n = 40
+    x = np.column_stack([rng.uniform(0.002, 0.018, (n, 2)),
+                         rng.uniform(0.8 * R, 1.6 * R, n)])  # about half touch
+    params, mats = _params(np.full(n, R), [wall])
+    model = Model(dt=1e-6)
+    t_count = mesh.topology.n_triangles
+    particle = jnp.asarray(np.repeat(np.arange(n, dtype=np.int32), t_count))
+    triangle = jnp.asarray(np.tile(np.arange(t_count, dtype=np.int32), n))
+    # springs on some entries: contacts of the last step, some of them ended now
+    spring = np.where(rng.uniform(size=(len(particle), 1)) < 0.02,
+                      rng.normal(0.0, 1e-6, (len(particle), 3)), 0.0)
+    tables = material_tables(params, model)
+    v = rng.normal(0.0, 0.05, (n, 3))
+    w = rng.normal(0.0, 5.0, (n, 3))
+
+    @functools.partial(jax.jit, static_argnums=1)
+    def run(pos, capacity):  # the forces and the gradient of a function of them
+        def total(pos):
+            b = Bodies(pos, jnp.asarray(v), jnp.asarray(w), jnp.asarray(v), jnp.asarray(w),
+                       params.radius, jnp.full(n, 1e-3), jnp.zeros(n, int))
+            out = wall_forces(b, tables, wall, 1, (particle, triangle), jnp.asarray(spring),
+                              jnp.asarray(0.01), model, capacity)
+            return jnp.sum(out.on_wall ** 2) + jnp.sum(out.spring ** 2) * 1e12, out
+
+        return jax.grad(total, has_aux=True)(pos)
+
+    grad, every = run(jnp.asarray(x), 0)
+    near = int(np.sum(np.asarray(mesh.near_listed(wall.to_body(jnp.asarray(x)[particle], 0.01),
+                                                  params.radius[particle], triangle))
+                      | np.any(spring != 0, -1)))
+    assert 0 < near < len(particle) // 10 and np.any(np.asarray(every.force) != 0)
+    for capacity in (near, near - 1):  # the last: more near entries than slots
+        got_grad, got = run(jnp.asarray(x), capacity)
+        for a, b in zip(got, every, strict=True):
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-12, atol=1e-15)
+        np.testing.assert_allclose(np.asarray(got_grad), np.asarray(grad), rtol=1e-9,
+                                   atol=1e-12)

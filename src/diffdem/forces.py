@@ -129,10 +129,56 @@ def _listed_forces(b: Bodies, tab: Tables, i, j, spring, model) -> PairForces:
     return PairForces(rows, res.spring, res.normal, jnp.sum(delta > 0, dtype=jnp.int32))
 
 
-def wall_forces(b: Bodies, tab: Tables, wall, material, pairs, spring, t, model) -> WallForces:
+def wall_forces(b: Bodies, tab: Tables, wall, material, pairs, spring, t, model,
+                capacity: int = 0) -> WallForces:
     """One wall's contacts: with ``pairs`` None every sphere against ``wall.contact`` (springs
     (N, 3)), else the wall's list ``pairs = (particle (F,), triangle (F,))`` through the path
-    its kind owns (springs (F, 3)). ``material`` is the wall's material index."""
+    its kind owns (springs (F, 3)). ``material`` is the wall's material index. ``capacity`` > 0
+    (static, mesh walls): the mesh's contact rules and the contact law run on at most that many
+    entries, those near their triangle (see :func:`_near_wall_forces`)."""
+    if pairs is not None and 0 < capacity < pairs[0].shape[0] and wall.mesh is not None:
+        return _near_wall_forces(b, tab, wall, material, pairs, spring, t, model, capacity)
+    return _all_wall_forces(b, tab, wall, material, pairs, spring, t, model)
+
+
+def _near_wall_forces(b: Bodies, tab: Tables, wall, material, pairs, spring, t, model,
+                      capacity: int) -> WallForces:
+    """:func:`wall_forces` of a mesh wall's list on the entries whose sphere is within its
+    radius of the triangle's plane or carries a spring from the last step, gathered into
+    ``capacity`` slots, the results put back into the list's slots (zero for every other
+    entry: it neither touches nor held a spring, so its force and new spring are zero, and the
+    mesh's rules per sphere, the merge of similar contacts and the hand-over of springs, see
+    the same contacts). A step with more such entries than slots runs every entry (lax.cond;
+    vmapped, both run). On the dragged bowl 22 of the bowl wall's 1163 entries were near."""
+    particle, triangle = pairs
+    f = particle.shape[0]
+    near = jax.lax.stop_gradient(wall.mesh.near_listed(
+        wall.to_body(b.position[particle], t), b.radius[particle], triangle))
+    near = near | jnp.any(spring != 0.0, axis=-1)
+
+    def compact(_):
+        (slot,) = jnp.nonzero(near, size=capacity, fill_value=f)
+        used = slot < f
+        src = jnp.minimum(slot, f - 1)
+        res = _all_wall_forces(b, tab, wall, material,
+                               (particle[src], jnp.where(used, triangle[src], -1)),
+                               jnp.where(used[:, None], spring[src], 0.0), t, model)
+
+        def back(a):
+            return jnp.zeros((f,) + a.shape[1:], a.dtype).at[slot].set(a, mode="drop")
+
+        return WallForces(particle, back(res.force), back(res.torque), back(res.spring),
+                          res.on_wall, res.on_wall_torque)
+
+    def every(_):
+        return _all_wall_forces(b, tab, wall, material, pairs, spring, t, model)
+
+    return jax.lax.cond(jnp.sum(near) <= capacity, compact, every, None)
+
+
+def _all_wall_forces(b: Bodies, tab: Tables, wall, material, pairs, spring, t, model
+                     ) -> WallForces:
+    """:func:`wall_forces` on every listed entry (or every sphere)."""
     if pairs is None:
         particle, s = None, b
         wc = wall.contact(b.position, b.radius, t)

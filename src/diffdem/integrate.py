@@ -101,6 +101,9 @@ class Layout:
     #: static: evaluate the contact law on at most this many touching pairs (0: on every
     #: listed pair); see diffdem.forces
     contact_capacity: int = field(default=0, metadata=dict(static=True))
+    #: static, per wall: a mesh wall's rules and contact law run on at most this many entries
+    #: of its list (0 or absent: on every entry); see diffdem.forces.wall_forces
+    wall_contact_capacity: tuple = field(default=(), metadata=dict(static=True))
 
 
 DAMPING_VELOCITIES = ("full-step", "half-step")
@@ -238,11 +241,13 @@ def compute_forces(state: State, params: Params, layout: Layout, model: Model) -
     wall_pairs = layout.wall_pairs or (None,) * n_walls
     unlisted = state.wall_spring or (None,) * n_walls
     listed = state.listed_spring or (None,) * n_walls
+    capacity = layout.wall_contact_capacity or (0,) * n_walls
     on_wall, on_wall_torque, wall_spring, listed_spring = [], [], [], []
     for k, wall in enumerate(params.walls):
         is_listed = wall_pairs[k] is not None
         wf = wall_forces(bodies, tables, wall, layout.wall_material[k], wall_pairs[k],
-                         listed[k] if is_listed else unlisted[k], state.time, model)
+                         listed[k] if is_listed else unlisted[k], state.time, model,
+                         capacity[k])
         if is_listed:
             rows.append((wf.particle, jnp.concatenate([wf.force, wf.torque], 1)))
         else:

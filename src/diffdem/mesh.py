@@ -201,6 +201,19 @@ class Mesh:
         return wc._replace(delta=delta), hand_over_springs(spring, delta > 0, particle,
                                                            n_particles)
 
+    def near_listed(self, x, radius, triangle):
+        """Whether each listed sphere (``x`` (F, 3) body frame, ``radius`` (F,)) is closer than
+        its radius to the plane of its triangle and to the ball around the triangle (centred
+        on its centroid, through its farthest corner); padding triangle < 0: False. A cheap
+        test that every contact :meth:`contact_listed` finds passes (the distance to a
+        triangle is at least either distance)."""
+        c = self.vertices[jnp.asarray(self.topology.triangles.array)[jnp.maximum(triangle, 0)]]
+        n = jnp.cross(c[:, 1] - c[:, 0], c[:, 2] - c[:, 0])
+        height = jnp.abs(jnp.sum((x - c[:, 0]) * n, -1)) / safe_norm(n)
+        mid = jnp.mean(c, axis=1)
+        reach = jnp.max(safe_norm(c - mid[:, None, :]), axis=1)
+        return (triangle >= 0) & (height < radius) & (safe_norm(x - mid) < radius + reach)
+
     def distance_listed(self, x, triangle):
         """Distance from x (F, 3) to listed triangles (no feature rules): for neighbour lists."""
         cls = _classify(self.vertices, self.topology, x, jnp.maximum(triangle, 0))
