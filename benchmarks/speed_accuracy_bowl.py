@@ -33,7 +33,6 @@ import json
 import os
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 RESULTS = Path(__file__).resolve().parent / "results"
@@ -75,16 +74,9 @@ def child(name: str, speed: float, revolutions: float, settle: float | None, tag
 
     cfg = config(name, speed, revolutions, settle)
     RUNS.mkdir(parents=True, exist_ok=True)
-    resume, clock = RUNS / f"{tag}.resume", RUNS / f"{tag}.wall.json"
-    before = json.loads(clock.read_text())["wall_s"] if clock.is_file() and resume.is_file() \
-        else 0.0
-    t0 = time.perf_counter()
-
-    def progress(p):  # the wall time so far survives a kill with the resume file
-        clock.write_text(json.dumps({"wall_s": before + time.perf_counter() - t0}))
-
-    res = run_scene(cfg, resume_file=resume, progress=progress)
-    wall = before + time.perf_counter() - t0
+    resume = RUNS / f"{tag}.resume"
+    res = run_scene(cfg, resume_file=resume)
+    wall = res["wall_s"]  # over all the invocations that ran the case (killed and resumed)
     summary = analyse(cfg, res)
     summary.pop("series")
     n = len(res["r"])
@@ -103,7 +95,6 @@ def child(name: str, speed: float, revolutions: float, settle: float | None, tag
     results["cases"][tag] = row
     OUT.write_text(json.dumps(results, indent=2) + "\n")
     resume.unlink(missing_ok=True)
-    clock.unlink(missing_ok=True)
     print(f"{tag}: F_n = {row['F_n_mean_N']:.3f} +/- {row['F_n_sem_N']:.3f} N, "
           f"{wall:.0f} s", flush=True)
 

@@ -19,7 +19,6 @@ import argparse
 import json
 import os
 import sys
-import time
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
@@ -51,20 +50,9 @@ def main(argv=None):
                                       ("rod", "speed"): v,
                                       ("run", "revolutions"): args.revolutions,
                                       ("run", "window_end"): args.revolutions})
-        # the wall time so far, kept beside the resume file, so that a case run over several
-        # invocations (killed and resumed) reports the sum of all of them
-        resume, clock = runs / f"{name}.resume", runs / f"{name}.wall.json"
-        kept = (json.loads(clock.read_text()) if clock.is_file() and resume.is_file()
-                else {"wall_s": 0.0, "invocations": 0})
-        t0 = time.perf_counter()
-
-        def progress(p, kept=kept, clock=clock, t0=t0):
-            clock.write_text(json.dumps({"wall_s": kept["wall_s"] + time.perf_counter() - t0,
-                                         "invocations": kept["invocations"] + 1}))
-
-        res = run_scene(cfg, resume_file=resume, progress=progress)
-        wall = kept["wall_s"] + time.perf_counter() - t0
-        invocations = kept["invocations"] + 1
+        resume = runs / f"{name}.resume"
+        res = run_scene(cfg, resume_file=resume)  # its wall time: over all its invocations
+        wall, invocations = res["wall_s"], res["invocations"]
         summary = analyse(cfg, res)
         series = summary.pop("series")
         n = len(res["r"])
@@ -76,10 +64,9 @@ def main(argv=None):
                         "invocations": invocations,
                         "note": "wall time summed over the invocations that ran the case "
                                 "(killed and resumed: each counts until its last saved "
-                                "chunk's progress report)"})
+                                "chunk)"})
         plot_force(HERE / f"F_n_{name}.png", series, summary)
         resume.unlink(missing_ok=True)
-        clock.unlink(missing_ok=True)
         summary["provenance"] = provenance(argv if argv is not None else sys.argv)
         results["cases"][name] = summary
         results["provenance"] = summary["provenance"]  # of the last invocation
