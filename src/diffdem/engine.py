@@ -110,8 +110,10 @@ def step(run: Run, params: Params, axis_name=None) -> tuple[Run, Forces]:
     :func:`diffdem.neighbors.update`)."""
     lists = run.spec.lists
     nbrs, state = nb.update(lists, run.nbrs, run.state, params, axis_name)
-    state, f = integrate.step(state, params, nb.layout_with(run.layout, nbrs, lists),
-                              run.spec.model)
+    # vmapped as a batch (an axis name), the mesh walls run every entry: there lax.cond
+    # would run both of its branches
+    layout = nb.layout_with(run.layout, nbrs, lists, mesh_contacts=axis_name is None)
+    state, f = integrate.step(state, params, layout, run.spec.model)
     return replace(run, state=state, nbrs=nb.saw_contacts(lists, nbrs, f.touching)), f
 
 

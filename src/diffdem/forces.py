@@ -149,7 +149,8 @@ def _near_wall_forces(b: Bodies, tab: Tables, wall, material, pairs, spring, t, 
     entry: it neither touches nor held a spring, so its force and new spring are zero, and the
     mesh's rules per sphere, the merge of similar contacts and the hand-over of springs, see
     the same contacts). A step with more such entries than slots runs every entry (lax.cond;
-    vmapped, both run). On the dragged bowl 22 of the bowl wall's 1163 entries were near."""
+    vmapped, both would run: a batched engine step gives no capacity). On the dragged bowl 22
+    of the bowl wall's 1163 entries were near."""
     particle, triangle = pairs
     f = particle.shape[0]
     near = jax.lax.stop_gradient(wall.mesh.near_listed(

@@ -378,17 +378,18 @@ def worst(nbrs: Neighbors) -> Neighbors:
                    max_contacts=most(nbrs.max_contacts))
 
 
-def layout_with(layout, nbrs: Neighbors, spec: NeighborSpec | None = None):
+def layout_with(layout, nbrs: Neighbors, spec: NeighborSpec | None = None,
+                mesh_contacts: bool = True):
     """The integrate.Layout whose candidate pairs are the current lists; with ``spec``, the
     contact law runs on its ``contact_capacity`` slots of touching pairs (a step then has to
-    report them through :func:`saw_contacts`), and a mesh wall's on :func:`mesh_contact_slots`
-    of its entries; without, on every listed pair and entry."""
+    report them through :func:`saw_contacts`), and (``mesh_contacts``) a mesh wall's on
+    :func:`mesh_contact_slots` of its entries; without, on every listed pair and entry."""
     if spec is None:
         return replace(layout, pair_i=nbrs.pair_i, pair_j=nbrs.pair_j,
                        wall_pairs=nbrs.wall_pairs, contact_capacity=0, wall_contact_capacity=())
     return replace(layout, pair_i=nbrs.pair_i, pair_j=nbrs.pair_j, wall_pairs=nbrs.wall_pairs,
                    contact_capacity=spec.contact_capacity,
-                   wall_contact_capacity=mesh_contact_slots(spec))
+                   wall_contact_capacity=mesh_contact_slots(spec) if mesh_contacts else ())
 
 
 #: a mesh wall's contact rules and law run on this share of its list's slots (at least
