@@ -14,6 +14,9 @@ and then timed in ``--rounds`` interleaved rounds (best kept). Variants:
 * ``facets``: the shipped facet model (``diffdem.scenes.bowl.facet_walls``: the floor one
   square of two triangles, bowl wall and rod side one ring of full-height flats, the rod with as
   many flats as make them as deep as the bowl's);
+* ``facets_every_entry``: the shipped facets with the mesh's contact rules and the contact
+  law run on every list entry, as before they ran only on the entries near their triangle
+  (``neighbors.MESH_CONTACT_SHARE`` set to 1 while it compiles);
 * ``facets_rod96``: the same with the rod cut into as many flats as the bowl (96);
 * ``facets_fine``: the tessellation shipped before: the floor a grid of squares one smallest
   radius wide, bowl wall and rod in rings one smallest radius high, 96 flats on both.
@@ -36,7 +39,7 @@ RESULTS = Path(__file__).resolve().parent / "results"
 STATE = RESULTS / "facet_walls_state.npz"
 #: simulated seconds of drag before the saved state
 DRAG = 0.05
-VARIANTS = ("analytic", "facets", "facets_rod96", "facets_fine")
+VARIANTS = ("analytic", "facets", "facets_every_entry", "facets_rod96", "facets_fine")
 
 
 def make_state(cfg):
@@ -58,6 +61,7 @@ def walls(cfg, variant: str, r_min: float):
     from diffdem.walls import Moving
 
     model = "analytic" if variant == "analytic" else "facets"
+    variant = "facets" if variant == "facets_every_entry" else variant
     v = {**cfg.values, "walls": {**cfg["walls"], "model": model}}
     if variant == "facets_rod96":
         v["walls"]["rod_segments"] = cfg["walls"]["segments"]
@@ -86,6 +90,7 @@ def main(argv=None):
     import numpy as np
 
     from diffdem import compilation, engine
+    from diffdem import neighbors as nb
     from diffdem.config import load_bowl_config
     from diffdem.integrate import Model
     from diffdem.provenance import provenance
@@ -113,10 +118,13 @@ def main(argv=None):
         sim = engine.refit(sim, params, 1.3)
         fn = compilation.jit(lambda s, n, sim=sim, params=params: engine.rollout(
             replace(sim, state=s, nbrs=n), params, records, per, False, False))
+        share = nb.MESH_CONTACT_SHARE
+        nb.MESH_CONTACT_SHARE = 1.0 if name == "facets_every_entry" else share
         t0 = time.perf_counter()
-        end, rec = fn(sim.state, sim.nbrs)
+        end, rec = fn(sim.state, sim.nbrs)  # compiles, with the share as set now
         jax.block_until_ready(end.state.position)
         first = time.perf_counter() - t0
+        nb.MESH_CONTACT_SHARE = share
         if engine.overflowed(end):
             sys.exit(f"{name}: the lists overflowed in {steps} steps; raise the refit factor")
         runs[name] = {"fn": fn, "sim": sim, "rod": rod, "first_s": first, "best_s": np.inf,
@@ -144,10 +152,13 @@ def main(argv=None):
     same = float(np.max(np.abs(runs["facets_fine"]["rod_force"]
                                - runs["facets_rod96"]["rod_force"])))
     scale = float(np.max(np.abs(runs["facets_fine"]["rod_force"])))
+    every = float(np.max(np.abs(runs["facets"]["rod_force"]
+                                - runs["facets_every_entry"]["rod_force"])))
     doc = {"provenance": provenance(argv if argv is not None else sys.argv),
            "particles": n, "steps": steps, "state_time_s": float(d["time"]),
            "rounds": args.rounds, "variants": rows,
-           "fine_vs_rod96_max_abs_diff_N": same, "rod_force_scale_N": scale}
+           "fine_vs_rod96_max_abs_diff_N": same, "rod_force_scale_N": scale,
+           "near_vs_every_entry_max_abs_diff_N": every}
     out = RESULTS / f"facet_walls_{jax.default_backend()}.json"
     out.write_text(json.dumps(doc, indent=2) + "\n")
     p = doc["provenance"]
@@ -166,11 +177,15 @@ def main(argv=None):
                      f"{row['us_per_step']:.0f} | {row['particle_steps_per_s']:.3g} | "
                      f"{row['relative_to_analytic']:.2f} | ({f}) |")
     lines += ["", f"facets_fine and facets_rod96 (the same surfaces, cut differently): largest "
-              f"difference of the rod force records {same:.3g} N (of {scale:.3g} N)."]
+              f"difference of the rod force records {same:.3g} N (of {scale:.3g} N); "
+              f"facets and facets_every_entry (the same walls, the contact rules run on the "
+              f"near entries or on all): {every:.3g} N."]
     out.with_suffix(".md").write_text("\n".join(lines) + "\n")
     print(f"wrote {out}")
     if not same <= 1e-6 * max(scale, 1e-12):
         sys.exit("the same surfaces cut differently gave different forces")
+    if not every <= 1e-6 * max(scale, 1e-12):
+        sys.exit("the contact rules on the near entries gave other forces than on all")
 
 
 if __name__ == "__main__":
