@@ -153,7 +153,7 @@ def peer_comparison(results: dict) -> list[str]:
                         f"{'yes' if rel < CRITERIA['relative'] else 'no'} / "
                         f"{'yes' if abs(diff) < CRITERIA['sigmas'] * sigma else 'no'} / "
                         f"{'yes' if sem_ok else 'no'} |")
-        if seen and set(codes) - seen:
+        if set(codes) - seen:
             missing.append(f"- {name}: no run of this scene by "
                            + ", ".join(sorted(set(codes) - seen)) + " yet.")
     if not rows:
