@@ -144,7 +144,8 @@ def wall_forces(b: Bodies, tab: Tables, wall, material, pairs, spring, t, model,
 def _near_wall_forces(b: Bodies, tab: Tables, wall, material, pairs, spring, t, model,
                       capacity: int) -> WallForces:
     """:func:`wall_forces` of a mesh wall's list on the entries whose sphere is within its
-    radius of the triangle's plane or carries a spring from the last step, gathered into
+    radius of the triangle's plane and of a ball around it (``Mesh.near_listed``) or carries a
+    spring from the last step, gathered into
     ``capacity`` slots, the results put back into the list's slots (zero for every other
     entry: it neither touches nor held a spring, so its force and new spring are zero, and the
     mesh's rules per sphere, the merge of similar contacts and the hand-over of springs, see

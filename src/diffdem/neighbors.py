@@ -384,16 +384,14 @@ def layout_with(layout, nbrs: Neighbors, spec: NeighborSpec | None = None,
     contact law runs on its ``contact_capacity`` slots of touching pairs (a step then has to
     report them through :func:`saw_contacts`), and (``mesh_contacts``) a mesh wall's on
     :func:`mesh_contact_slots` of its entries; without, on every listed pair and entry."""
-    if spec is None:
-        return replace(layout, pair_i=nbrs.pair_i, pair_j=nbrs.pair_j,
-                       wall_pairs=nbrs.wall_pairs, contact_capacity=0, wall_contact_capacity=())
     return replace(layout, pair_i=nbrs.pair_i, pair_j=nbrs.pair_j, wall_pairs=nbrs.wall_pairs,
-                   contact_capacity=spec.contact_capacity,
-                   wall_contact_capacity=mesh_contact_slots(spec) if mesh_contacts else ())
+                   contact_capacity=0 if spec is None else spec.contact_capacity,
+                   wall_contact_capacity=(mesh_contact_slots(spec)
+                                          if spec is not None and mesh_contacts else ()))
 
 
 #: a mesh wall's contact rules and law run on this share of its list's slots (at least
-#: MESH_CONTACT_MIN): the entries near their triangle's plane or holding a spring (a step with
+#: MESH_CONTACT_MIN): the entries near their triangle or holding a spring (a step with
 #: more runs every entry, correct and slower). A sphere lists every triangle within its radius
 #: plus the skin; on the dragged bowl 22 of the bowl wall's 1163 entries were near, and 118 of
 #: the floor's 151 (two triangles under a resting bed: there it runs every entry)

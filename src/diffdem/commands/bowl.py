@@ -549,7 +549,7 @@ def simulate(cfg, *, out: Path | None = None, progress=None, vtk_dir: Path | Non
                     "dt_s": res["dt"], "steps_per_contact": res["steps_per_contact"],
                     "stiffness_scale": cfg["run"]["stiffness_scale"],
                     "rod_speed_m_s": cfg["rod"]["speed"], "wall_time_s": wall,
-                    "compile_time_s": wall and res["compile_s"],
+                    "compile_time_s": None if wall is None else res["compile_s"],
                     "invocations": res["invocations"],
                     "list_builds": res["list_builds"],
                     "list_enlargements": res["list_enlargements"],
