@@ -315,10 +315,10 @@ def run_liggghts(sc: dict, work: Path) -> dict:
     segments = liggghts_segments(sc)
     # skin half the smallest radius, as Yade's default verletDist
     skin = 0.5 * float(np.min(sc["r"]))
+    surfaces = triangles(sc["cfg"], LIGGGHTS_RING_HEIGHT)
     fingerprint = hashlib.sha256("\n".join(
         [liggghts_input(sc, skin, segments), liggghts_data(sc)]
-        + [np.asarray(c).tobytes().hex()
-           for c in triangles(sc["cfg"], LIGGGHTS_RING_HEIGHT).values()]).encode()).hexdigest()
+        + [np.asarray(c).tobytes().hex() for c in surfaces.values()]).encode()).hexdigest()
     plan_file = work / "plan.json"
     plan = json.loads(plan_file.read_text()) if plan_file.is_file() else {}
     done = max((int(p.suffix[1:]) for p in work.glob("restart.*") if p.suffix[1:].isdigit()),
@@ -330,7 +330,7 @@ def run_liggghts(sc: dict, work: Path) -> dict:
                       work / "final.dump"]:
             stale.unlink(missing_ok=True)
         plan, done = {"fingerprint": fingerprint, "invocations": []}, 0
-        for name, corners in triangles(sc["cfg"], LIGGGHTS_RING_HEIGHT).items():
+        for name, corners in surfaces.items():
             write_stl(work / f"{name}.stl", corners, binary=False, name=name)  # 3.8.0: ASCII
         (work / "packing.data").write_text(liggghts_data(sc))
     for inv in plan["invocations"]:  # one stopped: it ended when its log was last written
@@ -361,7 +361,10 @@ def run_liggghts(sc: dict, work: Path) -> dict:
             r"Loop time of (\S+) on \d+ procs for (\d+) steps", (work / inv["log"]).read_text())]
         loops += times[:end - inv["start"]]
         if end > inv["start"]:
-            rec = np.loadtxt(work / inv["records"], comments="#", ndmin=2)
+            # a stopped invocation may have left a last line half written (after its last
+            # restart, so outside the rows kept): skip lines that do not parse
+            rec = np.atleast_2d(np.genfromtxt(work / inv["records"], comments="#",
+                                              invalid_raise=False))
             recs.append(rec[(rec[:, 0] > before[inv["start"]]) & (rec[:, 0] <= before[end])])
     if len(loops) != len(segments):
         raise PeerError(f"LIGGGHTS stopped after {len(loops)} of {len(segments)} segments "
