@@ -94,6 +94,9 @@ def test_a_run_resumed_after_a_refit_grows_its_lists_as_the_uninterrupted_run():
     assert refit_plan(points, n - 1, n, 1) == ((), REFIT_FACTOR)
     # too few steps after a point: no refit there, so no refit's growth after it either
     assert refit_plan((n - 10,), n - 5, n, 1) == ((), GROW_FACTOR)
+    # too few before the next refit: only the later one (one compilation fewer)
+    close = (REFIT_MIN_STEPS, 2 * REFIT_MIN_STEPS - 10)
+    assert refit_plan(close, 0, n, 1) == ((2 * REFIT_MIN_STEPS - 10,), GROW_FACTOR)
 
 
 def test_a_killed_run_resumes_to_the_uninterrupted_result(small, tmp_path):

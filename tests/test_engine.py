@@ -144,7 +144,7 @@ def test_overflowing_start_lists_are_rebuilt_not_trusted():
 def test_refit_cuts_padded_lists_without_changing_the_run():
     """Lists sized 3x the pairs (as a settling phase leaves them) refit mid-run to 1.15x:
     smaller capacities that still hold every pair and wall contact, and the same trajectory
-    (an early rebuild changes no contact; only the order of the force sums may differ)."""
+    (the cut drops padding only: no rebuild, the same list entries in the same order)."""
     x, v, params = _scene(12, seed=1)
     sim = engine.setup(x, params, np.zeros(len(x), int), [1, 1], Model(dt=2e-6), velocity=v,
                        skin=2e-5, capacity_factor=3.0)
@@ -154,7 +154,7 @@ def test_refit_cuts_padded_lists_without_changing_the_run():
     assert after.pair_capacity < before.pair_capacity
     assert all(a <= b for a, b in zip(after.facet_capacity, before.facet_capacity, strict=True))
     assert int(cut.nbrs.max_pairs) <= after.pair_capacity and not engine.overflowed(cut)
-    assert int(cut.nbrs.builds) > int(ref.nbrs.builds)  # the refit's own rebuild
+    assert int(cut.nbrs.builds) == int(ref.nbrs.builds)  # nothing rebuilt out of turn
     np.testing.assert_allclose(np.asarray(cut.state.position), np.asarray(ref.state.position),
                                rtol=0, atol=1e-14)
     np.testing.assert_allclose(np.asarray(cut.state.velocity), np.asarray(ref.state.velocity),
@@ -164,6 +164,46 @@ def test_refit_cuts_padded_lists_without_changing_the_run():
     again = engine.refit(cut, params, 50.0)
     assert replace(again.spec.lists, contact_capacity=0) == replace(after, contact_capacity=0)
     assert nb.contact_slots(again.spec.lists) <= nb.contact_slots(after)
+    # a cut that would drop an entry is refused
+    with pytest.raises(ValueError, match="drop listed pairs"):
+        nb.cut(replace(after, pair_capacity=int(cut.nbrs.max_pairs) - 1), cut.nbrs, cut.state)
+
+
+def test_census_counts_what_a_fresh_build_counts():
+    """The host census (what a refit sizes the lists by) against the counters of a build at
+    the same positions, for one run and for a batch of two."""
+    x, v, params = _scene(12, seed=1)
+    sim = engine.setup(x, params, np.zeros(len(x), int), [1, 1], Model(dt=2e-6), velocity=v,
+                       skin=2e-5, capacity_factor=3.0)
+    seen = set()
+    for records in (2, 4):  # spheres in contact; later, spheres near the floor
+        end, _ = engine.simulate(sim, params, records, 50, chunk_records=records)
+        built = nb._jit_build(end.spec.lists, end.state.position, params.radius, params.walls,
+                              end.state.time)
+        counted = nb.census(end.spec.lists, built, end.state.position, params.radius)
+        for name in ("max_occupancy", "max_pairs", "max_contacts"):
+            assert int(getattr(counted, name)) == int(getattr(built, name)), name
+        assert [int(a) for a in counted.max_facets] == [int(a) for a in built.max_facets]
+        seen.update(name for name in ("max_contacts", "max_pairs") if getattr(built, name))
+        seen.update("wall" for a in built.max_facets if int(a))
+    assert seen == {"max_contacts", "max_pairs", "wall"}
+    pair = engine.stack([built, built])
+    both = nb.census(end.spec.lists, pair, np.stack([end.state.position] * 2), params.radius)
+    assert np.asarray(both.max_pairs).tolist() == [int(built.max_pairs)] * 2
+
+
+def test_a_shorter_last_chunk_runs_the_chunks_program():
+    """10 records in chunks of 4 (4 + 4 + 2): one compiled program for all three chunks, and
+    the same records and end state as one chunk of 10."""
+    sim, params = _chunk_scene()
+    whole, rw = engine.simulate(sim, params, 10, 20, chunk_records=10)
+    before = engine._rollout._cache_size()
+    parts, rp = engine.simulate(sim, params, 10, 20, chunk_records=4)
+    assert engine._rollout._cache_size() == before + 1
+    assert rp.time.shape == rw.time.shape == (10,)
+    np.testing.assert_array_equal(rp.wall_force_mean, rw.wall_force_mean)
+    np.testing.assert_array_equal(np.asarray(parts.state.position),
+                                  np.asarray(whole.state.position))
 
 
 def test_contact_law_on_the_touching_pairs_only_is_the_law_on_every_listed_pair():
@@ -176,8 +216,8 @@ def test_contact_law_on_the_touching_pairs_only_is_the_law_on_every_listed_pair(
                        skin=2e-5)
     every = replace(sim.spec.lists, contact_capacity=0)
     assert sim.spec.lists.contact_capacity == 0  # chosen for 12 spheres: not worth it
-    ref, _ = engine.simulate(replace(sim, spec=replace(sim.spec, lists=every)), params, 4, 50)
-    touching = int(ref.nbrs.max_contacts)
+    ref, _, _ = engine.advance(replace(sim, spec=replace(sim.spec, lists=every)), params, 4, 50)
+    touching = int(ref.nbrs.max_contacts)  # the most over the chunk
     assert 4 < touching < every.pair_capacity
     tight = replace(sim, spec=replace(sim.spec, lists=replace(every, contact_capacity=4)))
     end, _, redone = engine.advance(tight, params, 4, 50)

@@ -23,7 +23,7 @@ compiles that way, so they are unchanged.
 
 ``DIFFDEM_XLA_DEFAULTS=1`` in the environment turns the options off (to measure their effect).
 
-A run that grows a list compiles its step again (~20 s for the bowl on one CPU core):
+A run that grows or cuts a list compiles its step again (~10-20 s for the bowl on one CPU core):
 :func:`compile_clock` measures what a run spent compiling, and :func:`enable_persistent_cache`
 keeps the compiled programs so that the same run a second time compiles (almost) nothing.
 """

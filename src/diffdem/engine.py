@@ -118,7 +118,7 @@ def step(run: Run, params: Params, axis_name=None) -> tuple[Run, Forces]:
 
 
 def rollout(run: Run, params: Params, n_records: int, record_every: int = 1,
-            checkpoint: bool = True, particles: bool = True, axis_name=None
+            checkpoint: bool = True, particles: bool = True, axis_name=None, active=None
             ) -> tuple[Run, Recorded]:
     """``n_records * record_every`` steps in one scan under ``run.spec`` (pure; jit with
     ``n_records``, ``record_every``, ``checkpoint`` and ``particles`` static). Check
@@ -131,7 +131,9 @@ def rollout(run: Run, params: Params, n_records: int, record_every: int = 1,
     record): a long run then stores kilobytes, not gigabytes. Vmapped, give the vmap an
     ``axis_name`` and pass it here: the batch then rebuilds its lists together, as one branch
     (see :func:`diffdem.neighbors.update`; without it every step rebuilds every member's
-    lists)."""
+    lists). ``active`` (traced, optional): only the first ``active`` records are run, the
+    state stays as it is through the rest and their records are zeros; one compiled program
+    then serves a shorter chunk too (the bowl's last chunk compiled its own, ~15 s)."""
 
     def segment(carry, _):
         def body(c, _):
@@ -147,15 +149,25 @@ def rollout(run: Run, params: Params, n_records: int, record_every: int = 1,
         return (s, n), rec
 
     seg = jax.checkpoint(segment) if checkpoint else segment
-    (state, nbrs), recs = jax.lax.scan(seg, (run.state, run.nbrs), None, length=n_records)
+    carry, xs = (run.state, run.nbrs), None
+    if active is not None:
+        idle = jax.tree_util.tree_map(lambda a: jnp.zeros(a.shape, a.dtype),
+                                      jax.eval_shape(seg, carry, None)[1])
+        run_seg, xs = seg, jnp.arange(n_records)
+
+        def seg(c, k):  # noqa: F811  (the segment, or nothing past ``active``)
+            return jax.lax.cond(k < active, lambda c: run_seg(c, None), lambda c: (c, idle), c)
+
+    (state, nbrs), recs = jax.lax.scan(seg, carry, xs, length=n_records)
     return replace(run, state=state, nbrs=nbrs), recs
 
 
 def _rollout_batch(run: Run, params: Params, n_records: int, record_every: int,
-                   checkpoint: bool, particles: bool):
-    """:func:`rollout` vmapped over the leading axis of ``run`` and ``params``."""
+                   checkpoint: bool, particles: bool, active=None):
+    """:func:`rollout` vmapped over the leading axis of ``run`` and ``params`` (``active`` is
+    the batch's, not a member's: the gate stays a branch)."""
     return jax.vmap(lambda r, p: rollout(r, p, n_records, record_every, checkpoint, particles,
-                                         BATCH_AXIS), axis_name=BATCH_AXIS)(run, params)
+                                         BATCH_AXIS, active), axis_name=BATCH_AXIS)(run, params)
 
 
 #: the vmap axis of a batched rollout (the batch rebuilds its lists together)
@@ -208,7 +220,7 @@ def _rebuild_states(state, nbrs, params, lists: nb.NeighborSpec, batched: bool):
     return _map(one, batched)(state, nbrs, params)
 
 
-#: one compiled program (op by op, carrying the springs over cost a bowl's refit 25 s)
+#: one compiled program (op by op, carrying the springs over took a bowl 25 s)
 _rebuild_jit = compilation.jit(_rebuild_states, static_argnames=("lists", "batched"))
 
 
@@ -218,48 +230,52 @@ def _rebuilt(run: Run, params: Params, lists: nb.NeighborSpec, batched: bool) ->
     return Run(state, nbrs, run.layout, replace(run.spec, lists=lists))
 
 
-def _fresh_lists(run: Run, params: Params, batched: bool) -> nb.Neighbors:
-    """Lists built now at ``run``'s capacities (every member of a batch)."""
-
-    def one(state, p):
-        return nb.build(run.spec.lists, state.position, p.radius, tuple(p.walls), state.time)
-
-    return _map(one, batched)(run.state, params)
-
-
-_fresh_lists_jit = compilation.jit(_fresh_lists, static_argnames=("batched",))
-
-
 def refit(run: Run, params: Params, factor: float = 1.15, batched: bool = False) -> Run:
-    """``run`` with its lists rebuilt now and capacities cut to ``factor`` times the counts
-    they hold now, where that is smaller (never larger). Every padding slot of a list costs a
-    step as much as a pair does (the force law runs on all of them), and lists grown while a
-    bed settled keep the room of :func:`advance`'s ``grow_factor``: on the dragged bowl, pair
-    capacity 1.5x the pairs held ran 1.37x slower than 1.05x. An early rebuild changes no
-    contact; springs are carried over."""
-    counts = nb.worst(_fresh_lists_jit(run, params, batched=batched))  # as they are now
-    lists = nb.shrink(run.spec.lists, counts, factor)
-    return _rebuilt(run, params, lists, batched)
+    """``run`` with its lists cut to ``factor`` times the largest counts they held since their
+    counters were last set (:func:`simulate` sets them to what the lists hold after every
+    chunk, so: the counts of the last chunk), where that is smaller (never larger). Every
+    padding slot of a list costs a step as much as a pair does (the force law runs on all of
+    them), and lists grown while a bed settled keep the room of :func:`advance`'s
+    ``grow_factor``: on the dragged bowl, pair capacity 1.5x the pairs held ran 1.37x slower
+    than 1.05x. The cut drops padding only (host side, nothing compiled): every listed pair,
+    wall entry and spring stays, and the trajectory with it."""
+    lists = nb.shrink(run.spec.lists, nb.worst(run.nbrs), factor)
+    nbrs, state = nb.cut(lists, run.nbrs, run.state)
+    nbrs = nb.census(lists, nbrs, state.position, params.radius)  # counted afresh from here
+    return Run(state, nbrs, run.layout, replace(run.spec, lists=lists))
 
 
 def advance(run: Run, params: Params, n_records: int, record_every: int = 1, *,
             batched: bool = False, particles: bool = True, grow_factor: float = GROW_FACTOR,
             max_redo: int = 8, max_pair_capacity: int | None = None,
-            compacting: bool = False) -> tuple[Run, Recorded, int]:
+            compacting: bool = False, length: int | None = None) -> tuple[Run, Recorded, int]:
     """The rollout on the host, trusted: jitted (with ``batched``, vmapped over the leading axis
     of ``run`` and ``params``), and while the lists of any member overflowed, redone from
     ``run`` with capacities grown to ``grow_factor`` times the largest counts any member saw (at
     most ``max_redo`` times, then SimulationError; more than ``max_pair_capacity`` pairs:
     InputError). Start lists that themselves overflowed are rebuilt first. ``compacting``: see
-    :func:`diffdem.neighbors.grow`. Returns the Run after the steps (its spec grown if
-    needed), the records (device arrays) and the number of redos."""
+    :func:`diffdem.neighbors.grow`. ``length``: the records of the compiled program, of which
+    the first ``n_records`` are run (:func:`rollout`'s ``active``; by default ``n_records``):
+    chunks of different lengths then share one program. Returns the Run after the steps (its
+    spec grown if needed), the records (device arrays) and the number of redos."""
+    length = n_records if length is None else max(length, n_records)
     redone = 0
     if overflowed(run):  # the start lists are themselves incomplete: rebuild them
         lists = nb.grow(run.spec.lists, nb.worst(run.nbrs), grow_factor, max_pair_capacity)
         run = _rebuilt(run, params, lists, batched)
         redone += 1
-    go = _rollout_batched if batched else _rollout
-    out, rec = go(run, params, n_records, record_every, False, particles)
+    rollout_jit = _rollout_batched if batched else _rollout
+    axis = 1 if batched else 0
+
+    def go(run):
+        out, rec = rollout_jit(run, params, length, record_every, False, particles,
+                               active=jnp.int32(n_records))
+        if length > n_records:
+            rec = jax.tree_util.tree_map(
+                lambda a: jax.lax.slice_in_dim(a, 0, n_records, axis=axis), rec)
+        return out, rec
+
+    out, rec = go(run)
     enlarged = 0
     while overflowed(out):
         if enlarged == max_redo:
@@ -270,7 +286,7 @@ def advance(run: Run, params: Params, n_records: int, record_every: int = 1, *,
         run = _resized(run, out.nbrs, lists, batched)
         redone += 1
         enlarged += 1
-        out, rec = go(run, params, n_records, record_every, False, particles)
+        out, rec = go(run)
     return out, rec, redone
 
 
@@ -388,13 +404,16 @@ def simulate(run: Run, params: Params, n_records: int, record_every: int = 1,
         run, rec, r = advance(run, params, m, record_every, batched=batched, particles=particles,
                               grow_factor=grow, max_redo=max_redo,
                               max_pair_capacity=max_pair_capacity,
-                              compacting=done < settling)
+                              compacting=done < settling, length=chunk_records)
         rec = jax.tree_util.tree_map(np.asarray, rec)
         out.append(rec)
         redone += r
         if any(done < at <= done + m for at in refits):
             run = refit(run, params, refit_factor, batched)
             grow = refit_factor  # an overflow after it grows by as little (1.5x would undo it)
+        else:  # the counters start afresh: a refit sizes the lists by the last chunk's counts
+            run = replace(run, nbrs=nb.census(run.spec.lists, run.nbrs, run.state.position,
+                                              params.radius))
         done += m
         k += 1
         if progress is not None:

@@ -121,6 +121,8 @@ class Neighbors:
     reference_body: tuple  # per wall: None or (N, 3) body-frame positions at the last build
     overflow: jnp.ndarray  # bool, sticky
     builds: jnp.ndarray  # int, number of builds
+    # the counters: the largest seen since they were set (by a build, or by :func:`census`,
+    # which diffdem.engine.simulate takes after every chunk)
     max_occupancy: jnp.ndarray  # int, largest cell occupancy seen
     max_pairs: jnp.ndarray  # int, largest pair count seen
     max_facets: tuple  # per wall: int, largest list length seen (0: not listed)
@@ -685,15 +687,23 @@ def _sized(spec: NeighborSpec, nbrs: Neighbors, factor: float) -> NeighborSpec:
                    contact_capacity=max(cap(nbrs.max_contacts, 16), 16))
 
 
+#: a wall's list is cut (:func:`shrink`) to at least this many times its entries: the spheres
+#: near a stirred bed's walls come and go more than its pairs (the bowl's side wall held 19 %
+#: more 0.1 s after a cut to 1.15x: an overflow, a redone chunk and a compilation), and the
+#: wall lists are short beside the pair list (the bowl's three: ~500 entries, 5600 pairs)
+WALL_ROOM = 1.5
+
+
 def shrink(spec: NeighborSpec, nbrs: Neighbors, factor: float) -> NeighborSpec:
-    """Capacities ``factor`` times the counts of ``nbrs`` where that is below ``spec``'s
-    (never larger)."""
+    """Capacities ``factor`` times the counts of ``nbrs`` (a wall's list: at least
+    :data:`WALL_ROOM` times) where that is below ``spec``'s (never larger)."""
     new = _sized(spec, nbrs, factor)
+    walls = _sized(spec, nbrs, max(factor, WALL_ROOM))
     return _worth(replace(
         spec, cell_capacity=min(spec.cell_capacity, new.cell_capacity),
         pair_capacity=min(spec.pair_capacity, new.pair_capacity),
         facet_capacity=tuple(min(a, b) for a, b in zip(
-            spec.facet_capacity, new.facet_capacity, strict=True)),
+            spec.facet_capacity, walls.facet_capacity, strict=True)),
         contact_capacity=min(contact_slots(spec), new.contact_capacity)))
 
 
@@ -755,6 +765,74 @@ def resize(spec: NeighborSpec, nbrs: Neighbors, state):
                    wall_pairs=tuple(wp), overflow=jnp.asarray(False))
     state = replace(state, pair_spring=pad(state.pair_spring, p, 0.0), listed_spring=tuple(ms))
     return nbrs, state
+
+
+def census(spec: NeighborSpec, nbrs: Neighbors, position, radius) -> Neighbors:
+    """``nbrs`` with its counters set to what the lists hold now (host side, NumPy; any
+    leading batch axes): the largest cell occupancy at ``position``, the listed pairs and wall
+    entries, the listed pairs that touch. What :func:`shrink` needs to cut lists to their
+    present size, without compiling a build (a bowl's refit compiled two programs, ~11 s on a
+    CPU core)."""
+    grid = spec.grid
+    x = np.asarray(position, dtype=float)
+    r = np.asarray(radius, dtype=float)
+    i, j = np.asarray(nbrs.pair_i), np.asarray(nbrs.pair_j)
+    lead = i.shape[:-1]
+    xs = x.reshape((-1,) + x.shape[-2:])
+    rs = np.broadcast_to(r, lead + r.shape[-1:]).reshape(-1, r.shape[-1])
+    ii, jj = i.reshape(-1, i.shape[-1]), j.reshape(-1, j.shape[-1])
+    shape = np.asarray(grid.shape)
+    occupancy, touching = [], []
+    for xm, rm, im, jm in zip(xs, rs, ii, jj, strict=True):
+        ijk = np.clip(np.floor((xm - np.asarray(grid.lo)) / grid.cell).astype(np.int64), 0,
+                      shape - 1)
+        cid = ijk[:, 0] + shape[0] * (ijk[:, 1] + shape[1] * ijk[:, 2])
+        occupancy.append(np.bincount(cid).max())
+        d = xm[im] - xm[jm]
+        reach = rm[im] + rm[jm]
+        touching.append(np.sum((im != jm) & (np.sum(d * d, -1) < reach * reach)))
+
+    def per_member(values):  # one count per member (a scalar: the same for all)
+        a = np.asarray(values, np.int32)
+        return jnp.asarray(a.reshape(lead) if a.size == math.prod(lead) else
+                           np.broadcast_to(a, lead))
+
+    facets = tuple(per_member(0 if w is None else np.sum(np.asarray(w[1]) >= 0, axis=-1))
+                   for w in nbrs.wall_pairs)
+    return replace(nbrs, max_occupancy=per_member(occupancy),
+                   max_pairs=per_member(np.sum(i != j, axis=-1)), max_facets=facets,
+                   max_contacts=per_member(touching))
+
+
+def cut(spec: NeighborSpec, nbrs: Neighbors, state):
+    """Lists and springs cut to ``spec``'s (smaller) capacities, host side: a list keeps its
+    entries first and its padding after them, so cutting padding keeps every entry, its
+    spring and the reference positions (the run goes on as if uncut). ValueError if an entry
+    would be cut."""
+
+    def take(a, size):  # the first ``size`` slots along the list axis
+        return jnp.asarray(np.asarray(a)[(Ellipsis, slice(0, size)) + (slice(None),) *
+                                         (np.ndim(a) - np.ndim(nbrs.pair_i))])
+
+    i, j = np.asarray(nbrs.pair_i), np.asarray(nbrs.pair_j)
+    p = spec.pair_capacity
+    if p > i.shape[-1] or np.any(i[..., p:] != j[..., p:]):
+        raise ValueError("cut would drop listed pairs")
+    wp, ms = [], []
+    hist = state.listed_spring or (None,) * len(nbrs.wall_pairs)
+    for w, cap, h in zip(nbrs.wall_pairs, spec.facet_capacity or (0,) * len(nbrs.wall_pairs),
+                         hist, strict=True):
+        if w is None:
+            wp.append(None)
+            ms.append(h)
+            continue
+        tri = np.asarray(w[1])
+        if cap > tri.shape[-1] or np.any(tri[..., cap:] >= 0):
+            raise ValueError("cut would drop wall contacts")
+        wp.append((take(w[0], cap), take(w[1], cap)))
+        ms.append(take(h, cap))
+    nbrs = replace(nbrs, pair_i=take(i, p), pair_j=take(j, p), wall_pairs=tuple(wp))
+    return nbrs, replace(state, pair_spring=take(state.pair_spring, p), listed_spring=tuple(ms))
 
 
 def rebuild_into(spec: NeighborSpec, nbrs: Neighbors, state, params):

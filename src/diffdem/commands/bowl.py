@@ -30,8 +30,10 @@ RESUME_FORMAT = 5
 #: the lists are cut to size (engine.refit) when the bed has settled, and again when the
 #: averaging window starts (a stirred bed has far fewer touching pairs than a bed at rest, and
 #: the contact law runs on slots sized for them), each only when at least this many steps
-#: follow: the step then runs faster, but a refit compiles the step again (~10-15 s on a CPU,
-#: as long as ~50 000 steps of the paper's bowl take), which a short run never earns
+#: follow before the next refit or the end: the step then runs faster, but a refit compiles
+#: the step again (~10-15 s on a CPU, as long as ~50 000 steps of the paper's bowl take),
+#: which a short stretch never earns (the paper's bowl at stiffness x0.01 has 53 000 steps
+#: from the settle to the window: it refits once, at the window)
 REFIT_MIN_STEPS = 100_000
 #: a refit cuts the lists to this many times what they hold, and they grow by as much after it
 REFIT_FACTOR = 1.15
@@ -250,11 +252,16 @@ def run_scene(cfg, *, progress=None, resume_file: Path | None = None, stop_after
 def refit_plan(points, done: int, n_records: int, record_every: int) -> tuple[tuple, float]:
     """(the refits still to come, in records from ``done``; the factor an overflow grows the
     lists by now): a refit at each of ``points`` (records) that at least REFIT_MIN_STEPS
-    follow; a run resumed after one grows its lists by REFIT_FACTOR, as the uninterrupted run
-    does from then on (engine.simulate), not by engine.GROW_FACTOR."""
+    follow before the next refit or the end (decided from the last point back); a run
+    resumed after one grows its lists by REFIT_FACTOR, as the uninterrupted run does from then
+    on (engine.simulate), not by engine.GROW_FACTOR."""
     from diffdem.engine import GROW_FACTOR
 
-    due = [at for at in sorted(set(points)) if (n_records - at) * record_every >= REFIT_MIN_STEPS]
+    due, until = [], n_records
+    for at in sorted(set(points), reverse=True):
+        if (until - at) * record_every >= REFIT_MIN_STEPS:
+            due.insert(0, at)
+            until = at
     return (tuple(at - done for at in due if at > done),
             REFIT_FACTOR if any(at <= done for at in due) else GROW_FACTOR)
 
