@@ -740,6 +740,26 @@ def grow(spec: NeighborSpec, nbrs: Neighbors, factor: float = 1.5,
     return _worth(new)
 
 
+def _fit_lists(spec: NeighborSpec, nbrs: Neighbors, state, fit):
+    """``nbrs`` and the springs of ``state`` with every list array (pairs, wall entries, their
+    springs) passed through ``fit(array, capacity, fill)``, its capacity that of ``spec``."""
+    p = spec.pair_capacity
+    wp, ms = [], []
+    hist = state.listed_spring or (None,) * len(nbrs.wall_pairs)
+    for w, cap, h in zip(nbrs.wall_pairs, spec.facet_capacity or (0,) * len(nbrs.wall_pairs),
+                         hist, strict=True):
+        if w is None:
+            wp.append(None)
+            ms.append(h)
+        else:
+            wp.append((fit(w[0], cap, 0), fit(w[1], cap, -1)))
+            ms.append(fit(h, cap, 0.0))
+    nbrs = replace(nbrs, pair_i=fit(nbrs.pair_i, p, 0), pair_j=fit(nbrs.pair_j, p, 0),
+                   wall_pairs=tuple(wp))
+    return nbrs, replace(state, pair_spring=fit(state.pair_spring, p, 0.0),
+                         listed_spring=tuple(ms))
+
+
 def resize(spec: NeighborSpec, nbrs: Neighbors, state):
     """Re-pad lists and springs to ``spec``'s (larger) capacities, keeping every entry and the
     reference positions (so the next rebuild happens when it would have anyway)."""
@@ -750,21 +770,8 @@ def resize(spec: NeighborSpec, nbrs: Neighbors, state):
             raise ValueError("resize only grows lists")
         return jnp.concatenate([a, jnp.full((extra,) + a.shape[1:], fill, a.dtype)])
 
-    p = spec.pair_capacity
-    wp, ms = [], []
-    hist = state.listed_spring or (None,) * len(nbrs.wall_pairs)
-    for w, cap, h in zip(nbrs.wall_pairs, spec.facet_capacity or (0,) * len(nbrs.wall_pairs),
-                         hist, strict=True):
-        if w is None:
-            wp.append(None)
-            ms.append(h)
-        else:
-            wp.append((pad(w[0], cap, 0), pad(w[1], cap, -1)))
-            ms.append(pad(h, cap, 0.0))
-    nbrs = replace(nbrs, pair_i=pad(nbrs.pair_i, p, 0), pair_j=pad(nbrs.pair_j, p, 0),
-                   wall_pairs=tuple(wp), overflow=jnp.asarray(False))
-    state = replace(state, pair_spring=pad(state.pair_spring, p, 0.0), listed_spring=tuple(ms))
-    return nbrs, state
+    nbrs, state = _fit_lists(spec, nbrs, state, pad)
+    return replace(nbrs, overflow=jnp.asarray(False)), state
 
 
 def census(spec: NeighborSpec, nbrs: Neighbors, position, radius) -> Neighbors:
@@ -805,34 +812,25 @@ def census(spec: NeighborSpec, nbrs: Neighbors, position, radius) -> Neighbors:
 
 
 def cut(spec: NeighborSpec, nbrs: Neighbors, state):
-    """Lists and springs cut to ``spec``'s (smaller) capacities, host side: a list keeps its
-    entries first and its padding after them, so cutting padding keeps every entry, its
-    spring and the reference positions (the run goes on as if uncut). ValueError if an entry
-    would be cut."""
-
-    def take(a, size):  # the first ``size`` slots along the list axis
-        return jnp.asarray(np.asarray(a)[(Ellipsis, slice(0, size)) + (slice(None),) *
-                                         (np.ndim(a) - np.ndim(nbrs.pair_i))])
-
+    """Lists and springs cut to ``spec``'s (smaller) capacities, host side (any leading batch
+    axes): a list keeps its entries first and its padding after them, so cutting padding
+    keeps every entry, its spring and the reference positions (the run goes on as if uncut).
+    ValueError if an entry would be cut."""
     i, j = np.asarray(nbrs.pair_i), np.asarray(nbrs.pair_j)
     p = spec.pair_capacity
     if p > i.shape[-1] or np.any(i[..., p:] != j[..., p:]):
         raise ValueError("cut would drop listed pairs")
-    wp, ms = [], []
-    hist = state.listed_spring or (None,) * len(nbrs.wall_pairs)
-    for w, cap, h in zip(nbrs.wall_pairs, spec.facet_capacity or (0,) * len(nbrs.wall_pairs),
-                         hist, strict=True):
-        if w is None:
-            wp.append(None)
-            ms.append(h)
-            continue
-        tri = np.asarray(w[1])
-        if cap > tri.shape[-1] or np.any(tri[..., cap:] >= 0):
+    for w, cap in zip(nbrs.wall_pairs, spec.facet_capacity or (0,) * len(nbrs.wall_pairs),
+                      strict=True):
+        tri = None if w is None else np.asarray(w[1])
+        if tri is not None and (cap > tri.shape[-1] or np.any(tri[..., cap:] >= 0)):
             raise ValueError("cut would drop wall contacts")
-        wp.append((take(w[0], cap), take(w[1], cap)))
-        ms.append(take(h, cap))
-    nbrs = replace(nbrs, pair_i=take(i, p), pair_j=take(j, p), wall_pairs=tuple(wp))
-    return nbrs, replace(state, pair_spring=take(state.pair_spring, p), listed_spring=tuple(ms))
+
+    def take(a, size, _fill):  # the first ``size`` slots along the list axis
+        return jnp.asarray(np.asarray(a)[(Ellipsis, slice(0, size)) + (slice(None),) *
+                                         (np.ndim(a) - i.ndim)])
+
+    return _fit_lists(spec, nbrs, state, take)
 
 
 def rebuild_into(spec: NeighborSpec, nbrs: Neighbors, state, params):
