@@ -393,7 +393,10 @@ def simulate(run: Run, params: Params, n_records: int, record_every: int = 1,
     run; from then on an overflow grows them by ``refit_factor``, not ``grow_factor`` (on the
     bowl, one overflow in the drag had put back the room of the settling). ``settling``: the
     first this many records are a packing settling under gravity, whose lists are grown as
-    ``compacting`` (:func:`diffdem.neighbors.grow`).
+    ``compacting`` (:func:`diffdem.neighbors.grow`). After every chunk the lists' counters are
+    set to what they hold (:func:`diffdem.neighbors.census`), so that they then count the
+    most of the next chunk; every chunk, the last and shorter one too, runs one compiled
+    program (:func:`advance`'s ``length``).
     """
     chunk_records = n_records if chunk_records is None else max(1, min(chunk_records, n_records))
     out, done, t0, redone, k = [], 0, _time.perf_counter(), 0, 0
