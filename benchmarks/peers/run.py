@@ -274,7 +274,10 @@ def liggghts_input(sc: dict, skin: float, segments: list, start: int = 0,
         "thermo_style custom step atoms ke cpu", f"thermo {100 * e}",
         "thermo_modify lost ignore norm no",
     ]
-    turning = start > 0 and segments[start - 1][0] == "drag"
+    # the rod turns from the first drag segment of this invocation on: a fix is not kept in a
+    # restart file, only its state where the input defines it again (the mesh's nodes, as
+    # turned, are kept by the mesh's fix)
+    turning = False
     for k in range(start, len(segments)):
         phase, n = segments[k]
         if phase == "drag" and not turning:
