@@ -328,7 +328,7 @@ def run_liggghts(sc: dict, work: Path) -> dict:
                default=0)
     if plan.get("fingerprint") != fingerprint or done == 0 or plan.get("complete"):
         for stale in [*work.glob("restart.*"), *work.glob("restart_forced_*"),
-                      *work.glob("rod_force*.txt"),
+                      *work.glob("rod_force*.txt"), *work.glob("screen*.txt"),
                       *work.glob("log*.liggghts"), *work.glob("bowl*.in"),
                       work / "final.dump"]:
             stale.unlink(missing_ok=True)
