@@ -30,3 +30,20 @@ def test_every_invocation_that_drags_turns_the_rod_before_its_first_drag_segment
         assert runs[0] <= first_drag and turns[0] < first_drag, start
         if start < 2:  # the settle's segments run before the rod turns
             assert turns[0] > runs[0], start
+
+
+def test_an_invocation_on_several_processes_cuts_the_box_before_reading_it():
+    """LIGGGHTS reads ``processors`` only before the box exists (read_data / read_restart);
+    left to itself it cuts the bowl across z, and the process holding the bed does most of
+    the work. One process writes no grid at all (the serial input stays as it was)."""
+    peers = _peers()
+    sc = peers.scene(0.01, 1.25, None)
+    segments = [("settle", 10), ("drag", 10)]
+    for start in range(len(segments)):
+        serial = peers.liggghts_input(sc, 1e-3, segments, start).splitlines()
+        lines = peers.liggghts_input(sc, 1e-3, segments, start, procs=2).splitlines()
+        assert not any(line.startswith("processors") for line in serial)
+        grid = lines.index("processors * * 1")
+        read = next(k for k, line in enumerate(lines) if line.startswith("read_"))
+        assert grid < read, start
+        assert [line for line in lines if line != "processors * * 1"] == serial

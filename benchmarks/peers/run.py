@@ -4,6 +4,7 @@ and their force on the rod.
     python benchmarks/peers/run.py                          # both codes, 1.25 rev at s = 0.01
     python benchmarks/peers/run.py --codes liggghts         # one code (the other's entry stays)
     python benchmarks/peers/run.py --steps 20000            # speed only: no window statistics
+    python benchmarks/peers/run.py --codes liggghts --procs 2   # a long LIGGGHTS run, sooner
 
 Every number of the scene is taken from diffdem (``load_bowl_config`` with the stiffness scale
 and revolutions given here, the packaged 1422-sphere packing, ``bowl.time_step``'s dt) and
@@ -20,7 +21,10 @@ into those files under ``<code>_<run>`` names, so codes and speed-only runs can 
 Yade's long runs survive a stop: its script saves the scene every ``--checkpoint-every`` steps
 in its run directory, and the same command goes on from there; LIGGGHTS runs in segments of
 ``LIGGGHTS_SEGMENT_STEPS`` steps, each ending with a restart file, and the same command goes on
-from the last one (bit for bit the records of a run done in one invocation).
+from the last one (bit for bit the records of a run done in one invocation). ``--procs N`` runs
+a LIGGGHTS invocation under ``mpirun -np N`` (for the force of a long run, not for its speed:
+such a run's particle-steps/s are marked as not one thread's; on the x1 bowl two processes ran
+1.4x one, as the mesh walls, not the pairs, take most of LIGGGHTS' time there).
 
 Both peers get the same surfaces as triangles from diffdem.mesh: a square floor of two triangles
 (fewest edges), the bowl's wall and the rod's side as ``walls.segments`` (96) flats (they lie at
@@ -240,19 +244,22 @@ def liggghts_segments(sc: dict, size: int | None = None) -> list[tuple[str, int]
 
 
 def liggghts_input(sc: dict, skin: float, segments: list, start: int = 0,
-                   records: str = "rod_force.txt") -> str:
+                   records: str = "rod_force.txt", procs: int = 1) -> str:
     """The input of one LIGGGHTS invocation that runs ``segments[start:]``: from the packing
     (``start`` 0) or from the restart file the segment before ``start`` ended with. Each
     segment ends with ``restart.<k>`` (k segments done; written to a temporary name and
-    renamed, so that a stop while writing leaves the previous one whole, which is removed)."""
+    renamed, so that a stop while writing leaves the previous one whole, which is removed).
+    With ``procs`` > 1 the box is cut across x and y only: the bed lies on the floor, and
+    LIGGGHTS' own choice (cut across z) leaves one process most of the spheres."""
     c, s, e = sc["ceramic"], sc["steel"], sc["record_every"]
     lines = ["# the drag-finishing bowl, written by benchmarks/peers/run.py (do not edit)"]
+    grid = ["processors * * 1"] if procs > 1 else []
     if start == 0:
         lines += ["atom_style granular", "atom_modify map array", "boundary f f f",
-                  "newton off", "communicate single vel yes", "units si",
+                  "newton off", "communicate single vel yes", "units si", *grid,
                   "read_data packing.data"]
     else:  # the restart holds the atoms, box, time step count and contact histories
-        lines += ["atom_modify map array", f"read_restart restart.{start}",
+        lines += ["atom_modify map array", *grid, f"read_restart restart.{start}",
                   "communicate single vel yes", "newton off"]
     lines += [
         f"neighbor {num(skin)} bin", "neigh_modify delay 0", "hard_particles yes",
@@ -304,12 +311,15 @@ def liggghts_data(sc: dict) -> str:
     return "\n".join(head + ["", "Atoms", ""] + atoms) + "\n"
 
 
-def run_liggghts(sc: dict, work: Path) -> dict:
+def run_liggghts(sc: dict, work: Path, procs: int = 1) -> dict:
     """LIGGGHTS: records (fix ave/time), loop times of settle and drag, final positions. The
     run goes in segments (:func:`liggghts_segments`), each ending with a restart file; started
     again after a stop, it goes on from the last segment finished (``plan.json`` in ``work``
     keeps the invocations; a plan of another scene, or of a run that finished, starts
-    afresh)."""
+    afresh). ``procs`` > 1 runs this invocation under ``mpirun -np procs`` (a restart file does
+    not depend on the decomposition, so a run may go on with another count; its records are
+    then no longer bit for bit those of one serial run, and its loop times are not one
+    thread's: each invocation's count is kept in the plan and the result)."""
     import hashlib
 
     from diffdem.io.stl import write_stl
@@ -342,13 +352,16 @@ def run_liggghts(sc: dict, work: Path) -> dict:
             inv["t1"] = log.stat().st_mtime if log.is_file() else inv["t0"]
     i = len(plan["invocations"])
     name, log = f"bowl.{i}.in", f"log.{i}.liggghts"
-    (work / name).write_text(liggghts_input(sc, skin, segments, done, f"rod_force.{i}.txt"))
+    (work / name).write_text(liggghts_input(sc, skin, segments, done, f"rod_force.{i}.txt",
+                                                procs))
     plan["invocations"].append({"start": done, "t0": time.time(), "t1": None, "log": log,
-                                "records": f"rod_force.{i}.txt"})
+                                "records": f"rod_force.{i}.txt", "procs": procs})
     plan_file.write_text(json.dumps(plan, indent=1))
     (work / "final.dump").unlink(missing_ok=True)
     # no -screen none: 3.8.0 crashes writing a mesh warning to a closed screen
     cmd = [lmp, "-in", name, "-log", log]
+    if procs > 1:
+        cmd = [require("mpirun"), "--allow-run-as-root", "-np", str(procs)] + cmd
     if shutil.which("stdbuf"):  # line-buffered, so that an error reaches screen.txt
         cmd = ["stdbuf", "-oL"] + cmd
     execute(cmd, work, work / f"screen.{i}.txt")
@@ -381,6 +394,7 @@ def run_liggghts(sc: dict, work: Path) -> dict:
     return {
         "version": version([lmp, "-log", "none", "-h"], r"LIGGGHTS \(Version [^)]*\)", work),
         "command": " ".join(["OMP_NUM_THREADS=1"] + cmd), "invocations": len(invs),
+        "processes": [v.get("procs", 1) for v in invs],
         "wall_s": sum(v["t1"] - v["t0"] for v in invs),
         "settle_s": settle_s, "drag_s": sum(t for t, _ in loops) - settle_s,
         "steps_done": sum(n for _, n in loops), "segments": len(segments),
@@ -433,6 +447,9 @@ def summarise(code: str, sc: dict, raw: dict) -> dict:
            "stiffness_scale": sc["stiffness_scale"], "revolutions": sc["revolutions"],
            "rod_speed_m_s": sc["cfg"]["rod"]["speed"],
            "speed_only": sc["speed_only"], "threads": 1, "wall_s": raw["wall_s"],
+           # MPI processes of each invocation (LIGGGHTS --procs); other than [1]: not one
+           # thread's speed
+           "processes": raw.get("processes", [1]),
            "invocations": raw.get("invocations", 1),
            "run_s": run_s, "settle_s": raw["settle_s"], "drag_s": raw["drag_s"],
            "particle_steps_per_s": n * sc["steps"] / run_s,
@@ -508,6 +525,9 @@ def write_markdown(results: dict, path: Path):
             lines.append(f"- {name}: each sphere touching the rod had on average "
                          f"{c['rod_facet_contacts_per_sphere']:.2f} facet contacts with it "
                          "(Yade counts every touched facet).")
+        if max(c.get("processes", [1])) > 1:
+            lines.append(f"- {name}: its invocations ran with {c['processes']} MPI processes "
+                         "(--procs), so its particle-steps/s are not one thread's.")
         if c.get("record_hook_s") is not None:
             lines.append(f"- {name}: the Python hook that sums the rod force after every step "
                          f"took {c['record_hook_s']:.1f} s of the {c['run_s']:.1f} s; without "
@@ -525,17 +545,23 @@ def main(argv=None) -> int:
     ap.add_argument("--checkpoint-every", type=int, default=100_000,
                     help="Yade saves its scene every this many steps; run again, it goes on "
                          "from there (default 100000)")
+    ap.add_argument("--procs", type=int, default=1,
+                    help="LIGGGHTS: MPI processes of this invocation (default 1; its speed is "
+                         "then not one thread's)")
     ap.add_argument("--steps", type=int, default=None,
                     help="run only this many steps in all (speed only: no window statistics)")
     args = ap.parse_args(argv)
     if args.steps is not None and args.steps < 1:
         ap.error("--steps must be positive")
+    if args.procs < 1:
+        ap.error("--procs must be positive")
     if args.checkpoint_every < 1:
         ap.error("--checkpoint-every must be positive")
 
     from diffdem.provenance import provenance
 
-    runners = {"yade": run_yade, "liggghts": run_liggghts}
+    runners = {"yade": run_yade,
+               "liggghts": lambda sc, work: run_liggghts(sc, work, args.procs)}
     try:
         for code in args.codes:  # fail before any long run if one is missing
             require(code)
