@@ -243,7 +243,8 @@ def peers(args, log):
         c = runs[f"{code}_s{args.stiffness_scale:g}_rev{args.revolutions:g}"]
         out["codes"][code] = {k: c.get(k) for k in (
             "version", "particle_steps_per_s", "particle_steps_per_s_settle",
-            "particle_steps_per_s_drag", "run_s", "F_n_mean_N", "F_n_sem_N", "threads")}
+            "particle_steps_per_s_drag", "run_s", "F_n_mean_N", "F_n_sem_N", "threads",
+            "pair_share_settle", "pair_share_drag")}
         log(f"  {code}: {c['particle_steps_per_s']:.3g} particle-steps/s, F_n = "
             f"{c['F_n_mean_N']:.3f} +/- {c['F_n_sem_N']:.3f} N")
     return out
@@ -328,6 +329,13 @@ def write(path: Path, doc: dict):
                          f"{c['particle_steps_per_s_drag']:.3g} | {c['F_n_mean_N']:.3f} ± "
                          f"{c['F_n_sem_N']:.3f} | {ratios} |")
         lines.append("")
+        for code, c in p["codes"].items():
+            if c.get("pair_share_drag") is not None:
+                lines.append(f"{code} spent {100 * c['pair_share_settle']:.0f} % (settle) and "
+                             f"{100 * c['pair_share_drag']:.0f} % (drag) of its loops on the "
+                             "sphere-sphere pairs, the rest on its fixes (mesh walls, the rod's "
+                             "force, integration).")
+                lines.append("")
     path.with_suffix(".md").write_text("\n".join(lines))
 
 

@@ -47,3 +47,15 @@ def test_an_invocation_on_several_processes_cuts_the_box_before_reading_it():
         read = next(k for k, line in enumerate(lines) if line.startswith("read_"))
         assert grid < read, start
         assert [line for line in lines if line != "processors * * 1"] == serial
+
+
+def test_loop_times_read_each_runs_seconds_steps_and_pair_seconds():
+    """The "Loop time" line of each run and the pair style's seconds under it, as LIGGGHTS
+    3.8.0 writes them; a run stopped before its breakdown gives None for the pair."""
+    log = ("Loop time of 69.3645 on 1 procs for 169728 steps with 1422 atoms, finish time x\n"
+           "\n\nPair  time (%) = 32.3816 (46.6833)\nNeigh time (%) = 0.08 (0.1)\n"
+           "Loop time of 159.858 on 2 procs for 266696 steps with 1422 atoms, finish time y\n"
+           "\n\nPair  time (%) = 42.7804 (26.7615)\n"
+           "Loop time of 4.4 on 1 procs for 499744 steps with 1422 atoms, finish time z\n")
+    assert _peers().loop_times(log) == [(69.3645, 169728, 32.3816),
+                                        (159.858, 266696, 42.7804), (4.4, 499744, None)]

@@ -311,6 +311,17 @@ def liggghts_data(sc: dict) -> str:
     return "\n".join(head + ["", "Atoms", ""] + atoms) + "\n"
 
 
+def loop_times(log: str) -> list[tuple[float, int, float | None]]:
+    """(seconds, steps, seconds in the pair style or None) of every ``run`` in a LIGGGHTS log:
+    its "Loop time" line and the "Pair time" line of the breakdown after it (the rest of a
+    loop goes to the fixes: the mesh walls, their stress, the integration)."""
+    out = []
+    for m in re.finditer(r"Loop time of (\S+) on \d+ procs for (\d+) steps", log):
+        pair = re.match(r"[^\n]*\n\s*\n\s*Pair\s+time \(%\) = (\S+)", log[m.end():])
+        out.append((float(m.group(1)), int(m.group(2)), float(pair.group(1)) if pair else None))
+    return out
+
+
 def run_liggghts(sc: dict, work: Path, procs: int = 1) -> dict:
     """LIGGGHTS: records (fix ave/time), loop times of settle and drag, final positions. The
     run goes in segments (:func:`liggghts_segments`), each ending with a restart file; started
@@ -373,9 +384,7 @@ def run_liggghts(sc: dict, work: Path, procs: int = 1) -> dict:
     before = np.concatenate([[0], np.cumsum([n for _, n in segments])])
     loops, recs = [], []
     for inv, end in zip(invs, ends, strict=True):
-        times = [(float(t), int(n)) for t, n in re.findall(
-            r"Loop time of (\S+) on \d+ procs for (\d+) steps", (work / inv["log"]).read_text())]
-        loops += times[:end - inv["start"]]
+        loops += loop_times((work / inv["log"]).read_text())[:end - inv["start"]]
         if end > inv["start"]:
             # a stopped invocation may have left a last line half written (after its last
             # restart, so outside the rows kept): skip lines that do not parse
@@ -389,15 +398,19 @@ def run_liggghts(sc: dict, work: Path, procs: int = 1) -> dict:
     dump = np.loadtxt(work / "final.dump", skiprows=9, ndmin=2)
     plan["complete"] = True  # the same command again runs it afresh
     plan_file.write_text(json.dumps(plan, indent=1))
-    settle_s = sum(t for (t, _), (phase, _) in zip(loops, segments, strict=True)
-                   if phase == "settle")
+    settle = [phase == "settle" for phase, _ in segments]
+    settle_s = sum(t for (t, _, _), s in zip(loops, settle, strict=True) if s)
+    pair_s = [p for _, _, p in loops]
+    pair = (None if None in pair_s else  # seconds in the pair style, settle and drag
+            (sum(p for p, s in zip(pair_s, settle, strict=True) if s),
+             sum(p for p, s in zip(pair_s, settle, strict=True) if not s)))
     return {
         "version": version([lmp, "-log", "none", "-h"], r"LIGGGHTS \(Version [^)]*\)", work),
         "command": " ".join(["OMP_NUM_THREADS=1"] + cmd), "invocations": len(invs),
         "processes": [v.get("procs", 1) for v in invs],
         "wall_s": sum(v["t1"] - v["t0"] for v in invs),
-        "settle_s": settle_s, "drag_s": sum(t for t, _ in loops) - settle_s,
-        "steps_done": sum(n for _, n in loops), "segments": len(segments),
+        "settle_s": settle_s, "drag_s": sum(t for t, _, _ in loops) - settle_s,
+        "pair_s": pair, "steps_done": sum(n for _, n, _ in loops), "segments": len(segments),
         "time": (rec[:, 0] - 0.5 * (sc["record_every"] - 1)) * sc["dt"], "force": rec[:, 1:4],
         "final_positions": dump[:, 1:4], "final_radii": dump[:, 4],
         "record": "mean over each record interval (fix ave/time 1 N N of fix "
@@ -458,6 +471,11 @@ def summarise(code: str, sc: dict, raw: dict) -> dict:
            "particle_steps_per_s_drag": (n * sc["drag_steps"] / raw["drag_s"]
                                          if sc["drag_steps"] else None),
            "particle_steps_per_s_whole_process": n * sc["steps"] / raw["wall_s"],
+           # LIGGGHTS: the share of its loops spent in the pair style (sphere-sphere contacts)
+           "pair_share_settle": (raw["pair_s"][0] / raw["settle_s"]
+                                 if raw.get("pair_s") and raw["settle_s"] else None),
+           "pair_share_drag": (raw["pair_s"][1] / raw["drag_s"]
+                               if raw.get("pair_s") and raw["drag_s"] else None),
            # the machine is shared: other work on it slows the peers down
            "load_average_1min_at_end": os.getloadavg()[0],
            "record_interval_s": sc["record_every"] * sc["dt"], "record": raw["record"],
@@ -525,6 +543,11 @@ def write_markdown(results: dict, path: Path):
             lines.append(f"- {name}: each sphere touching the rod had on average "
                          f"{c['rod_facet_contacts_per_sphere']:.2f} facet contacts with it "
                          "(Yade counts every touched facet).")
+        if c.get("pair_share_drag") is not None:
+            lines.append(f"- {name}: LIGGGHTS spent {100 * c['pair_share_settle']:.0f} % "
+                         f"(settle) and {100 * c['pair_share_drag']:.0f} % (drag) of its loops "
+                         "in the sphere-sphere pair style; the rest in its fixes (the mesh "
+                         "walls and their contacts, the rod's force, the integration).")
         if max(c.get("processes", [1])) > 1:
             lines.append(f"- {name}: its invocations ran with {c['processes']} MPI processes "
                          "(--procs), so its particle-steps/s are not one thread's.")
