@@ -3,15 +3,15 @@
 The step evaluates the force law on every slot of the pair and wall lists, padding included, so
 a list with room for 1.5x its pairs costs about as much as 1.5x the pairs. A bowl run's lists
 grow while the bed settles (each overflow redoes a chunk with capacities ``grow_factor`` = 1.5
-times the counts); ``engine.refit`` cuts them back to 1.15x (``diffdem bowl`` does so at
-the end of ``run.settle_time`` and where the averaging window starts). This measures the step
-on a dragged bed (the final state of a paper's-scene run, calibration/bowl_sensitivity/runs/mu_cs_0.18.h5, spins
-zero) with lists sized at several factors of the pairs they hold, the variants timed in turn
-in one process (the machine is shared: ratios, not absolute times), and beside them other
-ways of evaluating the pair forces that were tried (:func:`pair_variants`), and the room a
-settle runs on (:func:`room_variants`: wall lists with a layer's room, more touching-pair
-slots, the law on every listed pair) at the refit lists' counts. Writes
-benchmarks/results/capacity_<platform>.{json,md}.
+times the counts); ``engine.refit`` cuts them back to 1.15x (``diffdem bowl`` does so at the
+end of ``run.settle_time`` and where the averaging window starts). This measures the step on a
+dragged bed (the final state of a paper's-scene run,
+calibration/bowl_sensitivity/runs/mu_cs_0.18.h5, spins zero) with lists sized at several
+factors of the pairs they hold, the variants timed in turn in one process (the machine is
+shared: ratios, not absolute times), and beside them other ways of evaluating the pair forces
+that were tried (:func:`pair_variants`), and the room a settle runs on (:func:`room_variants`:
+wall lists with a layer's room, more touching-pair slots, the law on every listed pair) at the
+refit lists' counts. Writes benchmarks/results/capacity_<platform>.{json,md}.
 
     python benchmarks/capacity.py [--steps 400] [--factors 1.5 1.15 1.05] [--repeats 5]
 """
