@@ -28,6 +28,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from diffdem import compilation
 from diffdem.errors import InputError
 
 #: parameter name -> (Params field, entries of its table it sets)
@@ -84,10 +85,12 @@ def with_parameters(params, theta: dict, stiffness_scale: float):
 
 
 def segment_outputs(run, params, theta, stiffness_scale, omega, settle, rod, length, every,
-                    axis_distance=0.0):
+                    axis_distance=0.0, checkpoint=False):
     """(3,) mean F_n, F_t, F_z on the rod over ``length`` steps from ``run``, and the overflow
     flag of the lists. The rod (a wall turned by a ``walls.Rotation``) turns on from its angle
-    at ``run``'s time at omega, or at ``theta["rod.speed"] / axis_distance``."""
+    at ``run``'s time at omega, or at ``theta["rod.speed"] / axis_distance``. ``checkpoint``
+    (static): each record of ``every`` steps is rematerialised in reverse mode
+    (``engine.rollout``); forward mode needs no such thing."""
     from diffdem import engine
 
     p = with_parameters(params, theta, stiffness_scale)
@@ -99,7 +102,7 @@ def segment_outputs(run, params, theta, stiffness_scale, omega, settle, rod, len
     moved = replace(p.walls[rod], motion=replace(turn, omega=w, start_time=start,
                                                   phase=turn.phase + phase))
     p = replace(p, walls=tuple(moved if k == rod else wl for k, wl in enumerate(p.walls)))
-    end, rec = engine.rollout(run, p, length // every, every, False, False)
+    end, rec = engine.rollout(run, p, length // every, every, checkpoint, False)
     f = rec.wall_force_mean[:, rod]
     mid = rec.time - 0.5 * run.spec.model.dt * every
     theta_rod = phase + w * jnp.maximum(mid - start, 0.0)
@@ -109,11 +112,14 @@ def segment_outputs(run, params, theta, stiffness_scale, omega, settle, rod, len
     return out, end.nbrs.overflow
 
 
-_STATIC = ("stiffness_scale", "omega", "settle", "rod", "length", "every", "axis_distance")
-#: the compiled output and its forward-mode Jacobian (one compile per scene and window)
-segment_value = jax.jit(segment_outputs, static_argnames=_STATIC)
-segment_jacobian = jax.jit(jax.jacfwd(segment_outputs, argnums=2, has_aux=True),
-                           static_argnames=_STATIC)
+_STATIC = ("stiffness_scale", "omega", "settle", "rod", "length", "every", "axis_distance",
+           "checkpoint")
+#: the compiled output and its forward-mode Jacobian (one compile per scene and window), with
+#: the engine's compiler options (``compilation.jit``: on CPU without XLA's YNNPACK fusions,
+#: with which the forward window ran ~1.4x slower; the Jacobian ran alike either way)
+segment_value = compilation.jit(segment_outputs, static_argnames=_STATIC)
+segment_jacobian = compilation.jit(jax.jacfwd(segment_outputs, argnums=2, has_aux=True),
+                                   static_argnames=_STATIC)
 
 
 def truncated_sensitivities(starts, params, theta: dict, *, stiffness_scale: float,

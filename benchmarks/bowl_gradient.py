@@ -1,0 +1,202 @@
+"""What a derivative of the bowl's window-mean force costs, against the forward run alone.
+
+From the state benchmarks/bowl_speed.py saved at the end of its whole-scene run (the dragged
+bed, rod turning; benchmarks/results/bowl_speed_state.npz), the output is the window mean of
+F_n, F_t, F_z on the rod over ``L`` steps (``diffdem.sensitivity.bowl.segment_outputs``, the
+function `diffdem sensitivity bowl` differentiates) and the derivative is taken with respect to
+contact parameters (friction_cs first) in two ways:
+
+* forward mode (``jax.jacfwd``, one tangent per parameter, carried beside the state through the
+  scan): no tape, memory independent of ``L``; its cost grows with the number of parameters;
+* reverse mode (``jax.grad`` of F_n), each record of ``every`` ~ sqrt(L) steps rematerialised
+  (``engine.rollout(checkpoint=True)``): one pass per output for any number of parameters.
+
+Each program is compiled first (compile time apart), then all are timed in turn, interleaved,
+``--repeats`` times (the machine is shared: the ratios to the forward run come from one run);
+XLA's memory analysis gives each compiled program's temporary buffers. The derivatives of
+F_n with respect to friction_cs from the three programs are compared (they are one quantity).
+Writes benchmarks/results/bowl_gradient_<platform>.{json,md} after every horizon, with the
+machine, versions and command.
+
+    python benchmarks/bowl_speed.py                         # once: the state to start from
+    python benchmarks/bowl_gradient.py [--horizons 200 1000] [--repeats 3]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import statistics
+import sys
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
+
+FIRST = "contact.friction_cs"
+#: the parameter sets forward mode is timed with (reverse mode takes the largest)
+SETS = {1: (FIRST,), 3: (FIRST, "contact.friction_cc", "contact.restitution_cs")}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--horizons", type=int, nargs="+", default=[200, 1000])
+    ap.add_argument("--repeats", type=int, default=3)
+    args = ap.parse_args(argv)
+    if min(args.horizons) < 10 or args.repeats < 1:
+        ap.error("--horizons must be >= 10 steps and --repeats >= 1")
+
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+    from bowl_speed import STATE, _setup
+
+    from diffdem import compilation
+    from diffdem.config import load_bowl_config
+    from diffdem.provenance import provenance
+    from diffdem.scenes import bowl
+    from diffdem.sensitivity.bowl import DEFAULT_PARAMETERS, parameter_values, segment_outputs
+
+    if not STATE.is_file():
+        sys.exit(f"{STATE} is missing: run benchmarks/bowl_speed.py first")
+    d = np.load(STATE)
+    scale = float(d["stiffness_scale"])
+    cfg = load_bowl_config(None, {("run", "stiffness_scale"): scale})
+    _, _, _, rod = bowl.build(cfg, d["position"], d["radius"])
+    sets = dict(SETS)
+    sets[len(DEFAULT_PARAMETERS) - 1] = tuple(p for p in DEFAULT_PARAMETERS if p != "rod.speed")
+    biggest = sets[max(sets)]
+    omega = cfg["rod"]["speed"] / cfg["rod"]["axis_distance"]
+    opts = compilation.xla_options() or None  # the engine's (what diffdem's own programs use)
+    out_json = HERE / "results" / f"bowl_gradient_{jax.default_backend()}.json"
+    doc = {"provenance": provenance(argv if argv is not None else sys.argv),
+           "particles": len(d["radius"]), "stiffness_scale": scale, "dt_s": float(d["dt"]),
+           "parameters": {str(k): list(v) for k, v in sets.items()}, "horizons": [],
+           "complete": False}
+
+    for length in args.horizons:
+        every = max(1, round(math.sqrt(length)))
+        length = length // every * every
+        factor = 1.15
+        while True:  # lists refit as `diffdem bowl` does, with more room while they overflow
+            params, sim, _, _ = _setup(STATE, factor=factor)
+            theta_all = {n: jnp.asarray(v, float)
+                         for n, v in parameter_values(cfg, biggest).items()}
+
+            def fn(theta, checkpoint=False, sim=sim, params=params, length=length,
+                   every=every):
+                return segment_outputs(sim, params, theta, scale, omega,
+                                       cfg["run"]["settle_time"], rod, length, every,
+                                       checkpoint=checkpoint)
+
+            value = jax.jit(fn, compiler_options=opts)
+            t0 = time.perf_counter()
+            y, over = jax.block_until_ready(value({FIRST: theta_all[FIRST]}))
+            first_s = time.perf_counter() - t0
+            if not bool(over):
+                break
+            if factor > 2.0:
+                raise RuntimeError("the lists overflowed even at twice their counts")
+            factor *= 1.15
+        programs = {"forward": (value, {FIRST: theta_all[FIRST]})}
+        for k, names in sets.items():
+            programs[f"forward mode, {k} parameter{'s' if k > 1 else ''}"] = (
+                jax.jit(jax.jacfwd(fn, has_aux=True), compiler_options=opts),
+                {n: theta_all[n] for n in names})
+        programs[f"reverse mode (checkpointed), {len(biggest)} parameters, F_n only"] = (
+            jax.jit(jax.grad(lambda th: fn(th, True)[0][0]), compiler_options=opts), theta_all)
+        rows = {}
+        for name, (prog, th) in programs.items():
+            t0 = time.perf_counter()
+            compiled = prog.lower(th).compile()
+            mem = compiled.memory_analysis()
+            jax.block_until_ready(prog(th))
+            rows[name] = {"compile_and_first_s": (first_s if prog is value
+                                                  else time.perf_counter() - t0), "times_s": [],
+                          "temp_MiB": (mem.temp_size_in_bytes / 2**20
+                                       if mem is not None else None)}
+        results = {}
+        for _ in range(args.repeats):
+            for name, (prog, th) in programs.items():
+                t0 = time.perf_counter()
+                res = jax.block_until_ready(prog(th))
+                rows[name]["times_s"].append(time.perf_counter() - t0)
+                results[name] = res
+        # dF_n/dmu_cs from each derivative program: one quantity
+        grads = {}
+        for name, res in results.items():
+            if name.startswith("forward mode"):
+                jac, over = res
+                if bool(over):
+                    raise RuntimeError(f"{name}: the lists overflowed")
+                grads[name] = float(jac[FIRST][0])
+            elif name.startswith("reverse"):
+                grads[name] = float(res[FIRST])
+        ref = grads["forward mode, 1 parameter"]
+        fwd = statistics.median(rows["forward"]["times_s"])
+        for name, r in rows.items():
+            r["median_s"] = statistics.median(r["times_s"])
+            r["best_s"] = min(r["times_s"])
+            r["vs_forward"] = r["median_s"] / fwd
+            if name in grads:
+                r["dFn_dmu_cs_N"] = grads[name]
+                r["relative_to_forward_mode_1"] = abs(grads[name] - ref) / max(abs(ref), 1e-300)
+        doc["horizons"].append({"steps": length, "every": every, "list_factor": factor,
+                                "F_n_mean_N": float(y[0]), "programs": rows})
+        out_json.write_text(json.dumps(doc, indent=2))
+        write_markdown(doc, out_json.with_suffix(".md"))
+        print(f"L = {length}: " + ", ".join(f"{n} {r['vs_forward']:.2f}x"
+                                            for n, r in rows.items()), flush=True)
+    doc["complete"] = True
+    out_json.write_text(json.dumps(doc, indent=2))
+    write_markdown(doc, out_json.with_suffix(".md"))
+    print(f"wrote {out_json}")
+    return 0
+
+
+def summary(h: dict) -> str:
+    """One horizon's costs in words: forward mode's cost per parameter against reverse mode's."""
+    fm = {int(n.split(", ")[1].split()[0]): r["vs_forward"]
+          for n, r in h["programs"].items() if n.startswith("forward mode")}
+    rev = next(r["vs_forward"] for n, r in h["programs"].items() if n.startswith("reverse"))
+    k1, kn = min(fm), max(fm)
+    per = (fm[kn] - fm[k1]) / (kn - k1)
+    more = [k for k in range(1, 100) if fm[k1] + per * (k - k1) > rev]
+    return (f"Value and derivative for one parameter by forward mode: {fm[k1]:.2f}x the "
+            f"forward run; each further parameter adds ~{per:.2f}x; reverse mode "
+            f"{rev:.2f}x for any number of parameters (one output). Forward mode is the "
+            "cheaper below " + (f"{more[0]} parameters." if more else "100 parameters."))
+
+
+def write_markdown(doc: dict, path: Path):
+    p = doc["provenance"]
+    lines = ["# Cost of a derivative of the bowl's window-mean force (written by "
+             "benchmarks/bowl_gradient.py; do not edit)", "",
+             f"`{p['command']}`, {p['utc']}, {p['machine']['cpu']}, "
+             f"{p['machine']['cpu_count']} CPUs, jax {p['versions']['jax']}"
+             + ("" if doc["complete"] else " (incomplete: the run has not finished)"), "",
+             f"{doc['particles']} spheres at stiffness x{doc['stiffness_scale']:g}, dt "
+             f"{doc['dt_s']:.4g} s, from the dragged bed; the output is the mean F_n, F_t, F_z "
+             "on the rod over L steps. Times: median of the interleaved repeats, compile "
+             "apart; temporaries: XLA's memory analysis of the compiled program.", ""]
+    for h in doc["horizons"]:
+        lines += [f"L = {h['steps']} steps (records of {h['every']}; F_n = "
+                  f"{h['F_n_mean_N']:.4f} N)", "",
+                  "| program | median [s] | × forward | temporaries [MiB] | compile + first [s] "
+                  "| dF_n/dmu_cs [N] | vs forward mode, 1 parameter |",
+                  "|---|---|---|---|---|---|---|"]
+        for name, r in h["programs"].items():
+            g = r.get("dFn_dmu_cs_N")
+            lines.append(
+                f"| {name} | {r['median_s']:.3g} | {r['vs_forward']:.2f} | "
+                f"{'–' if r['temp_MiB'] is None else format(r['temp_MiB'], '.1f')} | "
+                f"{r['compile_and_first_s']:.1f} | {'–' if g is None else format(g, '.6g')} | "
+                f"{'–' if g is None else format(r['relative_to_forward_mode_1'], '.1e')} |")
+        lines += ["", summary(h), ""]
+    path.write_text("\n".join(lines) + "\n")
+
+
+if __name__ == "__main__":
+    sys.exit(main())
