@@ -40,7 +40,7 @@ def pair_variants():
     import jax.numpy as jnp
 
     from diffdem import forces
-    from diffdem.contact import PairProps, contact_force, safe_norm
+    from diffdem.contact import PairProps, contact_force, positive_pow, safe_norm
     from diffdem.materials import harmonic
 
     barrier = jax.lax.optimization_barrier
@@ -87,11 +87,76 @@ def pair_variants():
         geo = geometry(b, tab, i, j, (split(table[i]), split(table[j])))
         return finish(i, j, spring, model, geo, lambda t: t)
 
+    def cross0(a, c):  # a x c of (3, P) component rows
+        return jnp.stack([a[1] * c[2] - a[2] * c[1], a[2] * c[0] - a[0] * c[2],
+                          a[0] * c[1] - a[1] * c[0]])
+
+    def norm0(v):
+        sq = jnp.sum(v * v, 0)
+        return jnp.where(sq > 0, jnp.sqrt(jnp.where(sq > 0, sq, 1.0)), 0.0)
+
+    def components_law(b, tab, i, j, spring, model):
+        """forces._listed_forces with every vector as (3, P) component rows (structure of
+        arrays) instead of (P, 3): each operation a plain loop over the pairs."""
+        x, v, w, vd, wd = (a.T for a in (b.position, b.velocity, b.spin, b.damp_velocity,
+                                         b.damp_spin))
+        r = b.radius
+        d = x[:, i] - x[:, j]
+        dist = norm0(d)
+        delta = jnp.where(i != j, r[i] + r[j] - dist, -1.0)
+        n = d / jnp.where(dist > 0, dist, 1.0)
+        li, lj = r[i] - 0.5 * delta, r[j] - 0.5 * delta
+        v_rel = (v[:, i] - v[:, j]) + cross0(n, li * w[:, i] + lj * w[:, j])
+        v_damp = (vd[:, i] - vd[:, j]) + cross0(n, li * wd[:, i] + lj * wd[:, j])
+        twist = 0.5 * jnp.sum((w[:, i] + w[:, j]) * n, 0)
+        a, c = b.material[i], b.material[j]
+        contact = delta > 0
+        vn = jnp.sum(v_damp * n, 0)
+        v_t = v_rel - jnp.sum(v_rel * n, 0) * n
+        v_t_damp = v_damp - vn * n
+        kn = (4.0 / 3.0) * tab.modulus[a, c] * jnp.sqrt(harmonic(r[i], r[j]))
+        cn = (tab.alpha[a, c] * jnp.sqrt(harmonic(b.mass[i], b.mass[j]) * kn)
+              * positive_pow(delta, 0.25))
+        fn = kn * positive_pow(delta, 1.5) - cn * vn
+        if model.tension == "clamp":
+            fn = jnp.maximum(fn, 0.0)
+        fn = jnp.where(contact, fn, 0.0)
+        kt = tab.tangential[a, c] * positive_pow(harmonic(r[i], r[j]) * delta, 0.5)
+        ft = spring.T
+        plane = ft - jnp.sum(ft * n, 0) * n
+        mp = norm0(plane)
+        plane = plane * jnp.where(mp > 0, norm0(ft) / jnp.where(mp > 0, mp, 1.0), 0.0)
+        sp = plane + model.dt * twist * cross0(n, plane) - (kt * model.dt) * v_t
+        total = sp - cn * v_t_damp
+        cap = tab.friction[a, c] * jnp.maximum(fn, 0.0)
+
+        def shrink(m):
+            return jnp.where(m > cap, cap / jnp.where(m > cap, m, 1.0), 1.0)
+
+        mt = norm0(total)
+        total = jnp.where(contact, total * jnp.where(mt > cap, shrink(mt), 1.0), 0.0)
+        sp = jnp.where(contact, sp * shrink(norm0(sp)), 0.0)
+        force = fn * n + total
+        arm = cross0(total, n)
+        rows = [(i, jnp.concatenate([force, li * arm], 0).T),
+                (j, jnp.concatenate([-force, lj * arm], 0).T)]
+        return forces.PairForces(rows, sp.T, fn, jnp.sum(contact, dtype=jnp.int32))
+
+    shipped_pairs, shipped_law = forces.pair_forces, forces._listed_forces
+
+    def components(b, tab, i, j, spring, model, capacity=0):  # the touching pairs, as shipped
+        forces._listed_forces = components_law  # the compaction calls it while tracing
+        try:
+            return shipped_pairs(b, tab, i, j, spring, model, capacity)
+        finally:
+            forces._listed_forces = shipped_law
+
     def none(b, tab, i, j, spring, model, capacity=0):  # every listed pair
         return forces.PairForces([], spring, jnp.zeros(i.shape))
 
     return {"optimization barriers between the pair geometry, the law and the rows":
             with_barriers, "one gather of a packed (N, 17) table per pair end": packed,
+            "vectors as (3, P) component rows, the touching pairs as shipped": components,
             "no pair forces (what the rest of the step costs)": none}
 
 
