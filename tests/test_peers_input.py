@@ -2,7 +2,10 @@
 is not needed: the input text is checked)."""
 
 import importlib.util
+import shutil
 from pathlib import Path
+
+import pytest
 
 RUN = Path(__file__).resolve().parents[1] / "benchmarks" / "peers" / "run.py"
 
@@ -59,3 +62,15 @@ def test_loop_times_read_each_runs_seconds_steps_and_pair_seconds():
            "Loop time of 4.4 on 1 procs for 499744 steps with 1422 atoms, finish time z\n")
     assert _peers().loop_times(log) == [(69.3645, 169728, 32.3816),
                                         (159.858, 266696, 42.7804), (4.4, 499744, None)]
+
+
+@pytest.mark.slow  # ~20 s, and only where LIGGGHTS is installed (never a dependency)
+@pytest.mark.skipif(shutil.which("liggghts") is None, reason="LIGGGHTS is not installed")
+def test_a_liggghts_run_stopped_inside_the_drag_and_resumed_is_the_run_done_at_once(tmp_path):
+    """The check behind the x1 peer run's records: stopped (SIGKILL) once the first drag
+    segment's restart is written and run again, LIGGGHTS gives the straight run's records and
+    end positions bit for bit (with the rod's move/mesh left out of a resumed input, as
+    before 1917c42, the forces differ)."""
+    res = _peers().check_resume(tmp_path)
+    assert res["invocations"] == [1, 2]
+    assert res["identical"], res["fields"]

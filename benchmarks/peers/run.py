@@ -5,6 +5,7 @@ and their force on the rod.
     python benchmarks/peers/run.py --codes liggghts         # one code (the other's entry stays)
     python benchmarks/peers/run.py --steps 20000            # speed only: no window statistics
     python benchmarks/peers/run.py --codes liggghts --procs 2   # a long LIGGGHTS run, sooner
+    python benchmarks/peers/run.py --check-resume           # LIGGGHTS: stop + resume == one go?
 
 Every number of the scene is taken from diffdem (``load_bowl_config`` with the stiffness scale
 and revolutions given here, the packaged 1422-sphere packing, ``bowl.time_step``'s dt) and
@@ -418,6 +419,72 @@ def run_liggghts(sc: dict, work: Path, procs: int = 1) -> dict:
     }
 
 
+def _kill_liggghts_in(work: Path):
+    """SIGKILL every LIGGGHTS process whose working directory is ``work`` (a stop without a
+    word, as a killed session or a lost machine gives)."""
+    import signal
+
+    for pid in filter(str.isdigit, os.listdir("/proc")):
+        try:
+            cwd = os.readlink(f"/proc/{pid}/cwd")
+            cmd = Path(f"/proc/{pid}/cmdline").read_bytes()
+        except OSError:
+            continue
+        if cwd == str(work) and b"liggghts" in cmd:
+            os.kill(int(pid), signal.SIGKILL)
+
+
+def check_resume(root: Path, segment: int = 3400) -> dict:
+    """Whether a LIGGGHTS run stopped and started again gives the records and end state of the
+    same run done in one invocation, bit for bit: a short scene (x0.01, two settle and two drag
+    segments of ``segment`` steps) run straight through in ``root/straight`` and, in
+    ``root/resumed``, killed once its third segment's restart file is written (inside the drag,
+    where a resume must define the rod's motion again) and run again."""
+    import threading
+
+    global LIGGGHTS_SEGMENT_STEPS
+    saved, LIGGGHTS_SEGMENT_STEPS = LIGGGHTS_SEGMENT_STEPS, segment
+    try:
+        sc = scene(0.01, 1.25, None)
+        sc.update(settle_steps=2 * segment, drag_steps=2 * segment, steps=4 * segment)
+        out = {}
+        for case in ("straight", "resumed"):
+            work = root / case
+            shutil.rmtree(work, ignore_errors=True)
+            work.mkdir(parents=True)
+            if case == "resumed":
+                stop, killed = threading.Event(), threading.Event()
+
+                def killer(work=work, stop=stop, killed=killed):
+                    while not (work / "restart.3").is_file() and not stop.is_set():
+                        time.sleep(0.02)
+                    if not stop.is_set():
+                        _kill_liggghts_in(work)
+                        killed.set()
+
+                thread = threading.Thread(target=killer, daemon=True)
+                thread.start()
+                try:
+                    run_liggghts(sc, work)
+                except PeerError:
+                    if not killed.is_set():
+                        raise
+                finally:
+                    stop.set()
+                    thread.join()
+                if not killed.is_set():
+                    raise PeerError("the resume check's first invocation ended before it was "
+                                    "stopped")
+            out[case] = run_liggghts(sc, work)
+    finally:
+        LIGGGHTS_SEGMENT_STEPS = saved
+    a, b = out["straight"], out["resumed"]
+    same = {k: bool(np.array_equal(np.asarray(a[k]), np.asarray(b[k])))
+            for k in ("time", "force", "final_positions")}
+    return {"identical": all(same.values()), "fields": same,
+            "invocations": [a["invocations"], b["invocations"]], "records": len(a["time"])}
+
+
 # ---------------------------------------------------------------------------------------------
 # what the runs give
 
@@ -571,6 +638,10 @@ def main(argv=None) -> int:
     ap.add_argument("--procs", type=int, default=1,
                     help="LIGGGHTS: MPI processes of this invocation (default 1; its speed is "
                          "then not one thread's)")
+    ap.add_argument("--check-resume", action="store_true",
+                    help="only check that a LIGGGHTS run stopped and resumed gives the records "
+                         "of one done in one go, bit for bit (a short scene, ~1 min); exit 1 "
+                         "if not")
     ap.add_argument("--steps", type=int, default=None,
                     help="run only this many steps in all (speed only: no window statistics)")
     args = ap.parse_args(argv)
@@ -583,6 +654,16 @@ def main(argv=None) -> int:
 
     from diffdem.provenance import provenance
 
+    if args.check_resume:
+        try:
+            res = check_resume(RUNS / "liggghts" / "check_resume")
+        except PeerError as err:
+            print(f"error: {err}", file=sys.stderr)
+            return 2
+        print(json.dumps(res))
+        print("LIGGGHTS resume: " + ("identical, bit for bit" if res["identical"] else
+                                     "DIFFERS from the run done in one invocation"))
+        return 0 if res["identical"] else 1
     runners = {"yade": run_yade,
                "liggghts": lambda sc, work: run_liggghts(sc, work, args.procs)}
     try:
