@@ -42,6 +42,14 @@ DRAG = 0.05
 VARIANTS = ("analytic", "facets", "facets_every_entry", "facets_rod96", "facets_fine")
 
 
+def scene_key(cfg) -> str:
+    """What the saved state was made from: the scene's config and the drag before it (a state
+    of another scene or version of the config is made again)."""
+    import json
+
+    return json.dumps({"config": cfg.values, "drag_s": DRAG}, sort_keys=True, default=str)
+
+
 def make_state(cfg):
     """Settle the paper's bowl (analytic walls) and drag DRAG seconds; save the state."""
     import numpy as np
@@ -52,7 +60,7 @@ def make_state(cfg):
     s = res["state"]
     RESULTS.mkdir(exist_ok=True)
     np.savez(STATE, position=np.asarray(s.position), velocity=np.asarray(s.velocity),
-             spin=np.asarray(s.spin), time=float(s.time), dt=res["dt"])
+             spin=np.asarray(s.spin), time=float(s.time), dt=res["dt"], scene=scene_key(cfg))
 
 
 def walls(cfg, variant: str, r_min: float):
@@ -97,7 +105,7 @@ def main(argv=None):
     from diffdem.scenes import bowl
 
     cfg = load_bowl_config(None)
-    if not STATE.is_file():
+    if not STATE.is_file() or str(np.load(STATE).get("scene", "")) != scene_key(cfg):
         print(f"making {STATE} (the paper's bowl settled and dragged {DRAG} s)", flush=True)
         make_state(cfg)
     d = np.load(STATE)
