@@ -54,6 +54,23 @@ def test_sweep_refuses_a_ragged_batch():
         sweep(lambda t: t["a"] + t["b"], {"a": np.zeros(3), "b": np.zeros(4)})
 
 
+def test_sweep_compiled_with_the_engines_options_gives_the_same_numbers():
+    """``options`` (as ``compilation.jit`` takes them; one this XLA does not know is left out,
+    as there) changes how the program is fused, not its numbers beyond rounding."""
+    import jax.numpy as jnp
+
+    from diffdem.compilation import ENGINE_OPTIONS
+    from diffdem.sweep import sweep
+
+    def f(x):
+        return jnp.sin(x) * jnp.exp(-x) + jnp.sqrt(1.0 + x**2)
+
+    x = jnp.linspace(0.0, 2.0, 9)
+    np.testing.assert_allclose(sweep(f, x, options=ENGINE_OPTIONS), sweep(f, x), rtol=1e-14)
+    np.testing.assert_allclose(sweep(f, x, options={"xla_cpu_no_such_option": True}),
+                               sweep(f, x), rtol=1e-14)
+
+
 MULTI = textwrap.dedent("""
     import json, sys
     import jax

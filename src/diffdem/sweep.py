@@ -21,6 +21,8 @@ import jax
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+from diffdem import compilation
+
 
 def _batch_size(batch) -> int:
     sizes = {int(np.shape(x)[0]) for x in jax.tree_util.tree_leaves(batch)}
@@ -29,12 +31,16 @@ def _batch_size(batch) -> int:
     return sizes.pop()
 
 
-def sweep(fn, batch, devices=None, axis_name: str = "batch"):
+def sweep(fn, batch, devices=None, axis_name: str = "batch", options: dict | None = None):
     """``fn`` over the leading axis of ``batch`` on ``devices`` (default: all, on every host);
     numpy results, the whole batch in every process. The vmap's axis is named ``axis_name``: a
     ``fn`` that runs the engine passes it to ``diffdem.engine.rollout`` (``axis_name=``) so the
     batch rebuilds its neighbour lists together, one branch rather than a rebuild at every step
-    (a scalar reduction over the batch per step, across devices too)."""
+    (a scalar reduction over the batch per step, across devices too). ``options``: XLA compiler
+    options (as ``diffdem.compilation.jit`` takes them); a ``fn`` that runs the engine should
+    pass ``compilation.ENGINE_OPTIONS``, with which diffdem compiles its own engine programs
+    (on CPU without YNNPACK's fusions, with which the bowl's step ran slower:
+    benchmarks/results/bowl_speed_cpu.md). Default: XLA's own."""
     devices = list(jax.devices() if devices is None else devices)
     size = _batch_size(batch)
     pad = (-size) % len(devices)
@@ -50,7 +56,9 @@ def sweep(fn, batch, devices=None, axis_name: str = "batch"):
         return jax.make_array_from_callback(x.shape, shard, lambda index: x[index])
 
     placed = jax.tree_util.tree_map(lambda x: place(padded(x)), batch)
-    out = jax.jit(jax.vmap(fn, axis_name=axis_name), out_shardings=shard)(placed)
+    opts = None if options is None else (compilation.xla_options(options) or None)
+    out = jax.jit(jax.vmap(fn, axis_name=axis_name), out_shardings=shard,
+                  compiler_options=opts)(placed)
 
     def gather(x):
         if not x.is_fully_addressable:  # several hosts: every process gets the whole batch
