@@ -149,11 +149,77 @@ def main(argv=None) -> int:
         write_markdown(doc, out_json.with_suffix(".md"))
         print(f"L = {length}: " + ", ".join(f"{n} {r['vs_forward']:.2f}x"
                                             for n, r in rows.items()), flush=True)
+    doc["pair_law_tangents"] = pair_law_tangents(args.repeats)
     doc["complete"] = True
     out_json.write_text(json.dumps(doc, indent=2))
     write_markdown(doc, out_json.with_suffix(".md"))
     print(f"wrote {out_json}")
     return 0
+
+
+def pair_law_tangents(repeats: int, evals: int = 100) -> dict:
+    """Where a tangent of the pair forces spends its time: ``forces._listed_forces`` (the law
+    on the dragged bed's touching pairs, their rows added by one scatter) evaluated ``evals``
+    times in a loop, forward and with a tangent in one of the state's fields (the others
+    held, so their tangents are symbolic zeros), microseconds per evaluation."""
+    from dataclasses import replace
+
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+    from bowl_speed import STATE, _setup
+
+    from diffdem import compilation, forces, integrate
+    from diffdem import neighbors as nb
+
+    params, sim, state, model = _setup(STATE)
+    layout = nb.layout_with(sim.layout, sim.nbrs, sim.spec.lists)
+    tab = integrate.material_tables(params, model)
+    b0 = integrate.bodies_of(state, params, layout, model)
+    i, j = np.asarray(layout.pair_i), np.asarray(layout.pair_j)
+    touch = np.asarray(forces.overlap(b0, i, j)[2]) > 0
+    i, j = jnp.asarray(i[touch]), jnp.asarray(j[touch])
+    spring = jnp.asarray(np.asarray(state.pair_spring)[touch])
+    n = state.position.shape[0]
+
+    def law(st, sp):
+        b = integrate.bodies_of(st, params, layout, model)
+        pf = forces._listed_forces(b, tab, i, j, sp, model)
+        rows = jnp.zeros((n, 6)).at[jnp.concatenate([k for k, _ in pf.rows])].add(
+            jnp.concatenate([v for _, v in pf.rows]))
+        return rows, pf.spring
+
+    def looped(field):
+        def run(st):
+            def body(_, acc):  # the state moves by a negligible amount: nothing is hoisted
+                st1 = replace(st, position=st.position + 1e-300 * acc[:, :3])
+                if field is None:
+                    return acc + law(st1, spring)[0]
+                x0 = spring if field == "pair_spring" else getattr(st1, field)
+
+                def f(x):
+                    if field == "pair_spring":
+                        return law(st1, x)
+                    return law(replace(st1, **{field: x}), spring)
+
+                out, tan = jax.jvp(f, (x0,), (jnp.ones_like(x0),))
+                return acc + out[0] + 1e-300 * tan[0]
+            return jax.lax.fori_loop(0, evals, body, jnp.zeros((n, 6)))
+        return jax.jit(run, compiler_options=compilation.xla_options() or None)
+
+    fields = (None, "position", "velocity", "spin", "pair_spring")
+    progs = {f: looped(f) for f in fields}
+    for prog in progs.values():
+        jax.block_until_ready(prog(state))
+    times = {f: [] for f in fields}
+    for _ in range(repeats):
+        for f, prog in progs.items():
+            t0 = time.perf_counter()
+            jax.block_until_ready(prog(state))
+            times[f].append((time.perf_counter() - t0) / evals * 1e6)
+    med = {("forward" if f is None else f): statistics.median(t) for f, t in times.items()}
+    return {"touching_pairs": int(touch.sum()), "us_per_evaluation": med,
+            "vs_forward": {k: v / med["forward"] for k, v in med.items()}}
 
 
 def summary(h: dict) -> str:
@@ -195,6 +261,17 @@ def write_markdown(doc: dict, path: Path):
                 f"{r['compile_and_first_s']:.1f} | {'–' if g is None else format(g, '.6g')} | "
                 f"{'–' if g is None else format(r['relative_to_forward_mode_1'], '.1e')} |")
         lines += ["", summary(h), ""]
+    t = doc.get("pair_law_tangents")
+    if t:
+        lines += [f"The pair law alone ({t['touching_pairs']} touching pairs of the dragged bed, "
+                  "its rows added by one scatter), forward and with a tangent in one field "
+                  "of the state (the others held):", "",
+                  "| tangent in | us per evaluation | × forward |", "|---|---|---|"]
+        for k, us in t["us_per_evaluation"].items():
+            lines.append(f"| {k} | {us:.0f} | {t['vs_forward'][k]:.2f} |")
+        lines += ["", "A tangent in the positions reaches the contact normal and the overlap, "
+                  "and through them every term of the law; one in the velocities, spins or "
+                  "springs reaches fewer.", ""]
     path.write_text("\n".join(lines) + "\n")
 
 
