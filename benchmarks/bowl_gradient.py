@@ -11,6 +11,11 @@ contact parameters (friction_cs first) in two ways:
 * reverse mode (``jax.grad`` of F_n), each record of ``every`` ~ sqrt(L) steps rematerialised
   (``engine.rollout(checkpoint=True)``): one pass per output for any number of parameters.
 
+Forward mode for one parameter and reverse mode are also timed with the contact law's tangent
+barriers off (``compilation.tangent_barriers(False)``: the derivative as XLA:CPU fuses it by
+itself, which recomputes the law's tangent per vector component), to keep what they gain
+measured.
+
 Each program is compiled first (compile time apart), then all are timed in turn, interleaved,
 ``--repeats`` times (the machine is shared: the ratios to the forward run come from one run);
 XLA's memory analysis gives each compiled program's temporary buffers. The derivatives of
@@ -38,6 +43,17 @@ sys.path.insert(0, str(HERE))
 FIRST = "contact.friction_cs"
 #: the parameter sets forward mode is timed with (reverse mode takes the largest)
 SETS = {1: (FIRST,), 3: (FIRST, "contact.friction_cc", "contact.restitution_cs")}
+NO_BARRIER = "no tangent barrier"
+
+
+def unbarred(fn):
+    """``fn`` traced with the contact law's tangent barriers off."""
+    from diffdem import compilation
+
+    def run(*args, **kwargs):
+        with compilation.tangent_barriers(False):
+            return fn(*args, **kwargs)
+    return run
 
 
 def main(argv=None) -> int:
@@ -107,6 +123,13 @@ def main(argv=None) -> int:
                 {n: theta_all[n] for n in names})
         programs[f"reverse mode (checkpointed), {len(biggest)} parameters, F_n only"] = (
             jax.jit(jax.grad(lambda th: fn(th, True)[0][0]), compiler_options=opts), theta_all)
+        programs[f"forward mode, 1 parameter, {NO_BARRIER}"] = (
+            jax.jit(jax.jacfwd(unbarred(fn), has_aux=True), compiler_options=opts),
+            {FIRST: theta_all[FIRST]})
+        programs[f"reverse mode (checkpointed), {len(biggest)} parameters, F_n only, "
+                 f"{NO_BARRIER}"] = (
+            jax.jit(jax.grad(unbarred(lambda th: fn(th, True)[0][0])), compiler_options=opts),
+            theta_all)
         rows = {}
         for name, (prog, th) in programs.items():
             t0 = time.perf_counter()
@@ -209,9 +232,12 @@ def pair_law_tangents(repeats: int, evals: int = 100) -> dict:
 
     fields = (None, "position", "velocity", "spin", "pair_spring")
     progs = {f: looped(f) for f in fields}
+    with compilation.tangent_barriers(False):  # traced now, barriers off
+        progs["position, " + NO_BARRIER] = looped("position")
+        jax.block_until_ready(progs["position, " + NO_BARRIER](state))
     for prog in progs.values():
         jax.block_until_ready(prog(state))
-    times = {f: [] for f in fields}
+    times = {f: [] for f in progs}
     for _ in range(repeats):
         for f, prog in progs.items():
             t0 = time.perf_counter()
@@ -224,16 +250,21 @@ def pair_law_tangents(repeats: int, evals: int = 100) -> dict:
 
 def summary(h: dict) -> str:
     """One horizon's costs in words: forward mode's cost per parameter against reverse mode's."""
+    progs = {n: r for n, r in h["programs"].items() if NO_BARRIER not in n}
     fm = {int(n.split(", ")[1].split()[0]): r["vs_forward"]
-          for n, r in h["programs"].items() if n.startswith("forward mode")}
-    rev = next(r["vs_forward"] for n, r in h["programs"].items() if n.startswith("reverse"))
+          for n, r in progs.items() if n.startswith("forward mode")}
+    rev = next(r["vs_forward"] for n, r in progs.items() if n.startswith("reverse"))
+    off = {n.split(",")[0]: r["vs_forward"] for n, r in h["programs"].items() if NO_BARRIER in n}
     k1, kn = min(fm), max(fm)
     per = (fm[kn] - fm[k1]) / (kn - k1)
     more = [k for k in range(1, 100) if fm[k1] + per * (k - k1) > rev]
     return (f"Value and derivative for one parameter by forward mode: {fm[k1]:.2f}x the "
             f"forward run; each further parameter adds ~{per:.2f}x; reverse mode "
             f"{rev:.2f}x for any number of parameters (one output). Forward mode is the "
-            "cheaper below " + (f"{more[0]} parameters." if more else "100 parameters."))
+            "cheaper below " + (f"{more[0]} parameters." if more else "100 parameters.")
+            + (f" Without the contact law's tangent barriers: forward mode (1 parameter) "
+               f"{off['forward mode']:.2f}x, reverse mode {off['reverse mode (checkpointed)']:.2f}x."
+               if len(off) == 2 else ""))
 
 
 def write_markdown(doc: dict, path: Path):
@@ -271,7 +302,8 @@ def write_markdown(doc: dict, path: Path):
             lines.append(f"| {k} | {us:.0f} | {t['vs_forward'][k]:.2f} |")
         lines += ["", "A tangent in the positions reaches the contact normal and the overlap, "
                   "and through them every term of the law; one in the velocities, spins or "
-                  "springs reaches fewer.", ""]
+                  "springs reaches fewer. Without the tangent barriers XLA:CPU fuses the law's "
+                  "tangent into each consumer and recomputes it per vector component.", ""]
     path.write_text("\n".join(lines) + "\n")
 
 

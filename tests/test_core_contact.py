@@ -75,3 +75,49 @@ def test_history_is_rotated_into_the_new_tangent_plane_keeping_its_magnitude():
     # a twist about the normal turns it within the plane by omega dt
     out = rotate_history(ft, jnp.array([0.0, 0.0, 1.0]), jnp.asarray(2.0), 1e-3)
     np.testing.assert_allclose(np.asarray(out), [1.0, 2e-3, 0.0], rtol=1e-12)
+
+
+def _contacts(rng, p=300):
+    """A batch of contacts: some apart, some sliding, some without a spring yet."""
+    n = rng.normal(size=(p, 3))
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    ft = rng.normal(size=(p, 3)) * rng.choice([0.0, 1e-3, 5.0], size=(p, 1))
+    props = PairProps(*(jnp.asarray(rng.uniform(0.5, 2.0, p) * v) for v in PROPS))
+    return (jnp.asarray(rng.uniform(-1e-6, 4e-6, p)), jnp.asarray(n),
+            jnp.asarray(rng.normal(size=(p, 3)) * 0.2), jnp.asarray(rng.normal(size=p)),
+            jnp.asarray(ft), props, jnp.asarray(rng.normal(size=(p, 3)) * 0.2))
+
+
+@pytest.mark.parametrize("tension", ["allow", "clamp"])
+def test_tangent_barrier_changes_no_value_and_no_derivative(tension):
+    """contact_force's tangent barriers (compilation.tangent_barrier) only change how XLA
+    computes the derivatives: forward and reverse mode agree with the law without them."""
+    from diffdem import compilation
+
+    rng = np.random.default_rng(3)
+    delta, n, v, tw, ft, props, vd = _contacts(rng)
+
+    def law(delta, n, v, tw, ft, props, vd):
+        return contact_force(delta, n, v, tw, ft, props, 1e-6, tension, vd)
+
+    args = (delta, n, v, tw, ft, props, vd)
+    tans = jax.tree.map(lambda x: jnp.asarray(rng.normal(size=x.shape)) * (jnp.abs(x) + 1e-7),
+                        args)
+    runs = {}
+    for on in (True, False):
+        def fwd(*a, on=on):
+            with compilation.tangent_barriers(on):
+                return jax.jvp(law, a, tans)
+
+        def rev(*a, on=on):
+            with compilation.tangent_barriers(on):
+                out, pull = jax.vjp(law, *a)
+                return pull(jax.tree.map(lambda o: 0.5 * o, out))
+
+        runs[on] = (jax.jit(fwd)(*args), jax.jit(rev)(*args))
+        if on and jax.default_backend() == "cpu":  # the barrier is there: a cond per call
+            assert "cond" in str(jax.make_jaxpr(fwd)(*args))
+    for a, b in zip(jax.tree.leaves(runs[True]), jax.tree.leaves(runs[False])):
+        scale = float(jnp.max(jnp.abs(b))) or 1.0
+        assert float(jnp.max(jnp.abs(a - b))) <= 1e-13 * scale
+    assert "cond" not in str(jax.make_jaxpr(law)(*args))  # the primal has none

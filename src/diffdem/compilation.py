@@ -21,7 +21,16 @@ do not, which made the drop's Jacobians cost tens of forward runs
 option cannot be set per function). The engine's step loops contain scatters, which XLA never
 compiles that way, so they are unchanged.
 
-``DIFFDEM_XLA_DEFAULTS=1`` in the environment turns the options off (to measure their effect).
+Derivatives on CPU: XLA:CPU fuses a long element-wise chain into every consumer and, where the
+consumer reads each element more than once (a cross product reads each component twice, a norm
+all three), recomputes the chain per read; the tangent of the contact law is such a chain, and
+its recomputation made one force evaluation's tangent cost ~9x the evaluation itself.
+``jax.lax.optimization_barrier`` does not stop it (XLA:CPU removes barriers before fusing).
+:func:`tangent_barrier` does: an identity whose tangents (and, transposed, cotangents) pass
+through a ``lax.cond`` and so are computed into memory once; the primal is untouched.
+
+``DIFFDEM_XLA_DEFAULTS=1`` in the environment turns the options off (to measure their effect),
+the tangent barrier included.
 
 A run that grows or cuts a list compiles its step again (~10-20 s for the bowl on one CPU core):
 :func:`compile_clock` measures what a run spent compiling, and :func:`enable_persistent_cache`
@@ -30,6 +39,7 @@ keeps the compiled programs so that the same run a second time compiles (almost)
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import os
 
@@ -122,6 +132,60 @@ class _LazyJit:
 
     def _cache_size(self) -> int:
         return self.jitted._cache_size()
+
+
+#: whether :func:`tangent_barrier` acts (read when a function is traced; see
+#: :func:`tangent_barriers`)
+_BARRIERS = [True]
+
+
+@contextlib.contextmanager
+def tangent_barriers(enabled: bool):
+    """Within the block, functions traced get :func:`tangent_barrier` (``enabled``) or not (to
+    measure what it gains: ``jax.jit`` a function that enters this block inside)."""
+    old, _BARRIERS[0] = _BARRIERS[0], bool(enabled)
+    try:
+        yield
+    finally:
+        _BARRIERS[0] = old
+
+
+def _tangent_barrier_wanted() -> bool:
+    """On a CPU only: on a GPU a cond's predicate is read by the host (a sync per call), and
+    XLA:GPU's fusion does not recompute that way."""
+    return (_BARRIERS[0] and os.environ.get("DIFFDEM_XLA_DEFAULTS") != "1"
+            and jax.default_backend() == "cpu")
+
+
+def _materialize(tree, probe):
+    """``tree`` through a ``lax.cond`` whose predicate XLA cannot fold (``probe == probe``,
+    from a primal: the predicate of the transposed program must not be linear): each leaf is
+    computed into memory once instead of being fused into (and recomputed by) each consumer.
+    Under vmap the predicate is batched, the cond becomes a select, and nothing is gained (nor
+    lost)."""
+    return jax.lax.cond(probe == probe, lambda t: t,
+                        lambda t: jax.tree.map(jax.numpy.zeros_like, t), tree)
+
+
+@jax.custom_jvp
+def _barrier(tree):
+    return tree
+
+
+@_barrier.defjvp
+def _barrier_jvp(primals, tangents):
+    (tree,), (tangent,) = primals, tangents
+    leaves = [x for x in jax.tree.leaves(tree) if x.size]
+    if not leaves:
+        return tree, tangent
+    return tree, _materialize(tangent, leaves[0].reshape(-1)[0])
+
+
+def tangent_barrier(tree):
+    """``tree`` unchanged; its tangents (forward mode) and cotangents (reverse mode) are
+    computed into memory here rather than fused into each consumer (see the module's
+    docstring). A no-op off CPU and under ``DIFFDEM_XLA_DEFAULTS=1``."""
+    return _barrier(tree) if _tangent_barrier_wanted() else tree
 
 
 def enable_persistent_cache(path: str | None = None):

@@ -16,6 +16,8 @@ from typing import NamedTuple
 
 import jax.numpy as jnp
 
+from diffdem.compilation import tangent_barrier
+
 
 def positive_pow(x, p):
     """x**p for x > 0 and 0 otherwise, with a finite derivative everywhere."""
@@ -147,9 +149,13 @@ def contact_force(delta, n, v_rel, twist_rate, ft_old, props: PairProps, dt, ten
     contact-point velocity at the instant of ``delta``, which the normal and tangential dashpots
     see. A leapfrog step passes its half-step velocity as ``v_rel`` and its estimate of the
     full-step velocity as ``v_damp``: the first-order error of restitution is then gone (what
-    is left converges at ~dt^1.5, limited by the t^(1/4) onset cusp)."""
-    in_contact = delta > 0
+    is left converges at ~dt^1.5, limited by the t^(1/4) onset cusp).
+
+    The geometry's and the result's tangents go through :func:`compilation.tangent_barrier`
+    (on CPU they were recomputed per vector component, ~3x the derivative's cost)."""
     v_damp = v_rel if v_damp is None else v_damp
+    delta, n, v_rel, twist_rate, v_damp = tangent_barrier((delta, n, v_rel, twist_rate, v_damp))
+    in_contact = delta > 0
     vn = jnp.sum(v_damp * n, axis=-1)
     v_t = v_rel - jnp.sum(v_rel * n, axis=-1)[..., None] * n
     v_t_damp = v_damp - vn[..., None] * n
@@ -159,4 +165,4 @@ def contact_force(delta, n, v_rel, twist_rate, ft_old, props: PairProps, dt, ten
     tan = tangential_force(ft_old, n, v_t, twist_rate, kt, cn, fn, props.mu, dt, v_t_damp)
     spring = jnp.where(in_contact[..., None], tan.spring, 0.0)
     ft = jnp.where(in_contact[..., None], tan.force, 0.0)
-    return ContactResult(fn[..., None] * n + ft, fn, ft, spring)
+    return tangent_barrier(ContactResult(fn[..., None] * n + ft, fn, ft, spring))
