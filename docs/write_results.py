@@ -67,7 +67,9 @@ def bowl_study(root: Path = ROOT) -> str:
                     f"{_pct(c['F_n_sem_N'] / abs(c['F_n_mean_N']), 2)} | "
                     f"{c['particle_steps_per_s']:.3g} | calibration/bowl, {name} |")
         for _code, p in sorted(same, key=lambda cp: cp[0]):
-            rows.append(f"| {scene} | {p['code']} (1 thread) | "
+            procs = max(p.get("processes", [1]))
+            who = "1 thread" if procs == 1 else f"1 thread; some segments {procs} MPI processes"
+            rows.append(f"| {scene} | {p['code']} ({who}) | "
                         f"{p['F_n_mean_N']:.3f} ± {p['F_n_sem_N']:.3f} | "
                         f"{_pct(p['F_n_sem_N'] / abs(p['F_n_mean_N']), 2)} | "
                         f"{p['particle_steps_per_s']:.3g} | benchmarks/results/peers_cpu.json |")
