@@ -136,7 +136,8 @@ def test_command_writes_json_and_hdf5(tmp_path, capsys):
         assert fh["force/F_n_N"].shape == fh["force/time_s"].shape
         assert fh["parameters"].attrs["run.stiffness_scale"] == 0.01
         assert json.loads(fh.attrs["summary_json"])["F_n_mean_N"] == doc["F_n_mean_N"]
-    assert out.with_suffix(".png").is_file() and not (out.parent / "run.h5.resume").exists()
+    # the resume file is kept: a longer run of the same scene continues from it
+    assert out.with_suffix(".png").is_file() and (out.parent / "run.h5.resume").exists()
     assert (out.parent / "run_network.png").is_file()
     # a frame at the start and after each chunk of 5 ms; the bowl once
     frames = len(list(vtk.glob("particles_*.vtu")))
@@ -289,3 +290,26 @@ def test_bad_stl_is_one_line_and_exit_2(tmp_path, capsys, walls, files, needle):
     err = capsys.readouterr().err
     assert needle in err and len(err.strip().splitlines()) == 1, err
     assert not out.exists()
+
+
+def test_a_finished_run_is_extended_to_the_longer_runs_result(tmp_path):
+    """A finished run's resume file carries it on when the same scene is asked for more
+    revolutions (and a later window end): the records are those of a run that long from the
+    start, and a run asked for fewer revolutions than the file holds starts again."""
+    short = {**SMALL, ("run", "revolutions"): 0.05, ("run", "window_end"): 0.05}
+    resume = tmp_path / "run.h5.resume"
+    first = run_scene(load_bowl_config(None, short), resume_file=resume)
+    done = load_checkpoint(resume)["done"]
+    assert done == len(first["records"].time)
+    cfg = load_bowl_config(None, SMALL)
+    longer = run_scene(cfg, resume_file=resume)
+    straight = run_scene(cfg)
+    assert len(straight["records"].time) > done
+    for field in ("time", "wall_force_mean"):
+        np.testing.assert_array_equal(getattr(longer["records"], field),
+                                      getattr(straight["records"], field))
+    assert longer["invocations"] == 2
+    again = run_scene(load_bowl_config(None, short), resume_file=resume)
+    assert again["invocations"] == 1
+    np.testing.assert_array_equal(again["records"].wall_force_mean,
+                                  first["records"].wall_force_mean)

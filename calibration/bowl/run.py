@@ -5,7 +5,10 @@ Usage:
     python calibration/bowl/run.py --speeds 0.25 0.5 1.0 --revolutions 1.25
 
 Each case runs `diffdem bowl`'s library path (diffdem.commands.bowl.run_scene / analyse) with a
-resume file in runs/, so a killed study continues where it stopped; results.json and
+resume file in runs/ (one per stiffness and rod speed, kept when a case ends), so a killed
+study continues where it stopped and a case with more revolutions continues from the end of
+a shorter one (a 4.75-revolution run grows to 13 without running its first 4.75 again);
+results.json and
 summary.md (written here, never by hand) hold every case with the machine, versions and
 command, and F_n_<case>.png its force trace. summary.md compares each case with the
 measurement and with the peers' runs of the same scene (benchmarks/peers/run.py writes them to
@@ -50,7 +53,9 @@ def main(argv=None):
                                       ("rod", "speed"): v,
                                       ("run", "revolutions"): args.revolutions,
                                       ("run", "window_end"): args.revolutions})
-        resume = runs / f"{name}.resume"
+        # one resume file per scene, whatever its length: a case with more revolutions
+        # continues from the end of a shorter one (diffdem.commands.bowl.EXTENDABLE)
+        resume = runs / f"s{args.stiffness_scale:g}_v{v:g}.resume"
         res = run_scene(cfg, resume_file=resume)  # its wall time: over all its invocations
         wall, invocations = res["wall_s"], res["invocations"]
         summary = analyse(cfg, res)
@@ -66,7 +71,6 @@ def main(argv=None):
                                 "(killed and resumed: each counts until its last saved "
                                 "chunk)"})
         plot_force(HERE / f"F_n_{name}.png", series, summary)
-        resume.unlink(missing_ok=True)
         summary["provenance"] = provenance(argv if argv is not None else sys.argv)
         results["cases"][name] = summary
         results["provenance"] = summary["provenance"]  # of the last invocation

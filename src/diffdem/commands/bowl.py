@@ -79,15 +79,24 @@ def _progress(stream):
     return show
 
 
+#: config keys a resume file need not match: the run's length and the averaging window do not
+#: change the trajectory up to where the shorter run ends, so a finished run's resume file is
+#: continued by the same scene asked for more revolutions
+EXTENDABLE = (("run", "revolutions"), ("run", "window_start"), ("run", "window_end"))
+
+
 def _fingerprint(cfg, x, r, walls) -> str:
-    """What a resume file must match: the config, the packing, the version and the walls'
-    geometry itself (a tessellation that changed between versions of the same scene must not
-    continue a run started on the other)."""
+    """What a resume file must match: the config but for :data:`EXTENDABLE`, the packing, the
+    version and the walls' geometry itself (a tessellation that changed between versions of
+    the same scene must not continue a run started on the other)."""
     import jax
 
     from diffdem import __version__
 
-    blob = json.dumps(cfg.values, sort_keys=True, default=str).encode()
+    values = {t: dict(v) if isinstance(v, dict) else v for t, v in cfg.values.items()}
+    for table, key in EXTENDABLE:
+        values.get(table, {}).pop(key, None)
+    blob = json.dumps(values, sort_keys=True, default=str).encode()
     geometry = b"".join(np.asarray(a).tobytes() for a in jax.tree_util.tree_leaves(walls))
     return hashlib.sha256(blob + x.tobytes() + r.tobytes() + geometry
                           + __version__.encode()).hexdigest()
@@ -164,7 +173,7 @@ def run_scene(cfg, *, progress=None, resume_file: Path | None = None, stop_after
              "compiled_before": 0.0, "invocations": 1}
     saved = None if resume_file is None else load_checkpoint(resume_file)
     if (saved is not None and saved.get("fingerprint") == fingerprint
-            and saved.get("format") in (4, RESUME_FORMAT)):
+            and saved.get("format") in (4, RESUME_FORMAT) and saved["done"] <= n_records):
         run = jax.tree_util.tree_map(jax.numpy.asarray, saved["run"])
         done, parts = saved["done"], saved["parts"]
         tunnelled = [set(t) for t in saved["tunnelled"]]
@@ -539,8 +548,9 @@ def plot_force(path: Path, series: dict, summary: dict):
 def simulate(cfg, *, out: Path | None = None, progress=None, vtk_dir: Path | None = None
              ) -> tuple[dict, dict]:
     """Run the scene and analyse it: its summary (with ``warnings``) and the run. With ``out``
-    (FILE.h5): resumable from FILE.h5.resume (kept until the run ends), and FILE.h5, FILE.png
-    and FILE_network.png written at its end (``summary["outputs"]``)."""
+    (FILE.h5): resumable from FILE.h5.resume, and FILE.h5, FILE.png and FILE_network.png
+    written at its end (``summary["outputs"]``). The resume file is kept when the run ends:
+    the same scene asked for more revolutions continues from it (:data:`EXTENDABLE`)."""
     from diffdem import health
 
     resume = None if out is None else out.with_name(out.name + ".resume")
@@ -598,7 +608,6 @@ def simulate(cfg, *, out: Path | None = None, progress=None, vtk_dir: Path | Non
         plot_force(out.with_suffix(".png"), series, summary)
         network = out.with_name(out.stem + "_network.png")
         plot_network(network, replica(res, 0)["run"], res["params"], cfg)
-        resume.unlink(missing_ok=True)
         summary["outputs"] = [str(out), str(out.with_suffix(".png")), str(network)]
     return summary, res
 
