@@ -161,8 +161,8 @@ def _materialize(tree, probe):
     """``tree`` through a ``lax.cond`` whose predicate XLA cannot fold (``probe == probe``,
     from a primal: the predicate of the transposed program must not be linear): each leaf is
     computed into memory once instead of being fused into (and recomputed by) each consumer.
-    Under vmap the predicate is batched, the cond becomes a select, and nothing is gained (nor
-    lost)."""
+    Under vmap (a batch of primals) the predicate is batched and the cond becomes a select,
+    which XLA fuses like any other operation: nothing is gained there."""
     return jax.lax.cond(probe == probe, lambda t: t,
                         lambda t: jax.tree.map(jax.numpy.zeros_like, t), tree)
 

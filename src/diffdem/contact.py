@@ -152,7 +152,7 @@ def contact_force(delta, n, v_rel, twist_rate, ft_old, props: PairProps, dt, ten
     is left converges at ~dt^1.5, limited by the t^(1/4) onset cusp).
 
     The geometry's and the result's tangents go through :func:`compilation.tangent_barrier`
-    (on CPU they were recomputed per vector component, ~3x the derivative's cost)."""
+    (on CPU XLA otherwise recomputes them once per vector component that reads them)."""
     v_damp = v_rel if v_damp is None else v_damp
     delta, n, v_rel, twist_rate, v_damp = tangent_barrier((delta, n, v_rel, twist_rate, v_damp))
     in_contact = delta > 0
