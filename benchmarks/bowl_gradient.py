@@ -262,9 +262,9 @@ def summary(h: dict) -> str:
             f"forward run; each further parameter adds ~{per:.2f}x; reverse mode "
             f"{rev:.2f}x for any number of parameters (one output). Forward mode is the "
             "cheaper below " + (f"{more[0]} parameters." if more else "100 parameters.")
-            + (f" Without the contact law's tangent barriers: forward mode (1 parameter) "
-               f"{off['forward mode']:.2f}x, reverse mode {off['reverse mode (checkpointed)']:.2f}x."
-               if len(off) == 2 else ""))
+            + (" Without the contact law's tangent barriers: forward mode (1 parameter) "
+               f"{off['forward mode']:.2f}x, reverse mode "
+               f"{off['reverse mode (checkpointed)']:.2f}x." if len(off) == 2 else ""))
 
 
 def write_markdown(doc: dict, path: Path):

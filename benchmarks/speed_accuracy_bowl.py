@@ -38,6 +38,7 @@ from pathlib import Path
 RESULTS = Path(__file__).resolve().parent / "results"
 RUNS = RESULTS / "speed_accuracy_bowl_runs"
 OUT = RESULTS / "speed_accuracy_bowl.json"
+CALIBRATION = Path(__file__).resolve().parent.parent / "calibration" / "bowl" / "results.json"
 #: case -> (config overrides, environment); every case also sets the rod speed and revolutions
 CASES = {
     "s1": ({("run", "stiffness_scale"): 1.0}, {}),
@@ -50,6 +51,9 @@ CASES = {
 }
 REFERENCE = "s1"
 TOLERANCE = 0.05
+#: diffdem.statistics.compare_means' verdicts as this study words them
+VERDICTS = {"within": "within 5 %, resolved", "differs": "differs by more than 5 %",
+            "not resolved": "not resolved"}
 
 
 def config(name: str, speed: float, revolutions: float, settle: float | None):
@@ -102,6 +106,8 @@ def child(name: str, speed: float, revolutions: float, settle: float | None, tag
 def compare(results: dict, speed: float, revolutions: float) -> list[dict]:
     """Each case of this speed and length against the reference: relative difference, its
     combined standard error and the verdict."""
+    from diffdem.statistics import compare_means
+
     tag = _tag_suffix(speed, revolutions)
     ref = results["cases"].get(REFERENCE + tag)
     rows = []
@@ -112,18 +118,10 @@ def compare(results: dict, speed: float, revolutions: float) -> list[dict]:
         row = {"case": name, **{k: c[k] for k in ("F_n_mean_N", "F_n_sem_N", "wall_time_s",
                                                   "particle_steps_per_s", "steps", "dt_s")}}
         if ref is not None and name != REFERENCE:
-            d = c["F_n_mean_N"] / ref["F_n_mean_N"] - 1
-            se = abs(c["F_n_mean_N"] / ref["F_n_mean_N"]) * (
-                (c["F_n_sem_N"] / c["F_n_mean_N"]) ** 2
-                + (ref["F_n_sem_N"] / ref["F_n_mean_N"]) ** 2) ** 0.5
-            verdict = ("within 5 %, resolved" if abs(d) + 2 * se < TOLERANCE else
-                       "differs by more than 5 %" if abs(d) - 2 * se > TOLERANCE else
-                       "not resolved")
-            row.update(relative_difference=d, relative_se=se, verdict=verdict)
-            if verdict == "not resolved" and abs(d) < TOLERANCE:
-                # the standard errors fall as 1/sqrt(window): the window (both runs) that
-                # would resolve "within 5 %" if the difference stayed what it is
-                row["window_factor"] = (2 * se / (TOLERANCE - abs(d))) ** 2
+            cmp = compare_means(c["F_n_mean_N"], c["F_n_sem_N"], ref["F_n_mean_N"],
+                                ref["F_n_sem_N"], TOLERANCE)
+            cmp["verdict"] = VERDICTS[cmp["verdict"]]
+            row.update(cmp)
         row["utc"] = c.get("provenance", {}).get("utc", "")
         rows.append(row)
     return rows
@@ -171,9 +169,59 @@ def write(results: dict, speed: float, revolutions: float) -> None:
                    "factor beside a case assumes its difference stays as it is)") + ".")]
     if missing:
         md += ["", "Not run yet: " + ", ".join(f"`{n}`" for n in missing) + "."]
+    md += long_windows()
     (RESULTS / "speed_accuracy_bowl.md").write_text("\n".join(md) + "\n")
     plot(rows, speed, revolutions, RESULTS / "speed_accuracy_bowl.png")
     print("\n".join(md))
+
+
+def long_windows() -> list[str]:
+    """The stiffness question over long windows: calibration/bowl/run.py's scenes (each pooled
+    over its replicas) against physical stiffness, and what that makes the `fast` preset."""
+    from diffdem.scenes.bowl import PRESETS
+
+    scenes, comparison = _long_window_data()
+    if not comparison:
+        return []
+    md = ["", "## Stiffness over long windows (calibration/bowl/run.py, replicas pooled)", "",
+          "The same scene run for many revolutions, as independent replicas where one run "
+          "could not be long enough (calibration/bowl/summary.md has every run):", "",
+          "| scene | runs | window [s] | F_n [N] | wall [s] | vs physical | verdict |",
+          "|---|---|---|---|---|---|---|"]
+    resolved = []
+    for name, c in comparison.items():
+        sc, ref = scenes[name], scenes[c["reference"]]
+        verdict = VERDICTS[c["verdict"]]
+        if "window_factor" in c:
+            verdict += f" (needs ~{c['window_factor']:.1f}x both windows)"
+        if c["verdict"] == "within":
+            resolved.append(sc)
+        md.append(f"| {name} | {len(sc['cases'])} | {sc['window_s']:.2f} | "
+                  f"{sc['F_n_mean_N']:.3f} ± {sc['F_n_sem_N']:.3f} | {sc['wall_time_s']:.0f} | "
+                  f"{100 * c['relative_difference']:+.1f} % ± {100 * c['relative_se']:.1f} % "
+                  f"of {c['reference']} ({ref['F_n_mean_N']:.3f} ± {ref['F_n_sem_N']:.3f}, "
+                  f"{len(ref['cases'])} runs) | {verdict} |")
+    fast = PRESETS["fast"][("run", "stiffness_scale")]
+    if resolved:
+        # the softest is the cheapest: its default time step grows as stiffness^-1/2
+        cheapest = min(resolved, key=lambda sc: sc["stiffness_scale"])
+        md += ["", "Cheapest stiffness resolved within 5 % of physical: "
+               f"x{cheapest['stiffness_scale']:g} (at {cheapest['rod_speed_m_s']:g} m/s). "
+               f"`diffdem bowl --preset fast` is stiffness x{fast:g}"
+               + ("." if fast == cheapest["stiffness_scale"] else
+                  ": it does not match; the preset must follow the evidence.")]
+    else:
+        md += ["", f"No softened stiffness is resolved within 5 % of physical yet: "
+               f"`--preset fast` (x{fast:g}) is not shown to be as good as `--preset physical`."]
+    return md
+
+
+def _long_window_data() -> tuple[dict, dict]:
+    """calibration/bowl/results.json's pooled scenes and stiffness comparison (empty without)."""
+    if not CALIBRATION.is_file():
+        return {}, {}
+    cal = json.loads(CALIBRATION.read_text())
+    return cal.get("pooled", {}), cal.get("stiffness_comparison", {})
 
 
 def plot(rows: list[dict], speed: float, revolutions: float, path: Path) -> None:
@@ -184,7 +232,32 @@ def plot(rows: list[dict], speed: float, revolutions: float, path: Path) -> None
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(6.5, 4.2))
+    scenes, comparison = _long_window_data()
+    pairs = [(scenes[n], scenes[c["reference"]]) for n, c in comparison.items()
+             if scenes[n]["rod_speed_m_s"] == speed]
+    if pairs:
+        fig, (ax, ax2) = plt.subplots(1, 2, figsize=(10.5, 4.2),
+                                      gridspec_kw={"width_ratios": [3, 2]})
+        shown = {}
+        for pair in pairs:
+            for sc in pair:
+                shown[f"x{sc['stiffness_scale']:g}"] = sc
+        for label, sc in shown.items():
+            ax2.errorbar(sc["wall_time_s"], sc["F_n_mean_N"], yerr=2 * sc["F_n_sem_N"],
+                         fmt="s", capsize=3)
+            ax2.annotate(f"{label}: {len(sc['cases'])} run(s),\nwindow {sc['window_s']:.1f} s",
+                         (sc["wall_time_s"], sc["F_n_mean_N"]), fontsize=7, xytext=(4, 4),
+                         textcoords="offset points")
+        m = pairs[0][1]["F_n_mean_N"]
+        ax2.axhspan(m * (1 - TOLERANCE), m * (1 + TOLERANCE), color="0.9",
+                    label="x1 ± 5 %")
+        ax2.legend(fontsize=7)
+        ax2.set_xscale("log")
+        ax2.margins(x=0.4)
+        ax2.set_xlabel("wall time [s], all runs of the scene")
+        ax2.set_title("long windows, replicas pooled (calibration/bowl)", fontsize=9)
+    else:
+        fig, ax = plt.subplots(figsize=(6.5, 4.2))
     for r in rows:
         ax.errorbar(r["wall_time_s"], r["F_n_mean_N"], yerr=2 * r["F_n_sem_N"], fmt="o",
                     capsize=3)

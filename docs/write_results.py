@@ -45,7 +45,8 @@ def drop_study(root: Path = ROOT) -> str:
 def bowl_study(root: Path = ROOT) -> str:
     """diffdem's bowl cases beside the peers' runs of the same scene, and the speeds
     (calibration/bowl/results.json, benchmarks/results/peers_cpu.json)."""
-    cases = json.loads((root / "calibration/bowl/results.json").read_text())["cases"]
+    calibration = json.loads((root / "calibration/bowl/results.json").read_text())
+    cases = calibration["cases"]
     peers = json.loads((root / "benchmarks/results/peers_cpu.json").read_text())["runs"]
     rows = ["| stiffness | rod speed | revolutions | code | F_n mean ± SE [N] | SE / mean | "
             "particle-steps/s | source |", "|---|---|---|---|---|---|---|---|"]
@@ -57,10 +58,13 @@ def bowl_study(root: Path = ROOT) -> str:
                 and p.get("steps") == c.get("steps")]
         lost = c["out_of_bowl"] + c["under_floor"] + c["through_wall"]
         flag = f" ({lost} spheres left the bowl: not trustworthy)" if lost else ""
-        rev = re.search(r"rev([0-9.]+)$", name)
+        rev = re.search(r"rev([0-9.]+)(_r[0-9]+)?$", name)
         rev = rev.group(1) if rev else "?"
         cores = c.get("cores_available")  # recorded since the x1 case; unknown before
-        who = f"diffdem ({cores} core{'s' if cores > 1 else ''})" if cores else "diffdem"
+        who = f"{cores} core{'s' if cores > 1 else ''}" if cores else ""
+        if c.get("replica"):
+            who = f"replica {c['replica']}" + (f", {who}" if who else "")
+        who = f"diffdem ({who})" if who else "diffdem"
         scene = f"x{c['stiffness_scale']:g} | {c['rod_speed_m_s']:g} m/s | {rev}"
         rows.append(f"| {scene} | {who}{flag} | "
                     f"{c['F_n_mean_N']:.3f} ± {c['F_n_sem_N']:.3f} | "
@@ -73,11 +77,27 @@ def bowl_study(root: Path = ROOT) -> str:
                         f"{p['F_n_mean_N']:.3f} ± {p['F_n_sem_N']:.3f} | "
                         f"{_pct(p['F_n_sem_N'] / abs(p['F_n_mean_N']), 2)} | "
                         f"{p['particle_steps_per_s']:.3g} | benchmarks/results/peers_cpu.json |")
+    pooled, words = calibration.get("pooled", {}), {
+        "within": "within 5 %, resolved", "differs": "differs by more than 5 %",
+        "not resolved": "not resolved"}
+    lines = []
+    for name, c in calibration.get("stiffness_comparison", {}).items():
+        a, b = pooled[name], pooled[c["reference"]]
+        lines.append(f"- x{a['stiffness_scale']:g} against x1 at {a['rod_speed_m_s']:g} m/s, "
+                     f"each pooled over its replicas ({len(a['cases'])} and {len(b['cases'])} "
+                     f"run(s), windows {a['window_s']:.2f} s and {b['window_s']:.2f} s): "
+                     f"{a['F_n_mean_N']:.3f} ± {a['F_n_sem_N']:.3f} N against "
+                     f"{b['F_n_mean_N']:.3f} ± {b['F_n_sem_N']:.3f} N, "
+                     f"{100 * c['relative_difference']:+.1f} % ± {100 * c['relative_se']:.1f} %: "
+                     f"{words[c['verdict']]}.")
     return ("The paper's scene (1422 spheres, stiffness x0.01 or x1 of the ceramic's, the same dt "
             "in every code at each stiffness; "
             "averaged from 0.25 revolutions to the end of the run; runs on this shared 2-core "
             "machine, whose load differed between runs: speeds are indicative, the same-run "
-            "ratios are in `benchmarks/results/bowl_speed_cpu.md`):\n\n" + "\n".join(rows))
+            "ratios are in `benchmarks/results/bowl_speed_cpu.md`):\n\n" + "\n".join(rows)
+            + ("\n\nSoftened against physical stiffness (calibration/bowl/summary.md; within 5 % "
+               "only where the difference plus two combined standard errors is below 5 %):\n\n"
+               + "\n".join(lines) if lines else ""))
 
 
 BLOCKS = {"drop_study": drop_study, "bowl_study": bowl_study}

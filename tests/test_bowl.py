@@ -72,6 +72,21 @@ def test_replicas_start_apart_and_combine_into_one_error(small):
     assert 0 <= out["F_n_replica_chi2_p"] <= 1
 
 
+def test_one_replica_of_a_split_ensemble_runs_as_it_does_in_the_batch(small):
+    """run.first_replica = 1 alone starts as replica 1 of the batch and follows the same
+    trajectory (compared over the first 2 ms, before round-off in a chaotic flow could part
+    them): an ensemble split over processes is the same ensemble."""
+    cfg, ens, _ = small
+    v = replica_velocities(cfg, len(ens["r"]))
+    alone = load_bowl_config(None, {**SMALL, ("run", "first_replica"): 1})
+    np.testing.assert_array_equal(replica_velocities(alone, len(ens["r"]))[0], v[1])
+    batch = run_scene(cfg, until=0.002)
+    one = run_scene(alone, until=0.002)
+    x1 = np.asarray(replica(batch, 1)["state"].position)
+    assert np.abs(x1 - np.asarray(replica(batch, 0)["state"].position)).max() > 1e-6
+    np.testing.assert_allclose(np.asarray(one["state"].position), x1, rtol=0, atol=1e-12)
+
+
 def test_workpiece_frame_follows_the_rod():
     omega, t = 20.0, np.array([0.0, 0.25, 0.25 + math.pi / 40])  # rod at 0 and 90 degrees
     f = np.array([[0.0, -1.0, 0.5], [0.0, -1.0, 0.5], [1.0, 0.0, 0.0]])
@@ -155,6 +170,7 @@ def _packing(tmp_path, rows, header="x_m,y_m,z_m,radius_m"):
 @pytest.mark.parametrize("toml, packing, argv, needle", [
     ("", None, ["--stiffness-scale", "0"], "run.stiffness_scale must be > 0 and <= 1, got 0"),
     ("", None, ["--dt", "1e-4"], "run.dt"),
+    ("", None, ["--preset", "quick"], 'run.preset must be one of "physical", "fast"'),
     ("[rod]\naxis_distance = 0.047\n", None, [], "the rod does not fit in the bowl"),
     ("[bowl]\ncolour = 1\n", None, [], "bowl.colour is not a known key"),
     ("", ["0,0,0.01"], [], "missing column(s) radius_m"),
@@ -175,6 +191,18 @@ def test_bad_input_is_one_line_and_exit_2(tmp_path, capsys, toml, packing, argv,
     err = capsys.readouterr().err
     assert needle in err and len(err.strip().splitlines()) == 1, err
     assert not out.exists()
+
+
+def test_a_preset_sets_its_keys_unless_the_file_or_the_command_line_does(tmp_path):
+    cfg = tmp_path / "scene.toml"
+    cfg.write_text('[run]\npreset = "physical"\ndt_fraction = 0.2\n')
+    c = load_bowl_config(cfg)
+    assert (c["run"]["stiffness_scale"], c["run"]["dt_fraction"]) == (1.0, 0.2)
+    c = load_bowl_config(cfg, {("run", "stiffness_scale"): 0.1})
+    assert c["run"]["stiffness_scale"] == 0.1
+    for name, keys in bowl.PRESETS.items():
+        c = load_bowl_config(None, {("run", "preset"): name})
+        assert all(c[t][k] == v for (t, k), v in keys.items())
 
 
 def _one_step_wall_forces(model_name, x, r, config=None):
@@ -313,3 +341,27 @@ def test_a_finished_run_is_extended_to_the_longer_runs_result(tmp_path):
     assert again["invocations"] == 1
     np.testing.assert_array_equal(again["records"].wall_force_mean,
                                   first["records"].wall_force_mean)
+
+
+def test_the_fast_preset_is_the_cheapest_stiffness_shown_within_5_percent_of_physical():
+    """`--preset fast` names a stiffness because calibration/bowl's runs show it: its scene,
+    pooled over its replicas, is resolved within 5 % of physical stiffness at the same rod
+    speed, and no softer scene is. Recomputed here from the runs' own records (results.json's
+    cases), so neither a typed verdict nor a stale preset passes."""
+    import importlib.util
+    from pathlib import Path
+
+    here = Path(__file__).resolve().parents[1] / "calibration" / "bowl"
+    spec = importlib.util.spec_from_file_location("bowl_runs", here / "run.py")
+    runs = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(runs)
+    results = json.loads((here / "results.json").read_text())
+    scenes = runs.pool_scenes(results)
+    comparison = runs.stiffness_comparison(scenes)
+    assert results["stiffness_comparison"] == comparison  # the file is what its runs say
+    within = {scenes[name]["stiffness_scale"] for name, c in comparison.items()
+              if c["verdict"] == "within"}
+    fast = bowl.PRESETS["fast"][("run", "stiffness_scale")]
+    assert fast in within, comparison
+    assert fast == min(within)
+    assert bowl.PRESETS["physical"][("run", "stiffness_scale")] == 1.0

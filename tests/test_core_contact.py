@@ -117,7 +117,7 @@ def test_tangent_barrier_changes_no_value_and_no_derivative(tension):
         runs[on] = (jax.jit(fwd)(*args), jax.jit(rev)(*args))
         if on and jax.default_backend() == "cpu":  # the barrier is there: a cond per call
             assert "cond" in str(jax.make_jaxpr(fwd)(*args))
-    for a, b in zip(jax.tree.leaves(runs[True]), jax.tree.leaves(runs[False])):
+    for a, b in zip(jax.tree.leaves(runs[True]), jax.tree.leaves(runs[False]), strict=True):
         scale = float(jnp.max(jnp.abs(b))) or 1.0
         assert float(jnp.max(jnp.abs(a - b))) <= 1e-13 * scale
     assert "cond" not in str(jax.make_jaxpr(law)(*args))  # the primal has none

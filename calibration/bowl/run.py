@@ -3,6 +3,7 @@
 Usage:
     python calibration/bowl/run.py                 # the paper's scene (stiffness x0.01, 0.5 m/s)
     python calibration/bowl/run.py --speeds 0.25 0.5 1.0 --revolutions 1.25
+    python calibration/bowl/run.py --stiffness-scale 1 --speeds 0.25 --revolutions 2.25 --replica 1
 
 Each case runs `diffdem bowl`'s library path (diffdem.commands.bowl.run_scene / analyse) with a
 resume file in runs/ (one per stiffness and rod speed, kept when a case ends), so a killed
@@ -13,7 +14,10 @@ summary.md (written here, never by hand) hold every case with the machine, versi
 command, and F_n_<case>.png its force trace. summary.md compares each case with the
 measurement and with the peers' runs of the same scene (benchmarks/peers/run.py writes them to
 benchmarks/results/peers_cpu.json): the means within 5 % and within two combined standard
-errors, each standard error below 2.5 %.
+errors, each standard error below 2.5 %. It also pools each scene's independent replicas
+(``--replica K``: replica K of the scene's ensemble, run.first_replica) and sets each softened
+stiffness against physical stiffness at the same rod speed (STIFFNESS_TOLERANCE), the evidence
+behind ``diffdem bowl --preset fast``.
 """
 
 from __future__ import annotations
@@ -32,6 +36,10 @@ def main(argv=None):
     ap.add_argument("--speeds", type=float, nargs="+", default=[0.5], help="rod speeds (m/s)")
     ap.add_argument("--stiffness-scale", type=float, default=0.01)
     ap.add_argument("--revolutions", type=float, default=1.25)
+    ap.add_argument("--replica", type=int, default=0,
+                    help="replica K of the scene's ensemble (run.first_replica = K, one "
+                    "replica): K > 0 starts from random velocities and settles into a bed of "
+                    "its own; the summary pools a scene's replicas")
     ap.add_argument("--summary-only", action="store_true",
                     help="rewrite summary.md from results.json (and the peers' results)")
     args = ap.parse_args(argv)
@@ -48,14 +56,16 @@ def main(argv=None):
     out_path = HERE / "results.json"
     results = json.loads(out_path.read_text()) if out_path.is_file() else {"cases": {}}
     for v in args.speeds:
-        name = f"s{args.stiffness_scale:g}_v{v:g}_rev{args.revolutions:g}"
+        rep = f"_r{args.replica}" if args.replica else ""
+        name = f"s{args.stiffness_scale:g}_v{v:g}_rev{args.revolutions:g}{rep}"
         cfg = load_bowl_config(None, {("run", "stiffness_scale"): args.stiffness_scale,
                                       ("rod", "speed"): v,
                                       ("run", "revolutions"): args.revolutions,
-                                      ("run", "window_end"): args.revolutions})
+                                      ("run", "window_end"): args.revolutions,
+                                      ("run", "first_replica"): args.replica})
         # one resume file per scene, whatever its length: a case with more revolutions
         # continues from the end of a shorter one (diffdem.commands.bowl.EXTENDABLE)
-        resume = runs / f"s{args.stiffness_scale:g}_v{v:g}.resume"
+        resume = runs / f"s{args.stiffness_scale:g}_v{v:g}{rep}.resume"
         res = run_scene(cfg, resume_file=resume)  # its wall time: over all its invocations
         wall, invocations = res["wall_s"], res["invocations"]
         summary = analyse(cfg, res)
@@ -63,7 +73,7 @@ def main(argv=None):
         n = len(res["r"])
         summary.update({"particles": n, "steps": res["steps"], "dt_s": res["dt"],
                         "rod_speed_m_s": v, "stiffness_scale": args.stiffness_scale,
-                        "revolutions": args.revolutions,
+                        "revolutions": args.revolutions, "replica": args.replica,
                         "wall_time_s": wall, "particle_steps_per_s": n * res["steps"] / wall,
                         "cores_available": len(os.sched_getaffinity(0)),
                         "invocations": invocations,
@@ -72,6 +82,9 @@ def main(argv=None):
                                 "chunk)"})
         plot_force(HERE / f"F_n_{name}.png", series, summary)
         summary["provenance"] = provenance(argv if argv is not None else sys.argv)
+        # read again: another invocation (another replica, on the other core) may have
+        # written its case since this one started
+        results = json.loads(out_path.read_text()) if out_path.is_file() else {"cases": {}}
         results["cases"][name] = summary
         results["provenance"] = summary["provenance"]  # of the last invocation
         out_path.write_text(json.dumps(results, indent=2))
@@ -106,19 +119,130 @@ def write_summary(results: dict):
               "where it had not levelled off the window is short against the force's "
               "correlation time and the error is a lower bound.", ""]
     for name, c in results["cases"].items():  # what makes a case's mean untrustworthy
-        lost = c["out_of_bowl"] + c["under_floor"] + c["through_wall"]
-        flags = []
-        if lost:
-            flags.append(f"{lost} sphere(s) left the bowl ({c['out_of_bowl']} over the rim, "
-                         f"{c['under_floor']} under the floor, {c['through_wall']} through the "
-                         "wall)")
-        if c["F_n_std_N"] > 5 * c["F_n_std_lowpass_N"]:
-            flags.append(f"the raw std is {c['F_n_std_N'] / c['F_n_std_lowpass_N']:.0f}x the "
-                         "low-pass one: the mean is carried by rare force spikes")
+        flags = _flags(c)
         if flags:
             lines.append(f"- **{name} is not a trustworthy mean**: " + "; ".join(flags) + ".")
+    lines += pooled_section(results)
     lines += peer_comparison(results)
     (HERE / "summary.md").write_text("\n".join(lines) + "\n")
+    # the pooled scenes and the stiffness comparison, for benchmarks/speed_accuracy_bowl.py
+    scenes = pool_scenes(results)
+    results.update(pooled=scenes, stiffness_comparison=stiffness_comparison(scenes))
+    (HERE / "results.json").write_text(json.dumps(results, indent=2))
+
+
+#: a softened model is "as good as physical stiffness" when its pooled mean F_n is within this
+#: (relative) of the physical-stiffness one at the same rod speed, resolved: the difference
+#: plus twice the combined standard error below it (diffdem.statistics.compare_means)
+STIFFNESS_TOLERANCE = 0.05
+
+
+def pool_scenes(results: dict) -> dict:
+    """Each scene (stiffness, rod speed) pooled over its independent replicas: of each
+    replica the longest trustworthy case (a shorter case of the same replica is a prefix of
+    the longer one, not an independent run), weighted by its averaging window
+    (diffdem.statistics.pool)."""
+    from diffdem.statistics import pool
+
+    longest: dict = {}
+    for name, c in results["cases"].items():
+        if _flags(c):
+            continue
+        key = (c["stiffness_scale"], c["rod_speed_m_s"])
+        rep = c.get("replica", 0)
+        best = longest.setdefault(key, {}).get(rep)
+        if best is None or _window(c) > _window(results["cases"][best]):
+            longest[key][rep] = name
+    scenes = {}
+    for (stiffness, speed), reps in sorted(longest.items()):
+        names = [reps[k] for k in sorted(reps)]
+        cs = [results["cases"][n] for n in names]
+        p = pool([c["F_n_mean_N"] for c in cs], [c["F_n_sem_N"] for c in cs],
+                 [_window(c) for c in cs])
+        scenes[f"s{stiffness:g}_v{speed:g}"] = {
+            "stiffness_scale": stiffness, "rod_speed_m_s": speed, "cases": names,
+            "window_s": sum(_window(c) for c in cs), "F_n_mean_N": p.mean,
+            "F_n_sem_N": p.sem, "F_n_sem_block_N": p.sem_block,
+            "F_n_sem_scatter_N": _number(p.sem_scatter), "chi2_p": _number(p.chi2_p),
+            "wall_time_s": sum(c["wall_time_s"] for c in cs)}
+    return scenes
+
+
+def stiffness_comparison(scenes: dict) -> dict:
+    """Each softened scene against physical stiffness (x1) at the same rod speed."""
+    from diffdem.statistics import compare_means
+
+    out = {}
+    for name, s in scenes.items():
+        ref = scenes.get(f"s1_v{s['rod_speed_m_s']:g}")
+        if ref is None or s["stiffness_scale"] == 1:
+            continue
+        out[name] = {"reference": f"s1_v{s['rod_speed_m_s']:g}", **compare_means(
+            s["F_n_mean_N"], s["F_n_sem_N"], ref["F_n_mean_N"], ref["F_n_sem_N"],
+            STIFFNESS_TOLERANCE)}
+    return out
+
+
+def pooled_section(results: dict) -> list[str]:
+    scenes = pool_scenes(results)
+    if not scenes:
+        return []
+    lines = ["## Each scene over its replicas, and softened against physical stiffness", "",
+             "Each replica (`run.first_replica`; replica 0 starts at rest, the others from "
+             "random velocities and settle into beds of their own) counts once, by its longest "
+             "case; the means are weighted by their averaging windows. The standard error is "
+             "the larger of the replicas' block errors combined and their scatter; chi2 p is "
+             "the probability of a scatter at least as large if the block errors were right "
+             "(diffdem.statistics.pool).", "",
+             "| scene | cases | window [s] | F_n [N] | SE block / scatter [N] | chi2 p | "
+             "wall [s] |", "|---|---|---|---|---|---|---|"]
+    for name, s in scenes.items():
+        scatter = "-" if s["F_n_sem_scatter_N"] is None else f"{s['F_n_sem_scatter_N']:.3f}"
+        p = "-" if s["chi2_p"] is None else f"{s['chi2_p']:.2f}"
+        lines.append(f"| {name} | {', '.join(s['cases'])} | {s['window_s']:.2f} | "
+                     f"{s['F_n_mean_N']:.3f} ± {s['F_n_sem_N']:.3f} | "
+                     f"{s['F_n_sem_block_N']:.3f} / {scatter} | {p} | "
+                     f"{s['wall_time_s']:.0f} |")
+    comparison = stiffness_comparison(scenes)
+    if comparison:
+        tol = 100 * STIFFNESS_TOLERANCE
+        lines += ["", f"Softened stiffness against physical (x1) at the same rod speed: within "
+                  f"{tol:g} % is claimed only when the difference plus two combined standard "
+                  f"errors stays below {tol:g} %.", "",
+                  "| scene | against | difference | verdict |", "|---|---|---|---|"]
+        words = {"within": f"within {tol:g} %, resolved",
+                 "differs": f"differs by more than {tol:g} %", "not resolved": "not resolved"}
+        for name, c in comparison.items():
+            verdict = words[c["verdict"]]
+            if "window_factor" in c:
+                verdict += f" (needs ~{c['window_factor']:.1f}x both windows)"
+            lines.append(f"| {name} | {c['reference']} | {100 * c['relative_difference']:+.1f} "
+                         f"% ± {100 * c['relative_se']:.1f} % | {verdict} |")
+    return ["", *lines, ""]
+
+
+def _number(x: float) -> float | None:
+    """A float for the JSON, None where it is undefined (one replica has no scatter)."""
+    return None if x != x else x
+
+
+def _window(c: dict) -> float:
+    lo, hi = c["window_s"]
+    return hi - lo
+
+
+def _flags(c: dict) -> list[str]:
+    """What makes a case's mean untrustworthy: spheres lost, a mean carried by spikes."""
+    lost = c["out_of_bowl"] + c["under_floor"] + c["through_wall"]
+    flags = []
+    if lost:
+        flags.append(f"{lost} sphere(s) left the bowl ({c['out_of_bowl']} over the rim, "
+                     f"{c['under_floor']} under the floor, {c['through_wall']} through the "
+                     "wall)")
+    if c["F_n_std_N"] > 5 * c["F_n_std_lowpass_N"]:
+        flags.append(f"the raw std is {c['F_n_std_N'] / c['F_n_std_lowpass_N']:.0f}x the "
+                     "low-pass one: the mean is carried by rare force spikes")
+    return flags
 
 
 #: the validation's criteria (the bowl issue): means within 5 % of each peer and within the

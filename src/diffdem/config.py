@@ -16,7 +16,7 @@ from pathlib import Path
 
 from diffdem.errors import InputError
 from diffdem.io.records import DATA_TABLE, DataSpec
-from diffdem.scenes.bowl import BOWL_TABLES, BowlConfig
+from diffdem.scenes.bowl import BOWL_TABLES, PRESETS, BowlConfig
 from diffdem.scenes.drop import DROP_FIELDS, DROP_TABLES, DropParams, DropSetup
 from diffdem.schema import INTEGER, NUMBER, STRING, Key, validate
 
@@ -111,6 +111,11 @@ def load_bowl_config(path: str | Path | None, overrides: dict | None = None) -> 
     source = "<defaults>" if path is None else str(path)
     for (table, key), value in (overrides or {}).items():
         doc.setdefault(table, {})[key] = value
+    preset = doc.get("run", {}).get("preset") if isinstance(doc.get("run"), dict) else None
+    if isinstance(preset, str) and preset in PRESETS:  # another value: validate names it
+        for (table, key), value in PRESETS[preset].items():
+            if isinstance(doc.setdefault(table, {}), dict):
+                doc[table].setdefault(key, value)
     values = validate(doc, BOWL_TABLES, source, docs="docs/bowl.md")
     packing = values["media"].get("packing")
     if packing is not None:

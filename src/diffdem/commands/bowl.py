@@ -21,7 +21,8 @@ HELP = ("simulate the drag-finishing bowl and report the force on the rod; with 
 OVERRIDES = {"stiffness_scale": ("run", "stiffness_scale"), "revolutions": ("run", "revolutions"),
              "settle_time": ("run", "settle_time"), "dt": ("run", "dt"),
              "rod_speed": ("rod", "speed"), "particles": ("media", "count"),
-             "walls": ("walls", "model"), "replicas": ("run", "replicas")}
+             "walls": ("walls", "model"), "replicas": ("run", "replicas"),
+             "preset": ("run", "preset")}
 #: simulated seconds per chunk: progress, overflow check and a resumable save after each
 CHUNK_SECONDS = 0.005
 #: what a resume file holds (a file of another layout is ignored, as one of another scene);
@@ -41,6 +42,10 @@ REFIT_FACTOR = 1.15
 
 def add_arguments(p):
     p.add_argument("config", nargs="?", help="scene TOML (every key: docs/bowl.md)")
+    p.add_argument("--preset", metavar="NAME",
+                   help="physical or fast, a named model (run.preset): physical stiffness, or "
+                   "the cheapest model shown within 5 %% of it on the mean F_n; keys set in "
+                   "CONFIG or by other options win")
     p.add_argument("--stiffness-scale", type=float, metavar="S",
                    help="factor on both Young's moduli (run.stiffness_scale)")
     p.add_argument("--revolutions", type=float, metavar="N", help="revolutions of the rod")
@@ -96,6 +101,7 @@ def _fingerprint(cfg, x, r, walls) -> str:
     values = {t: dict(v) if isinstance(v, dict) else v for t, v in cfg.values.items()}
     for table, key in EXTENDABLE:
         values.get(table, {}).pop(key, None)
+    values.get("run", {}).pop("preset", None)  # it only sets keys that are here themselves
     blob = json.dumps(values, sort_keys=True, default=str).encode()
     geometry = b"".join(np.asarray(a).tobytes() for a in jax.tree_util.tree_leaves(walls))
     return hashlib.sha256(blob + x.tobytes() + r.tobytes() + geometry
@@ -103,13 +109,16 @@ def _fingerprint(cfg, x, r, walls) -> str:
 
 
 def replica_velocities(cfg, n: int) -> np.ndarray:
-    """(replicas, n, 3) start velocities: zero for replica 0, for the others random directions
-    with root-mean-square speed ``run.replica_speed`` (seeded by ``run.seed``)."""
+    """(replicas, n, 3) start velocities of replicas ``run.first_replica`` onwards: zero for
+    replica 0, for the others random directions with root-mean-square speed
+    ``run.replica_speed`` (seeded by ``run.seed``). Replica k's velocities do not depend on
+    how the ensemble is split: the draw for replicas 0 ... k is a prefix of a longer one."""
     w = cfg["run"]
+    first = w["first_replica"]
     rng = np.random.default_rng(w["seed"])
-    v = rng.normal(0.0, w["replica_speed"] / math.sqrt(3.0), (w["replicas"], n, 3))
+    v = rng.normal(0.0, w["replica_speed"] / math.sqrt(3.0), (first + w["replicas"], n, 3))
     v[0] = 0.0
-    return v
+    return v[first:]
 
 
 def member(tree, k: int):
@@ -165,6 +174,9 @@ def run_scene(cfg, *, progress=None, resume_file: Path | None = None, stop_after
         run = replace(run, state=replace(run.state, velocity=jax.numpy.asarray(
             replica_velocities(cfg, len(x)))))
         run_params = engine.broadcast(params, replicas)
+    elif timing["first_replica"] > 0:  # one replica of a split ensemble, not at rest
+        run = replace(run, state=replace(run.state, velocity=jax.numpy.asarray(
+            replica_velocities(cfg, len(x))[0])))
     fingerprint = _fingerprint(cfg, x, r, params.walls)
     done, parts, tunnelled = 0, [], [set() for _ in range(replicas)]
     enlarged = 0  # list enlargements (each redoes a chunk and compiles the step again)
@@ -304,9 +316,8 @@ def analyse(cfg, res) -> dict:
     the block errors were right; ``replica_correlation``: the mean correlation of the replicas'
     low-pass F_n over the window about its linear trend (near 0: independent)."""
     from scipy.signal import detrend
-    from scipy.stats import chi2
 
-    from diffdem.statistics import lowpass
+    from diffdem.statistics import lowpass, pool
 
     n_rep = res.get("replicas", 1)
     if n_rep == 1:
@@ -317,13 +328,10 @@ def analyse(cfg, res) -> dict:
         series[name] = np.stack([e["series"][name] for e in each])
     out = {}
     for name in ("F_n", "F_t", "F_z"):
-        means = np.array([e[f"{name}_mean_N"] for e in each])
-        sems = np.array([e[f"{name}_sem_N"] for e in each])
-        block = float(np.sqrt(np.sum(sems**2)) / n_rep)
-        scatter = float(np.std(means, ddof=1) / math.sqrt(n_rep))
-        out.update({f"{name}_mean_N": float(means.mean()),
-                    f"{name}_sem_N": max(block, scatter),
-                    f"{name}_sem_block_N": block, f"{name}_sem_replicas_N": scatter,
+        pooled = pool([e[f"{name}_mean_N"] for e in each], [e[f"{name}_sem_N"] for e in each])
+        out.update({f"{name}_mean_N": pooled.mean, f"{name}_sem_N": pooled.sem,
+                    f"{name}_sem_block_N": pooled.sem_block,
+                    f"{name}_sem_replicas_N": pooled.sem_scatter,
                     f"{name}_std_N": float(np.sqrt(np.mean([e[f"{name}_std_N"] ** 2
                                                              for e in each]))),
                     f"{name}_std_lowpass_N": float(np.sqrt(np.mean(
@@ -331,9 +339,7 @@ def analyse(cfg, res) -> dict:
                     f"{name}_max_abs_N": max(e[f"{name}_max_abs_N"] for e in each),
                     f"{name}_sem_converged": all(e[f"{name}_sem_converged"] for e in each)})
         if name == "F_n":
-            mean = means.mean()
-            stat = float(np.sum((means - mean) ** 2 / np.maximum(sems, 1e-300) ** 2))
-            out["F_n_replica_chi2_p"] = float(chi2.sf(stat, n_rep - 1))
+            out["F_n_replica_chi2_p"] = pooled.chi2_p
     lo, hi = each[0]["window_s"]
     t = series["time_s"]
     win = (t >= lo) & (t <= hi)

@@ -37,6 +37,14 @@ from diffdem.walls import Cylinder, Moving, Plane, Rotation, SolidCylinder
 
 _POS = dict(lo=0.0, open=(True, False))
 
+#: named models (`run.preset`, `diffdem bowl --preset`): each sets these keys unless the file
+#: or the command line sets them. "physical": the materials' own moduli, the reference;
+#: "fast": the cheapest model whose mean F_n on the paper's bowl is shown, resolved, within 5 %
+#: of "physical" (calibration/bowl/run.py pools each scene's replicas and compares them;
+#: tests/test_bowl.py holds the preset to that comparison)
+PRESETS = {"physical": {("run", "stiffness_scale"): 1.0, ("run", "dt_fraction"): 0.25},
+           "fast": {("run", "stiffness_scale"): 0.01, ("run", "dt_fraction"): 0.25}}
+
 #: the TOML tables of the bowl scene (keys, units, defaults, bounds: the same source as the docs)
 BOWL_TABLES = {
     "bowl": {
@@ -82,8 +90,14 @@ BOWL_TABLES = {
                        "restitution exactly)", choices=TENSION_VARIANTS),
     },
     "run": {
+        "preset": Key(STRING, None, "–", "a named model, setting these keys where they are "
+                      "not set: " + "; ".join(
+                          f'`"{name}"` (' + ", ".join(f"{k} {v:g}" for (_, k), v in keys.items())
+                          + ")" for name, keys in PRESETS.items())
+                      + "; fast is the cheapest model shown within 5 % of physical on the "
+                      "mean F_n", choices=tuple(PRESETS)),
         "stiffness_scale": Key(NUMBER, 0.01, "–", "factor on both Young's moduli (1: physical; "
-                               "0.01 allows a ~6x larger time step)", lo=0.0, hi=1.0,
+                               "the default time step grows as its -1/2 power)", lo=0.0, hi=1.0,
                                open=(True, False)),
         "dt": Key(NUMBER, None, "s", "time step", lo=0.0, open=(True, False),
                   default_text="`dt_fraction` r_min √(ρ/(s E)) of the ceramic"),
@@ -110,6 +124,11 @@ BOWL_TABLES = {
         "replica_speed": Key(NUMBER, 0.01, "m/s", "root-mean-square start speed of the "
                              "spheres of replicas 1, 2, ... (a random direction each)", **_POS),
         "seed": Key(INTEGER, 0, "–", "seed of the replicas' random start velocities", lo=0),
+        "first_replica": Key(INTEGER, 0, "–", "index of this run's first replica in the "
+                             "ensemble: the run holds replicas first_replica, ..., "
+                             "first_replica + replicas - 1, each with the start velocities it "
+                             "has in one batch, so an ensemble can be split over processes or "
+                             "machines", lo=0),
     },
     "walls": {
         "model": Key(STRING, "analytic", "–", "`\"analytic\"`: floor plane, concave cylinder, "
