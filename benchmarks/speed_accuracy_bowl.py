@@ -21,6 +21,9 @@ set against the wall time.
 "Within 5 %" of the reference is claimed only when the difference and twice the combined
 standard error together stay below 5 % ("resolved"); a difference below 5 % with a larger error
 is "not resolved" (more revolutions, or a GPU ensemble). The cheapest resolved case is named.
+Beside them (a second panel and section) the stiffness question over long windows:
+calibration/bowl/run.py's scenes, each pooled over its independent replicas, against physical
+stiffness, and whether `diffdem bowl --preset fast` is the cheapest stiffness resolved there.
 
 Writes benchmarks/results/speed_accuracy_bowl.{json,md,png}, the JSON after every case, with the
 machine, versions and command of each case.
