@@ -54,9 +54,6 @@ CASES = {
 }
 REFERENCE = "s1"
 TOLERANCE = 0.05
-#: diffdem.statistics.compare_means' verdicts as this study words them
-VERDICTS = {"within": "within 5 %, resolved", "differs": "differs by more than 5 %",
-            "not resolved": "not resolved"}
 
 
 def config(name: str, speed: float, revolutions: float, settle: float | None):
@@ -123,7 +120,7 @@ def compare(results: dict, speed: float, revolutions: float) -> list[dict]:
         if ref is not None and name != REFERENCE:
             cmp = compare_means(c["F_n_mean_N"], c["F_n_sem_N"], ref["F_n_mean_N"],
                                 ref["F_n_sem_N"], TOLERANCE)
-            cmp["verdict"] = VERDICTS[cmp["verdict"]]
+            cmp["verdict"] = cmp.pop("verdict_text")  # this study's JSON keeps the words
             row.update(cmp)
         row["utc"] = c.get("provenance", {}).get("utc", "")
         rows.append(row)
@@ -194,7 +191,7 @@ def long_windows() -> list[str]:
     resolved = []
     for name, c in comparison.items():
         sc, ref = scenes[name], scenes[c["reference"]]
-        verdict = VERDICTS[c["verdict"]]
+        verdict = c["verdict_text"]
         if "window_factor" in c:
             verdict += f" (needs ~{c['window_factor']:.1f}x both windows)"
         if c["verdict"] == "within":

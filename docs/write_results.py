@@ -77,9 +77,7 @@ def bowl_study(root: Path = ROOT) -> str:
                         f"{p['F_n_mean_N']:.3f} ± {p['F_n_sem_N']:.3f} | "
                         f"{_pct(p['F_n_sem_N'] / abs(p['F_n_mean_N']), 2)} | "
                         f"{p['particle_steps_per_s']:.3g} | benchmarks/results/peers_cpu.json |")
-    pooled, words = calibration.get("pooled", {}), {
-        "within": "within 5 %, resolved", "differs": "differs by more than 5 %",
-        "not resolved": "not resolved"}
+    pooled = calibration.get("pooled", {})
     lines = []
     for name, c in calibration.get("stiffness_comparison", {}).items():
         a, b = pooled[name], pooled[c["reference"]]
@@ -89,7 +87,7 @@ def bowl_study(root: Path = ROOT) -> str:
                      f"{a['F_n_mean_N']:.3f} ± {a['F_n_sem_N']:.3f} N against "
                      f"{b['F_n_mean_N']:.3f} ± {b['F_n_sem_N']:.3f} N, "
                      f"{100 * c['relative_difference']:+.1f} % ± {100 * c['relative_se']:.1f} %: "
-                     f"{words[c['verdict']]}.")
+                     f"{c['verdict_text']}.")
     return ("The paper's scene (1422 spheres, stiffness x0.01 or x1 of the ceramic's, the same dt "
             "in every code at each stiffness; "
             "averaged from 0.25 revolutions to the end of the run; runs on this shared 2-core "

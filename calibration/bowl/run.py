@@ -210,10 +210,8 @@ def pooled_section(results: dict) -> list[str]:
                   f"{tol:g} % is claimed only when the difference plus two combined standard "
                   f"errors stays below {tol:g} %.", "",
                   "| scene | against | difference | verdict |", "|---|---|---|---|"]
-        words = {"within": f"within {tol:g} %, resolved",
-                 "differs": f"differs by more than {tol:g} %", "not resolved": "not resolved"}
         for name, c in comparison.items():
-            verdict = words[c["verdict"]]
+            verdict = c["verdict_text"]
             if "window_factor" in c:
                 verdict += f" (needs ~{c['window_factor']:.1f}x both windows)"
             lines.append(f"| {name} | {c['reference']} | {100 * c['relative_difference']:+.1f} "

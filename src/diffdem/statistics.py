@@ -99,12 +99,16 @@ def compare_means(value: float, sem: float, reference: float, sem_reference: flo
     combined). ``verdict``: "within" (resolved) needs |d| + 2 s < tolerance, "differs"
     |d| - 2 s > tolerance; anything else is "not resolved", with ``window_factor`` the
     factor on both averaging windows that would resolve it were d to stay as it is (errors
-    falling as 1/sqrt(window))."""
+    falling as 1/sqrt(window)). ``verdict_text`` words the verdict for a report."""
     d = value / reference - 1.0
     s = abs(value / reference) * float(np.hypot(sem / value, sem_reference / reference))
     verdict = ("within" if abs(d) + 2 * s < tolerance else
                "differs" if abs(d) - 2 * s > tolerance else "not resolved")
-    out = {"relative_difference": float(d), "relative_se": s, "verdict": verdict}
+    pct = f"{100 * tolerance:g} %"
+    text = {"within": f"within {pct}, resolved", "differs": f"differs by more than {pct}",
+            "not resolved": "not resolved"}[verdict]
+    out = {"relative_difference": float(d), "relative_se": s, "verdict": verdict,
+           "verdict_text": text}
     if verdict == "not resolved" and abs(d) < tolerance:
         out["window_factor"] = float((2 * s / (tolerance - abs(d))) ** 2)
     return out
