@@ -235,13 +235,16 @@ def write_report(result: dict, out: Path) -> None:
         axes[1].set_xticks(ls, [str(v) for v in ls])
         axes[1].minorticks_off()
         secant = HERE.parent / "calibration" / "bowl_sensitivity" / "results.json"
-        rows = ([r for r in json.loads(secant.read_text())["comparison"]
-                 if r["parameter"] == "contact.friction_cs"] if secant.is_file() else [])
-        if rows:  # the long finite difference of independent runs
-            m, e = rows[0]["slope"], rows[0]["se"]
-            axes[1].axhspan(m - 2 * e, m + 2 * e, color="C2", alpha=0.15,
-                            label="independent 1.25-rev runs at mu_cs 0.18 / 0.38 (± 2 SE)")
-            axes[1].axhline(m, color="C2", lw=1)
+        doc = json.loads(secant.read_text()) if secant.is_file() else {}
+        for colour, (key, what) in zip(("C2", "C3"), (
+                ("comparison", "1.25-rev"), ("long_comparison", "9.25-rev")), strict=True):
+            rows = [r for r in doc.get(key, []) if r["parameter"] == "contact.friction_cs"]
+            if rows:  # the long finite difference of independent runs
+                m, e = rows[0]["slope"], rows[0]["se"]
+                axes[1].axhspan(m - 2 * e, m + 2 * e, color=colour, alpha=0.15,
+                                label=f"independent {what} runs at mu_cs {rows[0]['from']:g} / "
+                                      f"{rows[0]['to']:g} (± 2 SE)")
+                axes[1].axhline(m, color=colour, lw=1)
         axes[1].legend(fontsize=7)
     for ax in axes:
         ax.grid(alpha=0.3)

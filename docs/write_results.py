@@ -98,13 +98,72 @@ def bowl_study(root: Path = ROOT) -> str:
                + "\n".join(lines) if lines else ""))
 
 
-BLOCKS = {"drop_study": drop_study, "bowl_study": bowl_study}
-PATTERN = re.compile(r"(<!-- results: (\w+) -->\n)(.*?)(\n<!-- /results -->)", re.S)
+def _fitted(rep: dict, parameter: str) -> str:
+    p = rep["parameters"][parameter]
+    if p["value"] is None:
+        return "no value"
+    return f"{p['value']:.3f} ± {p['std']:.3f}"
+
+
+def _short(reason: str) -> str:
+    """A fit's reason for no value without its advice (the text after the colon)."""
+    return reason.split(": ")[0]
+
+
+def friction_fit(root: Path = ROOT) -> str:
+    """The bowl friction fit's runs, synthetic checks and the paper's fit
+    (calibration/bowl_friction/results/)."""
+    res = root / "calibration/bowl_friction/results"
+    paper = json.loads((res / "paper.json").read_text())
+    parameter = paper["bowl"]["parameter"]
+    runs = ", ".join(f"{r['value']:g}: {r['F_n_mean_N']:.3f} ± {r['F_n_sem_N']:.3f} N"
+                     for r in sorted(paper["bowl"]["runs"], key=lambda r: r["value"]))
+    checks = []
+    for path in sorted(res.glob("synthetic_*.json")):
+        rep = json.loads(path.read_text())
+        true = float(path.stem.split("_")[1])
+        p = rep["parameters"][parameter]
+        verdict = ("refused: " + "; ".join(_short(w) for w in p["reasons"])
+                   if p["value"] is None else
+                   f"{abs(p['value'] - true) / p['std']:.1f} σ from the truth")
+        checks.append(f"true {true:g} → {_fitted(rep, parameter)} ({verdict})")
+    p = paper["parameters"][parameter]
+    fit = (f"{_fitted(paper, parameter)}" if p["value"] is not None else
+           "no value, because " + "; ".join(_short(w) for w in paper["reasons"]))
+    return (f"Bowl runs (`calibration/bowl_friction/summary.md`), mean F_n against {parameter}: "
+            f"{runs}. Synthetic checks (a run the measurement, its neighbours the line): "
+            f"{'; '.join(checks)}. On the paper's {paper['bowl']['measured_F_n_N']:g} ± "
+            f"{paper['bowl']['measured_sigma_N']:g} N: {parameter} {fit}. "
+            + paper.get("reach", ""))
+
+
+def ensemble(root: Path = ROOT) -> str:
+    """The whole machine on an ensemble (benchmarks/results/ensemble_cpu.json)."""
+    doc = json.loads((root / "benchmarks/results/ensemble_cpu.json").read_text())
+    ways = doc["ways"]
+    base = ways["liggghts"]["throughput"]["particle_steps_per_s"]
+    parts = [f"LIGGGHTS, {doc['replicas']} processes: {base:.3g}"]
+    for name, label in (("diffdem_batch", "diffdem, one vmapped batch"),
+                        ("diffdem_processes", "diffdem, one process per core")):
+        t = ways[name]["throughput"]
+        parts.append(f"{label}: {t['particle_steps_per_s']:.3g} "
+                     f"({t['particle_steps_per_s'] / base:.2f}x; without compiling "
+                     f"{t['without_compile']:.3g}, {t['without_compile'] / base:.2f}x)")
+    return (f"{doc['replicas']} replicas of the bowl on all {doc['replicas']} cores at once "
+            f"(`benchmarks/results/ensemble_cpu.md`, one invocation), particle-steps/s: "
+            + "; ".join(parts) + ".")
+
+
+BLOCKS = {"drop_study": drop_study, "bowl_study": bowl_study, "friction_fit": friction_fit,
+          "ensemble": ensemble}
+#: a block may be empty (a new one), so the newline before its end marker is optional: the
+#: lazy match must stop at the block's own end marker, never run on to the next block's
+PATTERN = re.compile(r"(<!-- results: (\w+) -->\n)(.*?)\n?(<!-- /results -->)", re.S)
 
 
 def rewrite(text: str, root: Path = ROOT) -> str:
     def fill(m):
-        return m.group(1) + BLOCKS[m.group(2)](root) + m.group(4)
+        return m.group(1) + BLOCKS[m.group(2)](root) + "\n" + m.group(4)
 
     return PATTERN.sub(fill, text)
 

@@ -37,3 +37,9 @@ def test_readme_results_blocks_are_the_ones_the_results_files_give():
     text = (ROOT / "README.md").read_text()
     assert "<!-- results: drop_study -->" in text
     assert mod.rewrite(text) == text, "run: python docs/write_results.py"
+    # a new, empty block is filled in place and does not swallow the text up to the next one
+    mod.BLOCKS.update(one=lambda root: "1", two=lambda root: "2")
+    new = ("<!-- results: one -->\n<!-- /results -->\nkept\n<!-- results: two -->\nold\n"
+           "<!-- /results -->\n")
+    assert mod.rewrite(new) == ("<!-- results: one -->\n1\n<!-- /results -->\nkept\n"
+                                "<!-- results: two -->\n2\n<!-- /results -->\n")

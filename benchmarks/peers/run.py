@@ -97,16 +97,18 @@ class PeerError(RuntimeError):
 
 
 def scene(stiffness_scale: float, revolutions: float, steps: int | None,
-          rod_speed: float | None = None) -> dict:
+          rod_speed: float | None = None, overrides: dict | None = None) -> dict:
     """Every number the peers need, taken from diffdem's bowl scene; ``steps`` (speed-only
-    runs) cuts the run to that many steps in total; ``rod_speed`` (m/s) replaces rod.speed."""
+    runs) cuts the run to that many steps in total; ``rod_speed`` (m/s) replaces rod.speed;
+    ``overrides`` ({(table, key): value}) any other key of the scene."""
     from diffdem.config import load_bowl_config
     from diffdem.scenes import bowl
 
     cfg = load_bowl_config(None, {("run", "stiffness_scale"): stiffness_scale,
                                   ("run", "revolutions"): revolutions,
                                   ("run", "window_end"): revolutions,
-                                  **({} if rod_speed is None else {("rod", "speed"): rod_speed})})
+                                  **({} if rod_speed is None else {("rod", "speed"): rod_speed}),
+                                  **(overrides or {})})
     x, r = bowl.read_packing(bowl.packaged_packing(), None)
     bowl.check_geometry(cfg, x, r)
     dt, _ = bowl.time_step(cfg, r)

@@ -4,13 +4,20 @@ drop record: first on synthetic measurements made by diffdem, then on the paper'
     python calibration/bowl_friction/run.py [--summary-only]
 
 1. **The paper's measurement**: ``diffdem calibrate friction.toml`` (the packaged drop record
-   and the bowl's line in mu_cs through the runs of calibration/bowl_sensitivity/ and one made
-   here, runs/; a run whose file exists is read, not rerun) -> results/paper.json.
-2. **Synthetic recovery** (leave one out): each bowl run in turn is the "measurement" (its
-   mean F_n, its standard error as the measurement's sigma) and the line goes through the
-   others; the fit should give back that run's mu_cs within its error bar, or say why it
-   cannot (a slope not resolved, an extrapolation). The cases' TOMLs are written into cases/
-   from the run files -> results/synthetic_<value>.json.
+   and the bowl's line in mu_cs through the runs in long/, the scene of scene.toml: 9.25
+   revolutions, so that each run's standard error resolves the slope; a run whose file exists
+   is read, not rerun) -> results/paper.json.
+2. **Synthetic recovery**: each interior run (in order of mu_cs) is in turn the "measurement"
+   (its mean F_n, its standard error as the measurement's sigma) and the line goes through its
+   two neighbours; the fit should give back that run's mu_cs within its error bar, or say why
+   it cannot (a slope not resolved, an extrapolation). The cases' TOMLs are written into
+   cases/ from the run files -> results/synthetic_<value>.json.
+
+The runs themselves take about 25 minutes each on one core; to use both cores, run them first
+as separate processes (the file names are calibrate's, ``long/contact.friction_cs_<v>.h5``)::
+
+    python calibration/bowl_friction/run.py --make-run 0.1 &
+    python calibration/bowl_friction/run.py --make-run 0.4 &
 
 summary.md (written here, never by hand) holds both with the command, machine and versions.
 """
@@ -19,12 +26,15 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import sys
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
 PARAMETER = "contact.friction_cs"
+#: the bowl scene of every run (friction.toml and the synthetic cases name it)
+SCENE = HERE / "scene.toml"
 
 
 def _calibrate(toml: Path, out: Path) -> dict:
@@ -38,23 +48,37 @@ def _calibrate(toml: Path, out: Path) -> dict:
     return rep
 
 
+def scene_text() -> str:
+    from diffdem.config import load_bowl_config
+
+    cfg = load_bowl_config(SCENE)
+    run = cfg["run"]
+    return (f"the paper's scene, stiffness x{run['stiffness_scale']:g}, rod at "
+            f"{cfg['rod']['speed']:g} m/s, mean F_n over {run['window_start']:g}-"
+            f"{run['window_end']:g} rev")
+
+
 def run_files(paper: dict) -> list[dict]:
     return paper["bowl"]["runs"]
 
 
 def synthetic_cases(paper: dict) -> list[tuple[dict, Path]]:
-    """One TOML per run left out: its F_n +/- SE measured, the other runs as the line."""
-    runs = run_files(paper)
+    """One TOML per interior run (in order of the parameter): its F_n +/- SE is the
+    measurement, and the line goes through its two neighbours, so the check interpolates, as
+    the fit on a measurement inside the runs would. (The response saturates in mu_cs; a line
+    through all the others would test the line, not the fit.)"""
+    runs = sorted(run_files(paper), key=lambda r: r["value"])
     cases = []
     (HERE / "cases").mkdir(exist_ok=True)
-    for k, r in enumerate(runs):
+    for k in range(1, len(runs) - 1):
+        r = runs[k]
         others = [os.path.relpath(Path(o["file"]).resolve(), HERE / "cases")
-                  for j, o in enumerate(runs) if j != k]
+                  for o in (runs[k - 1], runs[k + 1])]
         toml = HERE / "cases" / f"synthetic_{r['value']:g}.toml"
         toml.write_text(
             "# written by calibration/bowl_friction/run.py from the run files: the run at "
-            f"{PARAMETER} = {r['value']:g} is the measurement\n"
-            f"[bowl]\nparameter = \"{PARAMETER}\"\n"
+            f"{PARAMETER} = {r['value']:g} is the measurement, its neighbours the line\n"
+            f"[bowl]\nconfig = \"../{SCENE.name}\"\nparameter = \"{PARAMETER}\"\n"
             f"measured_F_n_N = {r['F_n_mean_N']!r}\nmeasured_sigma_N = {r['F_n_sem_N']!r}\n"
             "values = []\n"
             f"extra_runs = [{', '.join(json.dumps(str(o)) for o in others)}]\n")
@@ -66,10 +90,21 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--summary-only", action="store_true",
                     help="rewrite summary.md from results/")
+    ap.add_argument("--make-run", type=float, metavar="MU_CS",
+                    help="make (or resume) the bowl run at this mu_cs only, then stop")
     args = ap.parse_args(argv)
     results = HERE / "results"
+    if args.make_run is not None:
+        from diffdem.commands.calibrate import make_run
+
+        make_run(SCENE, PARAMETER, args.make_run, HERE / "long")
+        return
     if not args.summary_only:
         paper = _calibrate(HERE / "friction.toml", results / "paper.json")
+        paper["reach"] = reach(paper["bowl"])  # what the runs say of the measurement
+        (results / "paper.json").write_text(json.dumps(paper, indent=2, default=str) + "\n")
+        for stale in [*results.glob("synthetic_*.json"), *(HERE / "cases").glob("*.toml")]:
+            stale.unlink()  # cases of an earlier set of runs
         for r, toml in synthetic_cases(paper):
             _calibrate(toml, results / f"synthetic_{r['value']:g}.json")
     write_summary(results)
@@ -82,6 +117,38 @@ def _value(rep: dict) -> str:
     return f"no value (last iterate {p['last_iterate']:.3g})"
 
 
+def reach(b: dict) -> str:
+    """Where the measured mean lies against the runs' range of F_n (in combined sigma)."""
+    runs = sorted(b["runs"], key=lambda r: r["F_n_mean_N"])
+    m, s = b["measured_F_n_N"], b["measured_sigma_N"]
+    lo, hi = runs[0], runs[-1]  # most negative, least negative
+    parts = [f"The runs' mean forces span {lo['F_n_mean_N']:.3f} N (mu_cs = {lo['value']:g}) "
+             f"to {hi['F_n_mean_N']:.3f} N (mu_cs = {hi['value']:g})."]
+    if m < lo["F_n_mean_N"] or m > hi["F_n_mean_N"]:
+        edge = lo if m < lo["F_n_mean_N"] else hi
+        d = abs(m - edge["F_n_mean_N"]) / math.hypot(s, edge["F_n_sem_N"])
+        parts.append(f"The measured {m:g} N lies outside that span, {d:.2f} combined sigma "
+                     f"beyond the run at mu_cs = {edge['value']:g}: no mu_cs in the runs' "
+                     f"range reaches it{', but within its sigma' if d < 1 else ''}.")
+    by_value = sorted(b["runs"], key=lambda r: r["value"])
+    resolved = [abs(c["F_n_mean_N"] - a["F_n_mean_N"])
+                > 2 * math.hypot(a["F_n_sem_N"], c["F_n_sem_N"])
+                for a, c in zip(by_value[:-1], by_value[1:], strict=False)]
+    flat = len(resolved)  # from by_value[flat] on, no neighbouring pair resolves a slope
+    while flat > 0 and not resolved[flat - 1]:
+        flat -= 1
+    if flat < len(resolved):
+        parts.append(f"From mu_cs = {by_value[flat]['value']:g} on, no two neighbouring runs "
+                     "differ by more than two combined standard errors: there the mean force "
+                     "no longer depends on mu_cs within the runs' errors.")
+    within = [r for r in runs if abs(m - r["F_n_mean_N"]) < math.hypot(s, r["F_n_sem_N"])]
+    if within:
+        values = ", ".join(f"{v:g}" for v in sorted(r["value"] for r in within))
+        parts.append(f"Runs within one combined sigma of the measurement: mu_cs = {values} "
+                     "(the measurement does not choose between them).")
+    return " ".join(parts)
+
+
 def write_summary(results: Path):
     paper = json.loads((results / "paper.json").read_text())
     prov = paper["provenance"]
@@ -90,8 +157,8 @@ def write_summary(results: Path):
              "not edit)", "",
              f"`{prov['command']}`, {prov['utc']}, {prov['machine']['cpu']}, "
              f"{prov['machine']['cpu_count']} CPUs, jax {prov['versions']['jax']}", "",
-             f"The bowl runs (the paper's scene, stiffness x0.01, mean F_n over 0.25-1.25 "
-             f"rev; each run settles its own bed), {PARAMETER} against F_n:", "",
+             f"The bowl runs ({scene_text()}; each run settles its own bed), {PARAMETER} "
+             "against F_n:", "",
              "| mu_cs | F_n [N] | SE [N] | SE levelled off | file |", "|---|---|---|---|---|"]
     for r in b["runs"]:
         lines.append(f"| {r['value']:g} | {r['F_n_mean_N']:.3f} | {r['F_n_sem_N']:.3f} | "
@@ -105,7 +172,8 @@ def write_summary(results: Path):
               f"{s['F_n_at_configured_std_N']:.3f} N at mu_cs = {b['configured_value']:g}, "
               f"slope {s['slope_N_per_unit']:.3f} ± {s['slope_std_N_per_unit']:.3f} N per unit "
               f"of mu_cs{lin}.", "",
-              "## Synthetic recovery: each run the measurement, the others the line", "",
+              "## Synthetic recovery: each interior run the measurement, its two neighbours "
+              "the line", "",
               "| true mu_cs | measured F_n [N] | fitted mu_cs | within 1 / 2 sigma | why no "
               "value |", "|---|---|---|---|---|"]
     for path in sorted(results.glob("synthetic_*.json")):
@@ -135,6 +203,7 @@ def write_summary(results: Path):
     if paper["reasons"]:
         lines += ["", "No value is reported because:", ""]
         lines += [f"- {why}" for why in paper["reasons"]]
+    lines += ["", paper.get("reach") or reach(b)]
     (HERE / "summary.md").write_text("\n".join(lines) + "\n")
 
 

@@ -182,10 +182,33 @@ def default_values(key: Key, centre: float) -> list[float]:
     return [round(lo, 12), round(hi, 12)]
 
 
+def run_file(folder: Path, parameter: str, value: float) -> Path:
+    """Where the bowl run at ``parameter = value`` lives in a runs folder."""
+    return folder / f"{parameter}_{value:g}.h5"
+
+
+def make_run(config: Path | None, parameter: str, value: float, folder: Path,
+             progress: bool = True) -> Path:
+    """The bowl scene ``config`` run at ``parameter = value`` into ``folder`` (read if its file
+    exists, resumed if a run was killed); its path."""
+    from diffdem.commands.bowl import _progress, simulate
+    from diffdem.config import load_bowl_config
+
+    out = run_file(folder, parameter, value)
+    if not out.is_file():
+        try:
+            folder.mkdir(parents=True, exist_ok=True)
+        except OSError as err:
+            raise InputError(f"bowl.runs {folder}: cannot write ({err})") from None
+        table, key = parameter.split(".")
+        simulate(load_bowl_config(config, {(table, key): value}), out=out,
+                 progress=_progress(sys.stderr) if progress else None)
+    return out
+
+
 def bowl_runs(spec: dict, progress: bool):
     """The bowl scene, the fitted parameter's schema key and configured value, and its runs
     (made where missing)."""
-    from diffdem.commands.bowl import _progress, simulate
     from diffdem.config import load_bowl_config
     from diffdem.scenes.bowl import BOWL_TABLES
     from diffdem.sensitivity.bowl import parameter_values
@@ -210,17 +233,10 @@ def bowl_runs(spec: dict, progress: bool):
         runs.append(run)
         summaries.append(s)
     for i, v in enumerate(values):
-        out = folder / f"{parameter}_{v:g}.h5"
-        if not out.is_file():
-            if progress:
-                print(f"calibrate: bowl run {i + 1} of {len(values)}: {parameter} = {v:g} -> "
-                      f"{out}", file=sys.stderr, flush=True)
-            try:
-                folder.mkdir(parents=True, exist_ok=True)
-            except OSError as err:
-                raise InputError(f"bowl.runs {folder}: cannot write ({err})") from None
-            simulate(load_bowl_config(config, {(table, key): v}), out=out,
-                     progress=_progress(sys.stderr) if progress else None)
+        if progress and not run_file(folder, parameter, v).is_file():
+            print(f"calibrate: bowl run {i + 1} of {len(values)}: {parameter} = {v:g} -> "
+                  f"{run_file(folder, parameter, v)}", file=sys.stderr, flush=True)
+        out = make_run(config, parameter, v, folder, progress)
         run, s = read_run(out, cfg, parameter)
         runs.append(run)
         summaries.append(s)
