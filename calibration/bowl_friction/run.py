@@ -13,7 +13,7 @@ drop record: first on synthetic measurements made by diffdem, then on the paper'
    it cannot (a slope not resolved, an extrapolation). The cases' TOMLs are written into
    cases/ from the run files -> results/synthetic_<value>.json.
 
-The runs themselves take about 25 minutes each on one core; to use both cores, run them first
+The runs themselves take 15 to 25 minutes each on one core; to use both cores, run them first
 as separate processes (the file names are calibrate's, ``long/contact.friction_cs_<v>.h5``)::
 
     python calibration/bowl_friction/run.py --make-run 0.1 &

@@ -12,7 +12,7 @@ truncated-window derivatives of ``diffdem sensitivity bowl``.
 * **Long secants** (the comparison that decides): the same, over 9.25 revolutions (mean over
   0.25-9.25 rev, standard errors ~0.05 N): mu_cs at 0.19 and 0.34 (calibration/bowl_friction's
   runs), mu_cc at 0.24 and 0.44 (runs here in long/, ``--make-run PARAMETER VALUE`` makes one,
-  so that two can run at once, ~25 min each on a core), and the rod speed from calibration/bowl's
+  so that two can run at once, 15-25 min each on a core), and the rod speed from calibration/bowl's
   x0.01 runs at 0.25 m/s pooled against bowl_friction's run at the configured mu_cs, 0.5 m/s.
 * **Truncated windows**: ``diffdem sensitivity bowl --params contact.friction_cc,
   contact.friction_cs,rod.speed --out truncated`` (20 windows of 1000 steps from the start of
@@ -38,8 +38,6 @@ ROOT = HERE.parent.parent
 SECANTS = {"contact.friction_cs": ("contact", "friction_cs", (0.18, 0.38)),
            "contact.friction_cc": ("contact", "friction_cc", (0.24, 0.44))}
 #: the long scene (9.25 revolutions, mean over 0.25-9.25 rev), shared with bowl_friction/
-#: the scene's configured ceramic-steel friction (the long rod-speed secant's 0.5 m/s run)
-CONFIGURED_MU_CS = 0.28
 LONG_SCENE = ROOT / "calibration" / "bowl_friction" / "scene.toml"
 #: parameter -> (folder of its long runs, the two values of its long secant); mu_cs's runs are
 #: bowl_friction's (0.19 and 0.34, its closest pair about the configured 0.28: F_n bends there)
@@ -121,7 +119,10 @@ def long_rod_speed_secant(run: bool = True) -> dict | None:
     path = ROOT / "calibration" / "bowl" / "results.json"
     slow = json.loads(path.read_text()).get("pooled", {}).get("s0.01_v0.25") \
         if path.is_file() else None
-    fast = long_case("contact.friction_cs", CONFIGURED_MU_CS, run)
+    from diffdem.config import load_bowl_config
+
+    configured = load_bowl_config(LONG_SCENE)["contact"]["friction_cs"]
+    fast = long_case("contact.friction_cs", configured, run)  # the 0.5 m/s run
     if slow is None or fast is None:
         return None
     a = {"value": 0.25, "F_n_mean_N": slow["F_n_mean_N"], "F_n_sem_N": slow["F_n_sem_N"]}
