@@ -64,12 +64,33 @@ def test_bowl_fit_inverts_the_line_and_carries_its_error_into_the_error_bar():
 
 def test_checks_refuse_an_unresolved_slope_an_extrapolation_and_runs_off_a_line():
     flat = be.response(MU, 0.28, _runs([0.18, 0.38], b=-0.2, sem=0.1))
-    assert list(be.checks(flat, 0.3).values()) == [True, False, False]
+    assert list(be.checks(flat, 0.3).values()) == [True, False, False, False]
     steep = be.response(MU, 0.28, _runs([0.18, 0.38], sem=0.01))
-    assert list(be.checks(steep, 0.7).values()) == [False, False, True]
-    assert list(be.checks(steep, 0.42).values()) == [False, False, False]  # within 25 %
+    assert list(be.checks(steep, 0.7).values()) == [False, False, True, False]
+    assert list(be.checks(steep, 0.42).values()) == [False, False, False, False]  # within 25 %
     bent = be.response(MU, 0.28, _runs([0.1, 0.28, 0.5], sem=0.01, wiggle=[0.0, 0.2, 0.0]))
-    assert list(be.checks(bent, 0.3).values()) == [False, True, False]
+    assert list(be.checks(bent, 0.3).values()) == [False, True, False, False]
+
+
+def test_a_measurement_beyond_a_levelled_off_force_is_named_as_such():
+    """Runs that fall steeply and then level off (as the bowl's F_n in mu_cs does), and a
+    measured mean beyond the plateau: the check says the force has levelled off where it comes
+    nearest, naming that run; a measurement inside the runs' range, or beyond a run whose
+    neighbour still differs from it, is not flagged."""
+    values = [0.1, 0.2, 0.3, 0.4, 0.7]
+    forces = [-1.6, -1.8, -2.0, -2.04, -2.07]
+    plateau = be.response(MU, 0.28, [be.Run(v, f, 0.04, f"run{v}")
+                                     for v, f in zip(values, forces, strict=True)])
+    why = [w for w, applies in be.checks(plateau, 1.1, measured=-2.59).items() if applies]
+    assert any("levelled off" in w and f"{MU} = 0.7" in w for w in why)
+    for sigma, words in ((0.66, "within its error"), (0.1, "a gap in what the runs hold")):
+        assert any(words in w for w, a in be.checks(plateau, 1.1, -2.59, sigma).items() if a)
+    assert not any("levelled off" in w
+                   for w, a in be.checks(plateau, 0.25, measured=-1.9).items() if a)
+    assert be.levelled_off(plateau, -1.9) is None  # inside the runs' range
+    steep = be.response(MU, 0.28, _runs([0.18, 0.38], sem=0.01))
+    assert be.levelled_off(steep, -3.0) is None  # the nearest run's neighbour differs
+    assert not any("levelled off" in w for w, a in be.checks(steep, 0.7, -3.0).items() if a)
 
 
 def test_response_needs_two_distinct_values():

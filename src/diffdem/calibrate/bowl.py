@@ -124,11 +124,49 @@ def bowl_experiment(name: str, resp: Response, measured: float, sigma: float,
     return Experiment(name, bounds, start, residuals, frozenset({p}))
 
 
-def checks(resp: Response, value: float) -> dict[str, bool]:
-    """Why a fitted ``value`` of the response's parameter is no result: reason -> applies."""
+def levelled_off(resp: Response, measured: float) -> tuple | None:
+    """``measured`` lies beyond every run's mean F_n, and the run nearest it differs from each
+    of its neighbours (in the parameter) by no more than RESOLVED_SIGMAS combined standard
+    errors: the force has levelled off where it comes closest, so no value of the parameter
+    near the runs reaches the measurement. The nearest run and its neighbours' values, or
+    None."""
+    runs = sorted(resp.runs, key=lambda r: r.value)
+    forces = [r.F_n for r in runs]
+    if min(forces) <= measured <= max(forces):
+        return None
+    k = min(range(len(runs)), key=lambda i: abs(runs[i].F_n - measured))
+    near = [runs[j] for j in (k - 1, k + 1) if 0 <= j < len(runs)]
+    if all(abs(r.F_n - runs[k].F_n) <= RESOLVED_SIGMAS * math.hypot(r.sem, runs[k].sem)
+           for r in near):
+        return runs[k], [r.value for r in near]
+    return None
+
+
+def checks(resp: Response, value: float, measured: float | None = None,
+           sigma: float | None = None) -> dict[str, bool]:
+    """Why a fitted ``value`` of the response's parameter is no result: reason -> applies
+    (``measured``, ``sigma``: the measured mean F_n and its uncertainty, for the check that it
+    lies beyond a levelled-off force)."""
     b, sb = float(resp.coef[1]), resp.slope_std
     span = resp.hi - resp.lo
     p_lin = resp.linearity_p
+    flat = None if measured is None else levelled_off(resp, measured)
+    flat_text = ""
+    if flat is not None:
+        gap = abs(measured - flat[0].F_n)
+        d = None if sigma is None else gap / math.hypot(sigma, flat[0].sem)
+        flat_text = (
+            f"the measured mean ({measured:g} N) lies beyond every bowl run, and the run nearest "
+            f"it ({resp.parameter} = {flat[0].value:g}, {flat[0].F_n:.3g} N) does not differ "
+            f"from its neighbours ({', '.join(f'{v:g}' for v in flat[1])}) by more than "
+            f"{RESOLVED_SIGMAS:g} combined standard errors: the force has levelled off there, "
+            f"and no value of {resp.parameter} near the runs moves it towards the measurement, "
+            "so more runs will not fix it"
+            + ("" if d is None else
+               f" (the measurement is {d:.2g} combined sigma beyond that run: "
+               + ("within its error of the levelled-off force: it does not fix the parameter, "
+                  "at most bounds it from one side)" if d < 1 else
+                  "a gap in what the runs hold fixed, or in the measurement)")))
     return {
         (f"the bowl runs do not resolve dF_n/d{resp.parameter} from zero ({b:.3g} +/- "
          f"{sb:.2g} N per unit): the mean force does not fix {resp.parameter}; run longer "
@@ -139,4 +177,5 @@ def checks(resp: Response, value: float) -> dict[str, bool]:
         (f"{resp.parameter} = {value:.4g} lies outside the bowl runs ({resp.lo:g} to "
          f"{resp.hi:g}): the line is extrapolated; add a run near it"):
             not (resp.lo - EXTRAPOLATION * span <= value <= resp.hi + EXTRAPOLATION * span),
+        flat_text: flat is not None,
     }

@@ -301,8 +301,9 @@ def calibrate(spec: dict, progress: bool = True) -> dict:
         reasons[k] = list(r.reasons) + reasons.get(k, [])
     if resp is not None:
         value = r.values[resp.parameter]
-        reasons[resp.parameter] += [why for why, applies in bowl_exp.checks(resp, value).items()
-                                    if applies]
+        reasons[resp.parameter] += [why for why, applies in bowl_exp.checks(
+            resp, value, spec["values"]["bowl"]["measured_F_n_N"],
+            spec["values"]["bowl"]["measured_sigma_N"]).items() if applies]
         pred, pred_std = resp.predict(value)
         report["bowl"]["predicted_F_n_N"] = pred
         report["bowl"]["predicted_F_n_std_N"] = pred_std
