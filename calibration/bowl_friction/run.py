@@ -118,28 +118,27 @@ def _value(rep: dict) -> str:
 
 
 def reach(b: dict) -> str:
-    """Where the measured mean lies against the runs' range of F_n (in combined sigma)."""
+    """Where the measured mean lies against the runs: their range of F_n, where it levels off,
+    and the runs within one combined sigma of it (how far beyond the runs it lies, when it
+    does, is the fit's own reason: calibrate.bowl.levelled_off)."""
     runs = sorted(b["runs"], key=lambda r: r["F_n_mean_N"])
     m, s = b["measured_F_n_N"], b["measured_sigma_N"]
     lo, hi = runs[0], runs[-1]  # most negative, least negative
     parts = [f"The runs' mean forces span {lo['F_n_mean_N']:.3f} N (mu_cs = {lo['value']:g}) "
              f"to {hi['F_n_mean_N']:.3f} N (mu_cs = {hi['value']:g})."]
-    if m < lo["F_n_mean_N"] or m > hi["F_n_mean_N"]:
-        edge = lo if m < lo["F_n_mean_N"] else hi
-        d = abs(m - edge["F_n_mean_N"]) / math.hypot(s, edge["F_n_sem_N"])
-        parts.append(f"The measured {m:g} N lies outside that span, {d:.2f} combined sigma "
-                     f"beyond the run at mu_cs = {edge['value']:g}: no mu_cs in the runs' "
-                     f"range reaches it{', but within its sigma' if d < 1 else ''}.")
+    from diffdem.calibrate.bowl import RESOLVED_SIGMAS
+
     by_value = sorted(b["runs"], key=lambda r: r["value"])
     resolved = [abs(c["F_n_mean_N"] - a["F_n_mean_N"])
-                > 2 * math.hypot(a["F_n_sem_N"], c["F_n_sem_N"])
+                > RESOLVED_SIGMAS * math.hypot(a["F_n_sem_N"], c["F_n_sem_N"])
                 for a, c in zip(by_value[:-1], by_value[1:], strict=False)]
     flat = len(resolved)  # from by_value[flat] on, no neighbouring pair resolves a slope
     while flat > 0 and not resolved[flat - 1]:
         flat -= 1
     if flat < len(resolved):
         parts.append(f"From mu_cs = {by_value[flat]['value']:g} on, no two neighbouring runs "
-                     "differ by more than two combined standard errors: there the mean force "
+                     f"differ by more than {RESOLVED_SIGMAS:g} combined standard errors: there "
+                     "the mean force "
                      "no longer depends on mu_cs within the runs' errors.")
     within = [r for r in runs if abs(m - r["F_n_mean_N"]) < math.hypot(s, r["F_n_sem_N"])]
     if within:

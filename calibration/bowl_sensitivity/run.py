@@ -10,10 +10,11 @@ truncated-window derivatives of ``diffdem sensitivity bowl``.
   and 0.5 m/s (calibration/bowl/results.json). Each run settles its own bed, so the runs are
   independent and the secant's error is sqrt(SE_a^2 + SE_b^2) / (b - a).
 * **Long secants** (the comparison that decides): the same, over 9.25 revolutions (mean over
-  0.25-9.25 rev, standard errors ~0.05 N): mu_cs at 0.19 and 0.34 (calibration/bowl_friction's
-  runs), mu_cc at 0.24 and 0.44 (runs here in long/, ``--make-run PARAMETER VALUE`` makes one,
-  so that two can run at once, 15-25 min each on a core), and the rod speed from calibration/bowl's
-  x0.01 runs at 0.25 m/s pooled against bowl_friction's run at the configured mu_cs, 0.5 m/s.
+  0.25-9.25 rev, about a third of the short runs' standard errors): mu_cs at 0.19 and 0.34
+  (calibration/bowl_friction's runs), mu_cc at 0.24 and 0.44 (runs here in long/, ``--make-run
+  PARAMETER VALUE`` makes one, so that two can run at once, 15-25 min each on a core), and the
+  rod speed from calibration/bowl's x0.01 runs at 0.25 m/s pooled against bowl_friction's run at
+  the configured mu_cs, 0.5 m/s.
 * **Truncated windows**: ``diffdem sensitivity bowl --params contact.friction_cc,
   contact.friction_cs,rod.speed --out truncated`` (20 windows of 1000 steps from the start of
   the averaging window; run if truncated/sensitivity.json is missing).
