@@ -154,8 +154,26 @@ def ensemble(root: Path = ROOT) -> str:
             + "; ".join(parts) + ".")
 
 
+def split_pairs(root: Path = ROOT) -> str:
+    """One run split over host devices (benchmarks/results/split_pairs_cpu.json)."""
+    doc = json.loads((root / "benchmarks/results/split_pairs_cpu.json").read_text())
+    parts = []
+    for row in doc["rows"]:
+        ps = row["particle_steps_per_s"]
+        best = max(("split", "split, single-threaded"), key=lambda w: ps[w])
+        parts.append(f"{row['case']}: {ps[best]:.3g} ({best}), {ps[best] / ps['default']:.2f}x "
+                     f"one device with XLA's threads ({ps['default']:.3g}) and "
+                     f"{ps[best] / ps['one core']:.2f}x one pinned core ({ps['one core']:.3g}); "
+                     f"positions {row['max_position_difference_per_radius']:.1g} radii apart")
+    load = doc["load_average_at_start"][0], doc["load_average_at_end"][0]
+    return (f"One run split over {doc['devices']} host devices on {doc['cpus']} cores "
+            f"(`benchmarks/results/split_pairs_cpu.md`, {doc['rounds']} rounds; load average "
+            f"{load[0]:.2f} at the start, {load[1]:.2f} at the end), particle-steps/s: "
+            + "; ".join(parts) + ".")
+
+
 BLOCKS = {"drop_study": drop_study, "bowl_study": bowl_study, "friction_fit": friction_fit,
-          "ensemble": ensemble}
+          "ensemble": ensemble, "split_pairs": split_pairs}
 #: a block may be empty (a new one), so the newline before its end marker is optional: the
 #: lazy match must stop at the block's own end marker, never run on to the next block's
 PATTERN = re.compile(r"(<!-- results: (\w+) -->\n)(.*?)\n?(<!-- /results -->)", re.S)

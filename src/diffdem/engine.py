@@ -50,6 +50,7 @@ Typical use (a bowl scene assembled from these pieces)::
 
 from __future__ import annotations
 
+import functools
 import time as _time
 from dataclasses import dataclass, field, replace
 from typing import NamedTuple
@@ -57,6 +58,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from diffdem import compilation, integrate
 from diffdem import neighbors as nb
@@ -105,21 +107,24 @@ class Run:
     spec: Spec = field(metadata=dict(static=True))
 
 
-def step(run: Run, params: Params, axis_name=None) -> tuple[Run, Forces]:
+def step(run: Run, params: Params, axis_name=None, pair_axis=None) -> tuple[Run, Forces]:
     """Update the lists if needed, then one integrate.step on them (``axis_name``: see
-    :func:`diffdem.neighbors.update`)."""
+    :func:`diffdem.neighbors.update`; ``pair_axis``: the pairs split over that shard_map axis,
+    see :func:`diffdem.integrate.compute_forces`)."""
     lists = run.spec.lists
-    nbrs, state = nb.update(lists, run.nbrs, run.state, params, axis_name)
+    nbrs, state = nb.update(lists, run.nbrs, run.state, params, axis_name, pair_axis)
     # vmapped as a batch (an axis name), the mesh walls run every entry: there lax.cond
     # would run both of its branches
     layout = nb.layout_with(run.layout, nbrs, lists, mesh_contacts=axis_name is None)
+    if pair_axis is not None:
+        layout = replace(layout, pair_axis=pair_axis)
     state, f = integrate.step(state, params, layout, run.spec.model)
     return replace(run, state=state, nbrs=nb.saw_contacts(lists, nbrs, f.touching)), f
 
 
 def rollout(run: Run, params: Params, n_records: int, record_every: int = 1,
-            checkpoint: bool = True, particles: bool = True, axis_name=None, active=None
-            ) -> tuple[Run, Recorded]:
+            checkpoint: bool = True, particles: bool = True, axis_name=None, active=None,
+            pair_axis=None) -> tuple[Run, Recorded]:
     """``n_records * record_every`` steps in one scan under ``run.spec`` (pure; jit with
     ``n_records``, ``record_every``, ``checkpoint`` and ``particles`` static). Check
     :func:`overflowed` on the result before trusting it. With ``checkpoint`` each record
@@ -133,11 +138,14 @@ def rollout(run: Run, params: Params, n_records: int, record_every: int = 1,
     (see :func:`diffdem.neighbors.update`; without it every step rebuilds every member's
     lists). ``active`` (traced, optional): only the first ``active`` records are run, the
     state stays as it is through the rest and their records are zeros; one compiled program
-    then serves a shorter chunk too (the bowl's last chunk compiled its own, ~15 s)."""
+    then serves a shorter chunk too (the bowl's last chunk compiled its own, ~15 s).
+    ``pair_axis``: called inside a ``shard_map`` of that axis name (every device holding the
+    whole Run but its share of the pair springs), the pair list is split over the axis's
+    devices (:func:`rollout_split`)."""
 
     def segment(carry, _):
         def body(c, _):
-            r, f = step(replace(run, state=c[0], nbrs=c[1]), params, axis_name)
+            r, f = step(replace(run, state=c[0], nbrs=c[1]), params, axis_name, pair_axis)
             return (r.state, r.nbrs), (f.wall_force, f.wall_torque)
 
         step_fn = jax.checkpoint(body) if checkpoint else body
@@ -172,9 +180,55 @@ def _rollout_batch(run: Run, params: Params, n_records: int, record_every: int,
 
 #: the vmap axis of a batched rollout (the batch rebuilds its lists together)
 BATCH_AXIS = "batch"
+#: the shard_map axis over whose devices a split rollout divides the pair list
+PAIR_AXIS = "pairs"
+
+
+def rollout_split(run: Run, params: Params, n_records: int, record_every: int,
+                   checkpoint: bool, particles: bool, active=None, devices: tuple = ()):
+    """:func:`rollout` of one Run with its pair list split over ``devices`` (static, two or
+    more; pure, differentiable: jit with ``devices`` static too). A ``shard_map`` in which every
+    device holds the whole Run but only a contiguous share of the pair springs, runs every
+    step's list check, walls and integration itself and the contact law on its share of the
+    listed pairs (:func:`diffdem.integrate.compute_forces`); one sum over the devices per step
+    gives each the forces. The trajectory is one device's to rounding (the forces are summed
+    in another order). The pair capacity must divide by the number of devices
+    (:func:`advance` pads it; by hand: :func:`split_ready`), and the Run's arrays must be on
+    the devices (:func:`replicated`). On a CPU, devices are host devices
+    (``XLA_FLAGS=--xla_force_host_platform_device_count=N`` before JAX starts), whose shares
+    run on its cores at once (benchmarks/split_pairs.py times it). The particles are not
+    divided: every device holds and moves all of them (memory per device O(N), not O(N/d)),
+    and the rest of a step (walls, integration, the list check) is every device's whole."""
+    mesh = Mesh(np.array(devices), (PAIR_AXIS,))
+    whole = jax.tree_util.tree_map(lambda _: PartitionSpec(), run)
+    specs = replace(whole, state=replace(whole.state, pair_spring=PartitionSpec(PAIR_AXIS)))
+
+    def one(r, p, a):
+        return rollout(r, p, n_records, record_every, checkpoint, particles, None, a, PAIR_AXIS)
+
+    return jax.shard_map(one, mesh=mesh, in_specs=(specs, PartitionSpec(), PartitionSpec()),
+                         out_specs=(specs, PartitionSpec()))(run, params, active)
+
+
+def replicated(tree, devices):
+    """``tree`` with a copy of every array on each of ``devices`` (what a split rollout takes)."""
+    where = NamedSharding(Mesh(np.array(devices), (PAIR_AXIS,)), PartitionSpec())
+    return jax.tree_util.tree_map(lambda a: jax.device_put(a, where), tree)
+
+
 _STATIC = ("n_records", "record_every", "checkpoint", "particles")
 _rollout = compilation.jit(rollout, static_argnames=_STATIC)
 _rollout_batched = compilation.jit(_rollout_batch, static_argnames=_STATIC)
+_rollout_split_jit = compilation.jit(rollout_split, static_argnames=_STATIC + ("devices",))
+
+
+def split_ready(run: Run, shares: int) -> Run:
+    """``run`` with a pair capacity that divides into ``shares`` equal shares (padding added)."""
+    lists = run.spec.lists
+    capacity = -(-lists.pair_capacity // shares) * shares
+    if capacity == lists.pair_capacity:
+        return run
+    return _resized(run, run.nbrs, replace(lists, pair_capacity=capacity), False)
 
 
 def overflowed(run: Run) -> bool:
@@ -248,7 +302,8 @@ def refit(run: Run, params: Params, factor: float = 1.15, batched: bool = False)
 def advance(run: Run, params: Params, n_records: int, record_every: int = 1, *,
             batched: bool = False, particles: bool = True, grow_factor: float = GROW_FACTOR,
             max_redo: int = 8, max_pair_capacity: int | None = None,
-            compacting: bool = False, length: int | None = None) -> tuple[Run, Recorded, int]:
+            compacting: bool = False, length: int | None = None, devices=None
+            ) -> tuple[Run, Recorded, int]:
     """The rollout on the host, trusted: jitted (with ``batched``, vmapped over the leading axis
     of ``run`` and ``params``), and while the lists of any member overflowed, redone from
     ``run`` with capacities grown to ``grow_factor`` times the largest counts any member saw (at
@@ -256,7 +311,9 @@ def advance(run: Run, params: Params, n_records: int, record_every: int = 1, *,
     InputError). Start lists that themselves overflowed are rebuilt first. ``compacting``: see
     :func:`diffdem.neighbors.grow`. ``length``: the records of the compiled program, of which
     the first ``n_records`` are run (:func:`rollout`'s ``active``; by default ``n_records``):
-    chunks of different lengths then share one program. Returns the Run after the steps (its
+    chunks of different lengths then share one program. ``devices`` (two or more, one Run):
+    the pair list split over them (:func:`rollout_split`); the Run comes back with a copy on
+    each. Returns the Run after the steps (its
     spec grown if needed), the records (device arrays) and the number of redos."""
     length = n_records if length is None else max(length, n_records)
     redone = 0
@@ -265,11 +322,20 @@ def advance(run: Run, params: Params, n_records: int, record_every: int = 1, *,
         run = _rebuilt(run, params, lists, batched)
         redone += 1
     rollout_jit = _rollout_batched if batched else _rollout
+    active = jnp.int32(n_records)
+    devices = None if devices is None or len(devices) < 2 else tuple(devices)
+    if devices is not None:
+        if batched:
+            raise ValueError("a batch runs on one device per member (diffdem.sweep), not split")
+        rollout_jit = functools.partial(_rollout_split_jit, devices=devices)
+        params, active = replicated((params, active), devices)
     axis = 1 if batched else 0
 
     def go(run):
+        if devices is not None:
+            run = replicated(split_ready(run, len(devices)), devices)
         out, rec = rollout_jit(run, params, length, record_every, False, particles,
-                               active=jnp.int32(n_records))
+                               active=active)
         if length > n_records:
             rec = jax.tree_util.tree_map(
                 lambda a: jax.lax.slice_in_dim(a, 0, n_records, axis=axis), rec)
@@ -379,7 +445,7 @@ def simulate(run: Run, params: Params, n_records: int, record_every: int = 1,
              grow_factor: float = GROW_FACTOR, max_redo: int = 8,
              max_pair_capacity: int | None = None, particles: bool = True,
              batched: bool = False, refit_at=None, refit_factor: float = 1.15,
-             settling: int = 0) -> tuple[Run, Recorded]:
+             settling: int = 0, devices=None) -> tuple[Run, Recorded]:
     """Run ``n_records * record_every`` steps in chunks of ``chunk_records`` records, each an
     :func:`advance` (overflow: grown and redone, see there).
 
@@ -396,7 +462,8 @@ def simulate(run: Run, params: Params, n_records: int, record_every: int = 1,
     ``compacting`` (:func:`diffdem.neighbors.grow`). After every chunk the lists' counters are
     set to what they hold (:func:`diffdem.neighbors.census`), so that they then count the
     most of the next chunk; every chunk, the last and shorter one too, runs one compiled
-    program (:func:`advance`'s ``length``).
+    program (:func:`advance`'s ``length``). ``devices``: one run with its pair list split
+    over them (:func:`advance`).
     """
     chunk_records = n_records if chunk_records is None else max(1, min(chunk_records, n_records))
     out, done, t0, redone, k = [], 0, _time.perf_counter(), 0, 0
@@ -407,7 +474,8 @@ def simulate(run: Run, params: Params, n_records: int, record_every: int = 1,
         run, rec, r = advance(run, params, m, record_every, batched=batched, particles=particles,
                               grow_factor=grow, max_redo=max_redo,
                               max_pair_capacity=max_pair_capacity,
-                              compacting=done < settling, length=chunk_records)
+                              compacting=done < settling, length=chunk_records,
+                              devices=devices)
         rec = jax.tree_util.tree_map(np.asarray, rec)
         out.append(rec)
         redone += r

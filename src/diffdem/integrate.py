@@ -104,6 +104,9 @@ class Layout:
     #: static, per wall: a mesh wall's rules and contact law run on at most this many entries
     #: of its list (0 or absent: on every entry); see diffdem.forces.wall_forces
     wall_contact_capacity: tuple = field(default=(), metadata=dict(static=True))
+    #: static: the name of a ``shard_map`` axis over whose devices the pair list is split
+    #: (None: one device evaluates every pair); see :func:`compute_forces`
+    pair_axis: str | None = field(default=None, metadata=dict(static=True))
 
 
 DAMPING_VELOCITIES = ("full-step", "half-step")
@@ -228,15 +231,21 @@ def bodies_of(state: State, params: Params, layout: Layout, model: Model) -> Bod
 def compute_forces(state: State, params: Params, layout: Layout, model: Model) -> Forces:
     """The contact forces and torques on every particle, and on every wall, at ``state``: the
     pairs of ``layout`` and each wall (its contact list where ``layout.wall_pairs`` has one,
-    else every sphere) evaluated apart (:mod:`diffdem.forces`), their rows added up here."""
+    else every sphere) evaluated apart (:mod:`diffdem.forces`), their rows added up here.
+    With ``layout.pair_axis`` (inside a split rollout) the pairs are this device's share and
+    the pair springs and normal forces returned are the share's (:func:`_split_pair_forces`)."""
     x = state.position
     bodies = bodies_of(state, params, layout, model)
     tables = material_tables(params, model)
-    pairs = pair_forces(bodies, tables, layout.pair_i, layout.pair_j, state.pair_spring, model,
-                        layout.contact_capacity)
-    # (particle, (F, 6) force and torque rows) of every listed contact, added by one scatter
-    rows = list(pairs.rows)
     force, torque = jnp.zeros_like(x), jnp.zeros_like(x)
+    if layout.pair_axis is None:
+        pairs = pair_forces(bodies, tables, layout.pair_i, layout.pair_j, state.pair_spring,
+                            model, layout.contact_capacity)
+        # (particle, (F, 6) force and torque rows) of every listed contact, added by one scatter
+        rows = list(pairs.rows)
+    else:
+        pairs, both = _split_pair_forces(bodies, tables, layout, state.pair_spring, model)
+        force, torque, rows = both[:, :3], both[:, 3:], []
     n_walls = len(params.walls)
     wall_pairs = layout.wall_pairs or (None,) * n_walls
     unlisted = state.wall_spring or (None,) * n_walls
@@ -266,6 +275,35 @@ def compute_forces(state: State, params: Params, layout: Layout, model: Model) -
     return Forces(force, torque, pairs.spring, tuple(wall_spring) if n_walls else
                   state.wall_spring, wall_force, pairs.normal, wall_torque,
                   tuple(listed_spring) if has_list else state.listed_spring, pairs.touching)
+
+
+def _split_pair_forces(bodies: Bodies, tables: Tables, layout: Layout, spring, model: Model):
+    """The pair forces with the list split over the devices of ``layout.pair_axis``, inside a
+    ``shard_map`` in which every device holds the whole state but only its share of the pair
+    springs (``spring``: the share, a contiguous 1/d of the list's slots; see
+    :func:`diffdem.engine.rollout_split`). Each device runs the contact law on its share's pairs (on
+    at most 1/d of the touching-pair slots) and adds their rows into an (N, 6) force and
+    torque array; one ``psum`` gives every device the whole sum. The springs and normal forces
+    returned are the share's. The touching count is d times the largest share's, so that
+    ``contact_capacity`` (the whole list's) overflows when one share's slots did and the lists
+    grow to fit the largest. Returns (PairForces of the share, (N, 6) summed rows)."""
+    axis = layout.pair_axis
+    d, k = jax.lax.axis_size(axis), jax.lax.axis_index(axis)
+    share, n = spring.shape[0], bodies.position.shape[0]
+    i, j = (jax.lax.dynamic_slice_in_dim(a, k * share, share)
+            for a in (layout.pair_i, layout.pair_j))
+    mine = pair_forces(bodies, tables, i, j, spring, model, -(-layout.contact_capacity // d))
+    # one collective per step, not a psum and a pmax: every share's touching count rides in
+    # rows of their own after the particles', at the share's place
+    extra = -(-d // 6)
+    count = jnp.zeros((6 * extra,), bodies.position.dtype).at[k].set(mine.touching)
+    rows = jnp.concatenate([jnp.zeros((n, 6), bodies.position.dtype), count.reshape(extra, 6)])
+    if mine.rows:
+        rows = rows.at[jnp.concatenate([a for a, _ in mine.rows])].add(
+            jnp.concatenate([v for _, v in mine.rows]))
+    rows = jax.lax.psum(rows, axis)
+    touching = d * jnp.max(rows[n:]).astype(mine.touching.dtype)
+    return mine._replace(rows=[], touching=touching), rows[:n]
 
 
 def step(state: State, params: Params, layout: Layout, model: Model) -> tuple[State, Forces]:

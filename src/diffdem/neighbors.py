@@ -319,8 +319,13 @@ def max_displacement(nbrs: Neighbors, position, walls=(), t=0.0):
     return jnp.sqrt(d)
 
 
-def update(spec: NeighborSpec, nbrs: Neighbors, state, params, axis_name=None):
+def update(spec: NeighborSpec, nbrs: Neighbors, state, params, axis_name=None, pair_axis=None):
     """Rebuild the lists if needed and carry the springs over: returns (nbrs, state).
+
+    ``pair_axis``: the name of an enclosing ``shard_map`` axis whose devices each hold a
+    contiguous share of the pair springs (``state.pair_spring``, 1/d of the list's slots) and
+    the whole of everything else. A rebuild then gathers the springs of every share, carries
+    them over as on one device and keeps its own share of the new list's.
 
     ``axis_name``: the name of an enclosing ``vmap`` axis (a batch of runs). The decision is
     then taken for the whole batch (every member rebuilds when any needs to), so it stays one
@@ -334,7 +339,13 @@ def update(spec: NeighborSpec, nbrs: Neighbors, state, params, axis_name=None):
 
     def rebuild(_):
         new = build(spec, state.position, params.radius, walls, state.time)
-        ps, ms = _remap_state(nbrs, new, state.pair_spring, state.listed_spring)
+        springs = state.pair_spring
+        if pair_axis is not None:
+            springs = jax.lax.all_gather(springs, pair_axis, tiled=True)
+        ps, ms = _remap_state(nbrs, new, springs, state.listed_spring)
+        if pair_axis is not None:
+            share = state.pair_spring.shape[0]
+            ps = jax.lax.dynamic_slice_in_dim(ps, jax.lax.axis_index(pair_axis) * share, share)
         new = replace(new, overflow=new.overflow | nbrs.overflow, builds=nbrs.builds + 1,
                       max_occupancy=jnp.maximum(new.max_occupancy, nbrs.max_occupancy),
                       max_pairs=jnp.maximum(new.max_pairs, nbrs.max_pairs),

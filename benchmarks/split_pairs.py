@@ -1,0 +1,255 @@
+"""One run on several devices: the pair list split over them (``engine.rollout_split``).
+
+    python benchmarks/split_pairs.py [--devices N] [--steps S] [--repeats R] [--rounds K]
+                                     [--sizes ...]
+
+Times the same steps, run by ``engine.advance`` after compilation, in five ways, each in a
+process of its own:
+
+* ``default``: one device, XLA's threads on every core the process may use;
+* ``single-threaded``: one device, :data:`SINGLE_THREAD` (XLA's programs on one thread);
+* ``one core``: one device, the process pinned to one core (as the peers' single-thread runs);
+* ``split``: ``XLA_FLAGS=--xla_force_host_platform_device_count=N`` (a CPU then offers N host
+  devices; on a GPU machine the child sees its GPUs) and ``advance(devices=...)``: each device
+  the whole state, the contact law on its share of the listed pairs, one sum per step;
+* ``split, single-threaded``: the same with :data:`SINGLE_THREAD` (each device's program on
+  one thread of its own).
+
+The cases: the paper's bowl (1422 spheres, stiffness x0.01) from its dragged bed
+(calibration/bowl_sensitivity/runs/mu_cs_0.18.h5), lists refit to 1.15x as the bowl command
+refits them, S steps; and the settling column of benchmarks/scaling.py at each N of
+``--sizes`` (S / 10 steps beyond 1e4 spheres). The five processes take turns, K rounds; each
+times its cases R times (median), and the table gives the median over the rounds. The split
+run must end where the default one ends (largest position difference against the smallest
+radius, largest relative difference of the walls' forces). Writes
+benchmarks/results/split_pairs_<platform>.{json,md} with the machine and the command.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+RESULTS = HERE / "results"
+WAYS = ("default", "single-threaded", "one core", "split", "split, single-threaded")
+#: XLA:CPU's flag that keeps each device's program on one thread (no Eigen thread pool)
+SINGLE_THREAD = "--xla_cpu_multi_thread_eigen=false"
+
+
+def slug(way: str) -> str:
+    return "".join(ch if ch.isalnum() else "_" for ch in way)
+
+
+def timed(sim, params, steps: int, repeats: int, devices) -> dict:
+    """``steps`` steps of ``sim`` by ``engine.advance`` (on ``devices``): the first call
+    (compiling) and the median of ``repeats`` more; the end positions and wall forces."""
+    import jax
+
+    from diffdem import engine
+
+    record_every = max(1, steps // 4)
+    records = max(1, steps // record_every)
+
+    def go():
+        end, rec, _ = engine.advance(sim, params, records, record_every, particles=False,
+                                     devices=devices)
+        return jax.block_until_ready(end), rec
+
+    t0 = time.perf_counter()
+    go()
+    first = time.perf_counter() - t0
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        end, rec = go()
+        times.append(time.perf_counter() - t0)
+    n = int(end.state.position.shape[0])
+    return {"particles": n, "steps": records * record_every, "first_call_s": first,
+            "all_s": times, "median_s": float(np.median(times)),
+            "pair_capacity": end.spec.lists.pair_capacity,
+            "overflowed": bool(engine.overflowed(end)),
+            "position": np.asarray(end.state.position),
+            "wall_force": np.asarray(rec.wall_force_mean)}
+
+
+def child(args) -> dict:
+    import jax
+
+    import diffdem  # noqa: F401  (float64)
+    from diffdem import engine
+    from diffdem.integrate import Model
+    from diffdem.scenes import bowl
+
+    sys.path.insert(0, str(HERE))
+    from capacity import dragged_bed
+    from scaling import R, column
+
+    devices = tuple(jax.devices()) if args.child.startswith("split") else None
+    cases = {}
+    x, v, r, cfg, params, wall_material, dt, t = dragged_bed()
+    sim = engine.setup(x, params, np.zeros(len(r), int), list(wall_material), Model(dt=dt),
+                       velocity=v, domain=bowl.domain(cfg, r), time=t, capacity_factor=1.15)
+    cases["bowl, dragged bed"] = (timed(sim, params, args.steps, args.repeats, devices),
+                                  float(np.min(r)))
+    for n in args.sizes:
+        xc, vc, pc, domain = column(n)
+        sim = engine.setup(xc, pc, np.zeros(n, int), [1] * 5, Model(dt=2e-6), velocity=vc,
+                           domain=domain, skin=0.3 * R)
+        steps = args.steps if n <= 10_000 else max(4, args.steps // 10)
+        cases[f"settling column, N = {n}"] = (timed(sim, pc, steps, args.repeats, devices),
+                                              float(np.min(np.asarray(pc.radius))))
+    arrays = {}
+    out = {"way": args.child, "platform": jax.devices()[0].platform,
+           "device_kind": jax.devices()[0].device_kind, "devices": len(jax.devices()),
+           "cpus": len(os.sched_getaffinity(0)), "cases": {}}
+    for k, (row, rmin) in cases.items():
+        arrays[f"{len(arrays)}_position"] = row.pop("position")
+        arrays[f"{len(arrays)}_wall_force"] = row.pop("wall_force")
+        out["cases"][k] = {**row, "min_radius": rmin}
+    np.savez(args.arrays, **arrays)
+    return out
+
+
+def run_child(args, way: str, arrays: Path) -> dict:
+    """One process timing every case one ``way``."""
+    flags = os.environ.get("XLA_FLAGS", "")
+    env = dict(os.environ)
+    if way.startswith("split"):
+        flags = f"{flags} --xla_force_host_platform_device_count={args.devices}"
+    if way.endswith("single-threaded"):  # one device or several, no core pinned
+        flags = f"{flags} {SINGLE_THREAD}"
+    env["XLA_FLAGS"] = flags.strip()
+    cmd = [sys.executable, __file__, "--child", way, "--arrays", str(arrays),
+           "--steps", str(args.steps), "--repeats", str(args.repeats), "--sizes",
+           *map(str, args.sizes)]
+    def pin():  # in the child before it starts: one core, the lowest it may use
+        os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
+
+    out = subprocess.run(cmd, env=env, stdout=subprocess.PIPE, text=True,
+                         preexec_fn=pin if way == "one core" else None)
+    if out.returncode:
+        sys.exit(f"the {way!r} process failed (exit {out.returncode})")
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def combine(args, runs: dict, tmp: Path) -> dict:
+    """The rounds' medians per case and way, and the split run against the default one."""
+    rows = []
+    ref = runs["default"][0]
+    for c, (case, base) in enumerate(ref["cases"].items()):
+        row = {"case": case, "particles": base["particles"], "steps": base["steps"],
+               "pair_capacity": base["pair_capacity"], "median_s": {}, "rounds_s": {},
+               "first_call_s": {}}
+        for way in WAYS:
+            meds = [r["cases"][case]["median_s"] for r in runs[way]]
+            row["rounds_s"][way] = meds
+            row["median_s"][way] = float(np.median(meds))
+            row["first_call_s"][way] = [r["cases"][case]["first_call_s"] for r in runs[way]]
+        row["particle_steps_per_s"] = {w: base["particles"] * base["steps"] / s
+                                       for w, s in row["median_s"].items()}
+        one = np.load(tmp / f"{slug('default')}_0.npz")
+        dx, df = 0.0, 0.0  # the largest over the split ways
+        for way in WAYS[3:]:
+            split = np.load(tmp / f"{slug(way)}_0.npz")
+            dx = max(dx, float(np.max(np.abs(one[f"{2 * c}_position"]
+                                             - split[f"{2 * c}_position"]))))
+            f1, f2 = one[f"{2 * c + 1}_wall_force"], split[f"{2 * c + 1}_wall_force"]
+            df = max(df, float(np.max(np.abs(f1 - f2)) / max(np.max(np.abs(f1)), 1e-300)))
+        row["max_position_difference_per_radius"] = dx / base["min_radius"]
+        row["max_wall_force_difference_relative"] = df
+        row["overflowed"] = any(r["cases"][case]["overflowed"] for w in WAYS for r in runs[w])
+        rows.append(row)
+    split = runs["split"][0]
+    return {"single_thread_flag": SINGLE_THREAD, "platform": split["platform"],
+            "device_kind": split["device_kind"],
+            "devices": split["devices"], "cpus": ref["cpus"], "repeats": args.repeats,
+            "rounds": args.rounds, "rows": rows}
+
+
+def write(r: dict) -> str:
+    d, prov = r["devices"], r["provenance"]
+    md = [f"# One run split over {d} devices (written by benchmarks/split_pairs.py; do not edit)",
+          "", f"`{r['command']}`, {prov['utc']}, {prov['machine']['cpu']}, "
+          f"{prov['machine']['cpu_count']} CPUs, jax {prov['versions']['jax']}, "
+          f"{r['platform']} ({r['device_kind']}); 1-minute load average "
+          f"{r['load_average_at_start'][0]:.2f} at the start, "
+          f"{r['load_average_at_end'][0]:.2f} at the end (a shared machine).", "",
+          "The same steps by `engine.advance` after compilation, five ways, each in a process "
+          f"of its own: **default** (one device, XLA's threads on the process's {r['cpus']} "
+          f"cores), **single-threaded** (one device, `{SINGLE_THREAD}`), **one core** (one "
+          "device, the process pinned to one core, as the peers' "
+          f"single-thread runs), **split** ({d} devices, `advance(devices=...)`: each "
+          "device holds the whole state and runs the contact law on its share of the listed "
+          "pairs, one sum per step) and **split, single-threaded** (the same with "
+          f"`{SINGLE_THREAD}`: each device's program on one thread). The processes took turns, "
+          f"{r['rounds']} rounds of {r['repeats']} timings each; particle-steps/s from the "
+          "median over the rounds of each round's median:", "",
+          "| case | spheres | steps | pair slots | default | single-threaded | one core | "
+          "split | split, single-threaded | best split / one core | positions differ by "
+          "[radii] | wall forces differ by [relative] |",
+          "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for row in r["rows"]:
+        ps = row["particle_steps_per_s"]
+        best = max(ps[w] for w in WAYS[3:])
+        md.append(f"| {row['case']} | {row['particles']} | {row['steps']} | "
+                  f"{row['pair_capacity']} | " + " | ".join(f"{ps[w]:.3g}" for w in WAYS)
+                  + f" | {best / ps['one core']:.2f} | "
+                  f"{row['max_position_difference_per_radius']:.1g} | "
+                  f"{row['max_wall_force_difference_relative']:.1g} |")
+    if any(row["overflowed"] for row in r["rows"]):
+        md += ["", "**A list overflowed in one of the runs: the timings include a redo.**"]
+    md += ["", "On a CPU the devices are host devices sharing its cores. Every device runs the "
+           "list check, the walls and the integration of all spheres itself: the split divides "
+           "the contact law and its scatter, not the rest of the step (the bowl's share of the "
+           "rest: benchmarks/results/capacity_cpu.md, 'no pair forces').", ""]
+    return "\n".join(md)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--devices", type=int, default=2)
+    ap.add_argument("--steps", type=int, default=800)
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--rounds", type=int, default=2)
+    ap.add_argument("--sizes", type=int, nargs="*", default=[10_000, 100_000])
+    ap.add_argument("--child", choices=WAYS, help=argparse.SUPPRESS)
+    ap.add_argument("--arrays", help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.child:
+        print(json.dumps(child(args)))
+        return
+    from diffdem.provenance import provenance
+
+    start = os.getloadavg()
+    runs = {w: [] for w in WAYS}
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        for k in range(args.rounds):
+            for way in WAYS:
+                runs[way].append(run_child(args, way, tmp / f"{slug(way)}_{k}.npz"))
+                print(f"round {k + 1}, {way}: " + ", ".join(
+                    f"{c} {v['median_s']:.3g} s" for c, v in runs[way][-1]["cases"].items()),
+                    file=sys.stderr, flush=True)
+        r = combine(args, runs, tmp)
+    r["provenance"] = provenance(sys.argv)
+    r["load_average_at_start"], r["load_average_at_end"] = start, os.getloadavg()
+    r["command"] = " ".join([sys.executable, *sys.argv])
+    RESULTS.mkdir(exist_ok=True)
+    stem = RESULTS / f"split_pairs_{r['platform']}"
+    stem.with_suffix(".json").write_text(json.dumps(r, indent=2) + "\n")
+    md = write(r)
+    stem.with_suffix(".md").write_text(md)
+    print(md)
+
+
+if __name__ == "__main__":
+    main()
