@@ -11,7 +11,8 @@
   with :func:`diffdem.compilation.jit`, as the engine does), differentiated (with
   ``checkpoint=True`` each record segment is rematerialised in reverse mode), and vmapped over
   a batch of parameters or start states (:func:`stack`, :func:`broadcast`); the batch axis can
-  be sharded over devices like any leading axis. Nothing raises inside jit: a list that did not
+  be sharded over devices like any leading axis (and one Run's pair list split over several
+  devices: :func:`rollout_split`). Nothing raises inside jit: a list that did not
   fit sets a sticky flag in the Run, which :func:`overflowed` reads on the host for one run or
   for any member of a batch. A Run that overflowed must not be trusted.
 * :func:`advance` (host) is the rollout jitted (vmapped with ``batched=True``), redone from its
@@ -199,6 +200,9 @@ def rollout_split(run: Run, params: Params, n_records: int, record_every: int,
     run on its cores at once (benchmarks/split_pairs.py times it). The particles are not
     divided: every device holds and moves all of them (memory per device O(N), not O(N/d)),
     and the rest of a step (walls, integration, the list check) is every device's whole."""
+    if not hasattr(jax, "shard_map") or not hasattr(jax.lax, "axis_size"):
+        raise RuntimeError(f"splitting one run over devices needs a JAX with jax.shard_map and "
+                           f"jax.lax.axis_size; this is JAX {jax.__version__}: upgrade it")
     mesh = Mesh(np.array(devices), (PAIR_AXIS,))
     whole = jax.tree_util.tree_map(lambda _: PartitionSpec(), run)
     specs = replace(whole, state=replace(whole.state, pair_spring=PartitionSpec(PAIR_AXIS)))
