@@ -266,8 +266,7 @@ def compute_forces(state: State, params: Params, layout: Layout, model: Model) -
         on_wall.append(wf.on_wall)
         on_wall_torque.append(wf.on_wall_torque)
     if rows:
-        both = jnp.zeros((x.shape[0], 6), x.dtype).at[jnp.concatenate([k for k, _ in rows])].add(
-            jnp.concatenate([v for _, v in rows]))
+        both = _rows_added(rows, jnp.zeros((x.shape[0], 6), x.dtype))
         force, torque = force + both[:, :3], torque + both[:, 3:]
     wall_force = jnp.stack(on_wall) if n_walls else jnp.zeros((0, 3))
     wall_torque = jnp.stack(on_wall_torque) if n_walls else jnp.zeros((0, 3))
@@ -275,6 +274,16 @@ def compute_forces(state: State, params: Params, layout: Layout, model: Model) -
     return Forces(force, torque, pairs.spring, tuple(wall_spring) if n_walls else
                   state.wall_spring, wall_force, pairs.normal, wall_torque,
                   tuple(listed_spring) if has_list else state.listed_spring, pairs.touching)
+
+
+def _rows_added(rows, base):
+    """``base`` ((R, 6) force and torque rows) with every contact's rows of ``rows`` (a list of
+    (particle (F,), (F, 6))) added in one scatter (see diffdem.forces: faster than one per
+    array and end)."""
+    if not rows:
+        return base
+    return base.at[jnp.concatenate([k for k, _ in rows])].add(
+        jnp.concatenate([v for _, v in rows]))
 
 
 def _split_pair_forces(bodies: Bodies, tables: Tables, layout: Layout, spring, model: Model):
@@ -297,10 +306,8 @@ def _split_pair_forces(bodies: Bodies, tables: Tables, layout: Layout, spring, m
     # rows of their own after the particles', at the share's place
     extra = -(-d // 6)
     count = jnp.zeros((6 * extra,), bodies.position.dtype).at[k].set(mine.touching)
-    rows = jnp.concatenate([jnp.zeros((n, 6), bodies.position.dtype), count.reshape(extra, 6)])
-    if mine.rows:
-        rows = rows.at[jnp.concatenate([a for a, _ in mine.rows])].add(
-            jnp.concatenate([v for _, v in mine.rows]))
+    rows = _rows_added(mine.rows, jnp.concatenate(
+        [jnp.zeros((n, 6), bodies.position.dtype), count.reshape(extra, 6)]))
     rows = jax.lax.psum(rows, axis)
     touching = d * jnp.max(rows[n:]).astype(mine.touching.dtype)
     return mine._replace(rows=[], touching=touching), rows[:n]
