@@ -27,10 +27,12 @@ overflow flag on the host), with the bookkeeping DEM needs on top:
 
 How the cell list is built (LIGGGHTS/LAMMPS bin particles into a linked list of bins; a linked
 list is sequential, so here, as on GPUs): particles are sorted by cell id, each cell is a slice
-[start, start + count) of the sorted order found by binary search, and each particle scans the
-27 cells around its own, K = ``cell_capacity`` slots each, one stencil offset at a time (memory
-O(N K), not O(27 N K)). The compacted pair list is ordered by i, then by cell, so consecutive
-pairs read nearby memory. Cells are at least 2 r_max + skin wide; particles outside the grid are
+[start, start + count) of the sorted order found by binary search, and each particle scans its
+own cell (partners j > i) and the 13 cells after it in a fixed order, half of the 27 around it
+(each pair of neighbouring cells is scanned from one side, as LAMMPS' half neighbour lists do),
+K = ``cell_capacity`` slots each, one stencil offset at a time (the distances of one offset in
+memory at once). The compacted pair list is ordered by the scanning particle, then by cell, so
+consecutive pairs read nearby memory; each pair is stored as (i, j) with i < j. Cells are at least 2 r_max + skin wide; particles outside the grid are
 clamped into its border cells, which keeps the search exact (clamping never increases a distance)
 and only costs time.
 
@@ -59,6 +61,8 @@ from diffdem.frozen import Frozen
 
 _OFFSETS = np.array([(dx, dy, dz) for dz in (-1, 0, 1) for dy in (-1, 0, 1) for dx in (-1, 0, 1)],
                     dtype=np.int32)
+#: the own cell's place in _OFFSETS: the 13 after it are half the stencil
+_HOME = 13
 #: refuse grids with more cells than this (give a tighter ``domain``)
 MAX_CELLS = 50_000_000
 _BIG = np.iinfo(np.int32).max
@@ -229,7 +233,9 @@ def _build_pairs(spec, x, radius):
     shape = jnp.asarray(grid.shape, dtype=jnp.int32)
     slots = jnp.arange(k_cap, dtype=jnp.int32)
     me = jnp.arange(n, dtype=jnp.int32)
-    offsets = jnp.asarray(_OFFSETS)
+    # half the stencil: the own cell (pairs j > i) and the 13 cells after it in the order of
+    # _OFFSETS; a pair of different cells is found once, from the one before the other
+    offsets = jnp.asarray(_OFFSETS[_HOME:])
 
     def stencil(cell_ijk, offset):
         nb = cell_ijk + offset
@@ -240,22 +246,24 @@ def _build_pairs(spec, x, radius):
     def candidates(offset):
         s, c = stencil(ijk, offset)
         j = order[jnp.clip(s[:, None] + slots, 0, n - 1)]
-        ok = (slots < c[:, None]) & (j > me[:, None])
+        ok = (slots < c[:, None]) & ((j > me[:, None]) | jnp.any(offset != 0))
         d = x[j] - x[:, None, :]
         cut = radius[:, None] + radius[j] + spec.skin
         return ok & (jnp.sum(d * d, -1) < cut * cut)
 
-    ok = jax.lax.map(candidates, offsets)  # (27, N, K)
-    ok = jnp.transpose(ok, (1, 0, 2)).reshape(-1)  # i-major
+    n_off = offsets.shape[0]
+    ok = jax.lax.map(candidates, offsets)  # (14, N, K)
+    ok = jnp.transpose(ok, (1, 0, 2)).reshape(-1)  # by the scanning particle
     n_pairs = jnp.sum(ok, dtype=jnp.int32)
     flat = jnp.flatnonzero(ok, size=p_cap, fill_value=-1)
     valid = flat >= 0
     f = jnp.maximum(flat, 0)
-    i = (f // (27 * k_cap)).astype(jnp.int32)
-    o = (f // k_cap) % 27
+    a = (f // (n_off * k_cap)).astype(jnp.int32)
+    o = (f // k_cap) % n_off
     k = (f % k_cap).astype(jnp.int32)
-    s, _ = stencil(ijk[i], offsets[o])
-    j = order[jnp.clip(s + k, 0, n - 1)]
+    s, _ = stencil(ijk[a], offsets[o])
+    b = order[jnp.clip(s + k, 0, n - 1)]
+    i, j = jnp.minimum(a, b), jnp.maximum(a, b)
     overflow = (occupancy > k_cap) | (n_pairs > p_cap)
     return jnp.where(valid, i, 0), jnp.where(valid, j, 0), occupancy, n_pairs, overflow
 
