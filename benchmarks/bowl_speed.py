@@ -33,6 +33,7 @@ command, after every phase (``"complete": false`` until the last).
     python benchmarks/bowl_speed.py --peers         # and the peers (~15 min more)
     python benchmarks/bowl_speed.py --float32       # and the whole scene in float32 (~5 min)
     python benchmarks/bowl_speed.py --warm          # and again, compiled programs cached
+    python benchmarks/bowl_speed.py --warm --peers --rounds 3  # cached run and peers alternating
     python benchmarks/bowl_speed.py --settle-time 0.02 --revolutions 0.05 --steps 500  # quick
 """
 
@@ -44,6 +45,7 @@ import json
 import math
 import os
 import shutil
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -250,6 +252,51 @@ def peers(args, log):
     return out
 
 
+def round_summary(warm: dict, peer: dict) -> dict:
+    """One round of the alternation: diffdem's cached whole run and each peer's, and their
+    ratios (whole scene, settle, drag) within the round."""
+    keys = {"whole": ("particle_steps_per_s", "particle_steps_per_s"),
+            "settle": ("settle_particle_steps_per_s", "particle_steps_per_s_settle"),
+            "drag": ("drag_particle_steps_per_s", "particle_steps_per_s_drag")}
+    out = {"diffdem": {k: warm.get(a) for k, (a, _) in keys.items()}, "codes": {}}
+    for code, c in peer.get("codes", {}).items():
+        out["codes"][code] = {k: c.get(b) for k, (_, b) in keys.items()}
+        out["codes"][code]["ratio"] = {
+            k: (out["diffdem"][k] / c[b] if out["diffdem"][k] and c.get(b) else None)
+            for k, (_, b) in keys.items()}
+    return out
+
+
+def _rounds_lines(rounds) -> list:
+    codes = sorted({c for r in rounds for c in r["codes"]})
+    lines = [f"{len(rounds)} rounds, alternating: diffdem's whole scene with its programs "
+             "cached, then each peer, again and again (the machine's speed drifts over minutes, "
+             "so each ratio is taken within its round; the first round is the runs above, with "
+             "the variants between them):", "",
+             "| round | diffdem (cached) | " + " | ".join(
+                 f"{c} | diffdem / {c}: whole, settle, drag" for c in codes) + " |",
+             "|---|---|" + "---|---|" * len(codes)]
+    for k, r in enumerate(rounds, 1):
+        cells = [f"{k}", _g(r["diffdem"]["whole"])]
+        for c in codes:
+            cr = r["codes"].get(c, {})
+            rat = cr.get("ratio", {})
+            cells += [_g(cr.get("whole")), ", ".join(
+                "–" if rat.get(x) is None else f"{rat[x]:.2f}" for x in ("whole", "settle",
+                                                                          "drag"))]
+        lines.append("| " + " | ".join(cells) + " |")
+    for c in codes:
+        got = {x: [r["codes"][c]["ratio"][x] for r in rounds
+                   if c in r["codes"] and r["codes"][c]["ratio"].get(x) is not None]
+               for x in ("whole", "settle", "drag")}
+        if got["whole"]:
+            lines += ["", f"Median over the rounds, diffdem (cached) / {c}: whole scene "
+                      f"{statistics.median(got['whole']):.2f}, settle "
+                      f"{statistics.median(got['settle']):.2f}, drag "
+                      f"{statistics.median(got['drag']):.2f}."]
+    return lines + [""]
+
+
 def write(path: Path, doc: dict):
     path.write_text(json.dumps(doc, indent=2))
     lines = [f"# Bowl speed ({doc['provenance']['machine']['platform']}, written by "
@@ -336,6 +383,8 @@ def write(path: Path, doc: dict):
                              "sphere-sphere pairs, the rest on its fixes (mesh walls, the rod's "
                              "force, integration).")
                 lines.append("")
+    if doc.get("rounds"):
+        lines += _rounds_lines(doc["rounds"])
     path.with_suffix(".md").write_text("\n".join(lines))
 
 
@@ -390,6 +439,9 @@ def main(argv=None):
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--peers", action="store_true", help="also run LIGGGHTS and Yade")
     ap.add_argument("--peer-codes", nargs="+", default=["liggghts", "yade"])
+    ap.add_argument("--rounds", type=int, default=1,
+                    help="with --warm --peers: rounds of the cached run and the peers, "
+                         "alternating (the ratios taken within each round)")
     ap.add_argument("--out-dir", default=str(HERE / "results"), help="where the results go")
     ap.add_argument("--reuse-whole", action="store_true",
                     help="keep the whole-scene run of the last invocation (and its end state)")
@@ -456,6 +508,15 @@ def main(argv=None):
     if args.peers:
         doc["peers"] = peers(args, log)
         doc["peers"]["provenance"] = doc["provenance"]
+    if args.peers and args.warm and args.cache_dir and args.rounds > 1:
+        # the machine's speed drifts over minutes: more rounds of the cached run and the peers,
+        # alternating, each ratio taken within its round (the first is the runs above)
+        doc["rounds"] = [round_summary(doc["whole_warm"], doc["peers"])]
+        write(out, doc)
+        for _ in range(args.rounds - 1):
+            warm, peer = whole_warm(args, log), peers(args, log)
+            doc["rounds"].append(round_summary(warm, peer))
+            write(out, doc)
     doc["complete"] = True
     write(out, doc)
     log(f"wrote {out}")
