@@ -32,9 +32,9 @@ own cell (partners j > i) and the 13 cells after it in a fixed order, half of th
 (each pair of neighbouring cells is scanned from one side, as LAMMPS' half neighbour lists do),
 K = ``cell_capacity`` slots each, one stencil offset at a time (the distances of one offset in
 memory at once). The compacted pair list is ordered by the scanning particle, then by cell, so
-consecutive pairs read nearby memory; each pair is stored as (i, j) with i < j. Cells are at least 2 r_max + skin wide; particles outside the grid are
-clamped into its border cells, which keeps the search exact (clamping never increases a distance)
-and only costs time.
+consecutive pairs read nearby memory; each pair is stored as (i, j) with i < j. Cells are at
+least 2 r_max + skin wide; particles outside the grid are clamped into its border cells, which
+keeps the search exact (clamping never increases a distance) and only costs time.
 
 Why analytic walls are listed too: evaluated against every sphere, the bowl's three walls
 cost 3 x 1422 contact evaluations per step for a few hundred contacts; listed, they cost the
