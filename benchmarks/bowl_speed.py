@@ -290,10 +290,9 @@ def _rounds_lines(rounds) -> list:
                    if c in r["codes"] and r["codes"][c]["ratio"].get(x) is not None]
                for x in ("whole", "settle", "drag")}
         if got["whole"]:
+            med = {x: (f"{statistics.median(v):.2f}" if v else "–") for x, v in got.items()}
             lines += ["", f"Median over the rounds, diffdem (cached) / {c}: whole scene "
-                      f"{statistics.median(got['whole']):.2f}, settle "
-                      f"{statistics.median(got['settle']):.2f}, drag "
-                      f"{statistics.median(got['drag']):.2f}."]
+                      f"{med['whole']}, settle {med['settle']}, drag {med['drag']}."]
     return lines + [""]
 
 
@@ -453,6 +452,8 @@ def main(argv=None):
     ap.add_argument("--cache-dir", help=argparse.SUPPRESS)
     ap.add_argument("--float32-child", metavar="STATE", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
+    if args.rounds > 1 and not (args.warm and args.peers):
+        ap.error("--rounds needs --warm and --peers (it alternates the cached run and the peers)")
     if args.float32_child:
         return float32_child(args)
     if args.whole_child:
