@@ -28,6 +28,10 @@ its recomputation made one force evaluation's tangent cost ~9x the evaluation it
 ``jax.lax.optimization_barrier`` does not stop it (XLA:CPU removes barriers before fusing).
 :func:`tangent_barrier` does: an identity whose tangents (and, transposed, cotangents) pass
 through a ``lax.cond`` and so are computed into memory once; the primal is untouched.
+The forward pass has the same chains (the pair geometry read by the contact law, the law's
+result read by the force and torque rows): :func:`fusion_barrier` passes values themselves
+through such a cond (on the settled bowl the step ran ~7-10 % faster with the pair law's
+inputs and result through one each; benchmarks/LIMITS.md).
 
 ``DIFFDEM_XLA_DEFAULTS=1`` in the environment turns the options off (to measure their effect),
 the tangent barrier included.
@@ -164,6 +168,20 @@ def _materialize(tree, probe):
     Under vmap (a batch of primals) the predicate is batched and the cond becomes a select,
     which XLA fuses like any other operation: nothing is gained there."""
     return jax.lax.cond(probe == probe, lambda t: t,
+                        lambda t: jax.tree.map(jax.numpy.zeros_like, t), tree)
+
+
+def fusion_barrier(tree, index):
+    """``tree`` unchanged, computed into memory here rather than fused into (and recomputed by)
+    each consumer (see the module's docstring), through a ``lax.cond`` on ``index >= 0``:
+    ``index`` is an integer that is never negative (a list's first particle index), which XLA
+    cannot fold and which, unlike a float, cannot be NaN (a NaN predicate would take the cond's
+    other branch). Its derivatives go through the same cond. Under vmap the cond becomes a
+    select (nothing gained, nothing lost). A no-op off CPU and under ``DIFFDEM_XLA_DEFAULTS=1``.
+    """
+    if not _tangent_barrier_wanted():
+        return tree
+    return jax.lax.cond(index >= 0, lambda t: t,
                         lambda t: jax.tree.map(jax.numpy.zeros_like, t), tree)
 
 

@@ -23,6 +23,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from diffdem.compilation import fusion_barrier
 from diffdem.contact import PairProps, contact_force, safe_norm
 from diffdem.materials import harmonic
 from diffdem.walls import listed_contacts
@@ -122,7 +123,12 @@ def _listed_forces(b: Bodies, tab: Tables, i, j, spring, model) -> PairForces:
     a, c = b.material[i], b.material[j]
     props = PairProps(tab.modulus[a, c], harmonic(r[i], r[j]), harmonic(b.mass[i], b.mass[j]),
                       tab.tangential[a, c], tab.alpha[a, c], tab.friction[a, c])
+    # the geometry and the law's result into memory once: fused, each was recomputed by every
+    # consumer that reads it (a cross product reads each component twice)
+    delta, n, li, lj, v_rel, v_damp, twist, props = fusion_barrier(
+        (delta, n, li, lj, v_rel, v_damp, twist, props), i[0])
     res = contact_force(delta, n, v_rel, twist, spring, props, model.dt, model.tension, v_damp)
+    res = fusion_barrier(res, i[0])
     arm = jnp.cross(res.tangential, n)  # torques (-l_i n) x F_t on i, (l_j n) x (-F_t) on j
     rows = [(i, jnp.concatenate([res.force, li * arm], 1)),
             (j, jnp.concatenate([-res.force, lj * arm], 1))]
