@@ -90,3 +90,23 @@ def test_the_docs_name_the_flag_diffdem_adds():
 
     docs = (Path(__file__).resolve().parents[1] / "docs" / "cli.md").read_text()
     assert compilation.SMALL_LOOP_FLAG in docs
+
+
+def test_first_true_is_nonzero_one_pass_batched_and_past_its_capacity():
+    """The compaction the touching pairs are gathered by: the indices of the first true
+    entries, as jnp.nonzero gives them, with fewer and with more true entries than slots, by
+    its sequential pass and vmapped (where it falls back to nonzero)."""
+    import numpy as np
+
+    rng = np.random.default_rng(3)
+    assert compilation._sequential_compaction(5587, 3100)  # the engine's bowl takes the pass
+    for n, capacity, share in [(600, 200, 0.3), (600, 200, 0.5), (50, 80, 1.0), (9, 4, 0.0)]:
+        masks = jnp.asarray(rng.random((3, n)) < share)
+        want = [np.nonzero(np.asarray(m))[0][:capacity] for m in masks]
+        want = np.stack([np.concatenate([w, np.full(capacity - len(w), n)]) for w in want])
+        one = jax.jit(compilation.first_true, static_argnums=1)
+        loop = jax.jit(compilation._first_true_loop, static_argnums=1)
+        for f in (one, loop):
+            assert np.array_equal(np.stack([f(m, capacity) for m in masks]), want)
+        batched = jax.jit(jax.vmap(compilation.first_true, (0, None)), static_argnums=1)
+        assert np.array_equal(batched(masks, capacity), want)

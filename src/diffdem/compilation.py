@@ -46,8 +46,10 @@ from __future__ import annotations
 import contextlib
 import functools
 import os
+import re
 
 import jax
+from jax.custom_batching import custom_vmap
 
 #: a while loop whose iteration touches fewer bytes than this is compiled into one kernel
 SMALL_LOOP_BYTES = 16 << 20
@@ -84,6 +86,66 @@ ENGINE_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": ""}
 #: fit 0.40 -> 0.37 s, four in a batch 1.43 -> 1.57 s). The engine's forward step ran 1.4x
 #: slower with them, so it keeps its own.
 FIT_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
+
+
+def small_loop_bytes(environ=os.environ) -> int:
+    """The byte line under which XLA:CPU compiles a while loop into one kernel, as ``XLA_FLAGS``
+    sets it (0: unknown or not raised, where each iteration is a dispatch per fusion)."""
+    m = re.search(r"xla_cpu_small_while_loop_byte_threshold=(\d+)", environ.get("XLA_FLAGS", ""))
+    return int(m.group(1)) if m else 0
+
+
+def _sequential_compaction(size: int, capacity: int) -> bool:
+    """Whether :func:`first_true` may run as one compiled loop here (see there)."""
+    return (jax.default_backend() == "cpu" and os.environ.get("DIFFDEM_XLA_DEFAULTS") != "1"
+            and 4 * (size + capacity) + 1024 < small_loop_bytes())
+
+
+def _first_true_array(mask, capacity: int):
+    return jax.numpy.nonzero(mask, size=capacity, fill_value=mask.shape[0])[0].astype("int32")
+
+
+def _first_true_loop(mask, capacity: int):
+    """One pass over ``mask``: entry k is written at the count of true entries before it, so
+    the last write to each slot is a true entry's (slots past the count are filled after;
+    entries past ``capacity`` true ones go to a spare slot, dropped)."""
+    jnp = jax.numpy
+    flags = mask.astype(jnp.int32)
+
+    def body(k, carry):
+        out, n = carry
+        out = jax.lax.dynamic_update_index_in_dim(out, k.astype(jnp.int32),
+                                                  jnp.minimum(n, capacity), 0)
+        return out, n + flags[k]
+
+    out, n = jax.lax.fori_loop(0, mask.shape[0], body,
+                               (jnp.zeros((capacity + 1,), jnp.int32), jnp.int32(0)), unroll=8)
+    return jnp.where(jnp.arange(capacity) < n, out[:capacity], mask.shape[0])
+
+
+@custom_vmap
+def _first_true_custom(mask, capacity):  # capacity: its last dimension (an empty array)
+    return _first_true_loop(mask, int(capacity.shape[-1]))
+
+
+@_first_true_custom.def_vmap
+def _first_true_batched(axis_size, in_batched, mask, capacity):
+    # batched, the loop's update becomes a scatter, which XLA never compiles into one kernel
+    f = functools.partial(_first_true_array, capacity=int(capacity.shape[-1]))
+    return (jax.vmap(f)(mask) if in_batched[0] else f(mask)), in_batched[0]
+
+
+def first_true(mask, capacity: int):
+    """The indices of the first ``capacity`` true entries of the 1-d boolean ``mask``, in
+    order, then ``len(mask)`` in the slots left (int32): ``jnp.nonzero(mask, size=capacity,
+    fill_value=len(mask))``, which XLA:CPU runs as a cumulative sum and two scatters (~43 us
+    for the settled bowl's 5587 listed pairs, one core). On a CPU whose small loops compile
+    into one kernel (:func:`configure_small_loops`) and for masks that fit under that line, it
+    runs as one sequential pass instead (~10 us there); vmapped, or on another backend, as
+    ``nonzero``. Not differentiable (integer indices of a boolean mask)."""
+    if not _sequential_compaction(mask.shape[0], capacity):
+        return _first_true_array(mask, capacity)
+    return _first_true_custom(mask, jax.numpy.zeros((0, capacity), "int8"))
 
 
 @functools.cache

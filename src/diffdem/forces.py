@@ -23,7 +23,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from diffdem.compilation import fusion_barrier
+from diffdem.compilation import first_true, fusion_barrier
 from diffdem.contact import PairProps, contact_force, safe_norm
 from diffdem.materials import harmonic
 from diffdem.walls import listed_contacts
@@ -99,7 +99,7 @@ def _touching_forces(b: Bodies, tab: Tables, i, j, spring, model, capacity: int)
     p = i.shape[0]
     touch = jax.lax.stop_gradient(overlap(b, i, j)[2]) > 0
     count = jnp.sum(touch, dtype=jnp.int32)
-    (slot,) = jnp.nonzero(touch, size=capacity, fill_value=p)
+    slot = first_true(touch, capacity)
     used = slot < p
     src = jnp.minimum(slot, p - 1)
     ci, cj = jnp.where(used, i[src], 0), jnp.where(used, j[src], 0)  # unused: padding i == j
@@ -165,7 +165,7 @@ def _near_wall_forces(b: Bodies, tab: Tables, wall, material, pairs, spring, t, 
     near = near | jnp.any(spring != 0.0, axis=-1)
 
     def compact(_):
-        (slot,) = jnp.nonzero(near, size=capacity, fill_value=f)
+        slot = first_true(near, capacity)
         used = slot < f
         src = jnp.minimum(slot, f - 1)
         res = _all_wall_forces(b, tab, wall, material,
