@@ -118,8 +118,10 @@ def _first_true_loop(mask, capacity: int):
                                                   jnp.minimum(n, capacity), 0)
         return out, n + flags[k]
 
+    # the carry starts from the mask, so that it varies as the mask does (inside a shard_map)
+    zero = jnp.sum(flags[:1], dtype=jnp.int32) * 0
     out, n = jax.lax.fori_loop(0, mask.shape[0], body,
-                               (jnp.zeros((capacity + 1,), jnp.int32), jnp.int32(0)), unroll=8)
+                               (jnp.zeros((capacity + 1,), jnp.int32) + zero, zero), unroll=8)
     return jnp.where(jnp.arange(capacity) < n, out[:capacity], mask.shape[0])
 
 
