@@ -303,14 +303,20 @@ def test_a_layer_landing_on_a_mesh_floor_fits_the_list_allocated_before_it_lande
         assert whole > 1.5 * nb.mesh_monolayer(coarse, spec_c.mesh_grids[0], r, skin)
 
 
-def test_a_compacting_bed_whose_pair_list_grows_runs_the_law_on_every_listed_pair():
-    """While a packing settles (compacting), an enlarged pair list turns the touching-pair
-    slots off (the law on every listed pair) rather than growing them by their own count;
-    otherwise, and when only the slots overflow, they grow by the factor."""
+def test_a_compacting_bed_whose_pair_list_grows_gets_the_most_touching_slots_that_pay():
+    """While a packing settles (compacting), an enlarged pair list gets touching-pair slots
+    just under CONTACT_WORTH of its pairs (room for the bed at rest) rather than slots grown
+    by their own count, or none (the law on every listed pair) where the touching pairs need
+    more; otherwise, and when only the slots overflow, they grow by the factor."""
     spec = nb.NeighborSpec(1e-4, nb.Grid((0.0, 0.0, 0.0), 1.0, (1, 1, 1)), 4, 1000, (None,),
                            (50,), 300)
     seen = nb.Neighbors(None, None, (None,), None, (None,), True, 1, 3, 1200, (40,), 350)
-    assert nb.grow(spec, seen, 1.5, compacting=True).contact_capacity == 0
+    grown = nb.grow(spec, seen, 1.5, compacting=True)
+    assert grown.pair_capacity == 1816  # 1.5 x 1200 + 16
+    assert grown.contact_capacity == 1089 == nb.settling_slots(1816)  # ceil(0.6 x 1816) - 1
+    assert nb._worth(grown).contact_capacity == 1089  # kept: under CONTACT_WORTH
+    crowded = replace(seen, max_contacts=800)  # 1.5 x 800 + 16 = 1216 slots: no longer pays
+    assert nb.grow(spec, crowded, 1.5, compacting=True).contact_capacity == 0
     assert nb.grow(spec, seen, 1.5).contact_capacity == 541  # 1.5 x 350 + 16
     slots_only = replace(seen, max_pairs=600)
     assert nb.grow(spec, slots_only, 1.5, compacting=True).contact_capacity == 541

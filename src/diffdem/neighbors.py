@@ -71,7 +71,9 @@ _BIG = np.iinfo(np.int32).max
 CONTACT_ROOM = 0.5
 #: a contact capacity of this fraction of the pair capacity or more is not used (0: the law on
 #: every listed pair): on the dragged bowl (5582 slots) the gathered law took 0.64x the time of
-#: the listed one at 1860 slots and 0.89x at 2791 (one core)
+#: the listed one at 1860 slots and 0.89x at 2791 (one core); on the settled bowl (5587 slots,
+#: 2995 touching, compaction by diffdem.compilation.first_true) the whole step took 0.91x at
+#: 3100 slots and 0.94x at 3350 (2026-12-21)
 CONTACT_WORTH = 0.6
 #: nor below this many pair slots (a small system's step is its overhead, not its pairs)
 CONTACT_MIN_PAIRS = 256
@@ -668,6 +670,11 @@ def contact_slots(spec: NeighborSpec) -> int:
     return spec.contact_capacity or spec.pair_capacity
 
 
+def settling_slots(pair_capacity: int) -> int:
+    """The most touching-pair slots :func:`_worth` keeps for ``pair_capacity`` listed ones."""
+    return math.ceil(CONTACT_WORTH * pair_capacity) - 1
+
+
 def _worth(spec: NeighborSpec) -> NeighborSpec:
     """``spec`` with a contact capacity too close to the pair capacity to pay turned off."""
     if (spec.contact_capacity >= CONTACT_WORTH * spec.pair_capacity
@@ -732,11 +739,12 @@ def grow(spec: NeighborSpec, nbrs: Neighbors, factor: float = 1.5,
     seen (and never smaller than now). Raises InputError if ``max_pair_capacity`` is exceeded.
 
     ``compacting``: the packing is still settling, so listed and touching pairs grow together;
-    an enlarged pair list then runs the contact law on every listed pair (contact capacity 0)
-    instead of growing the touching-pair slots by their own count, which the settling bowl
-    overflowed again a few chunks later (each time a redone chunk and a compilation). In its
-    settled bed 0.54 of the listed pairs touched, where gathering them saves little (see
-    CONTACT_WORTH); :func:`shrink` (a refit) gathers them again where that pays."""
+    an enlarged pair list then gets as many touching-pair slots as still pay (just under
+    CONTACT_WORTH of its pairs: :func:`settling_slots`), or none (the law on every listed
+    pair) where the touching pairs already need more, instead of slots grown by their own
+    count, which the settling bowl overflowed again a few chunks later (each time a redone
+    chunk and a compilation). Its settled bed touched 0.54 of the enlarged list's slots;
+    :func:`shrink` (a refit) cuts the slots to what a stirred bed needs."""
     grown = _sized(spec, nbrs, factor)
     new = replace(spec,
                   cell_capacity=max(spec.cell_capacity, grown.cell_capacity,
@@ -752,7 +760,8 @@ def grow(spec: NeighborSpec, nbrs: Neighbors, factor: float = 1.5,
         new = replace(new, pair_capacity=max(new.pair_capacity,
                                              int(spec.pair_capacity * factor)))
     if compacting and new.pair_capacity > spec.pair_capacity:
-        new = replace(new, contact_capacity=0)
+        new = replace(new, contact_capacity=max(new.contact_capacity,
+                                                settling_slots(new.pair_capacity)))
     if max_pair_capacity is not None and new.pair_capacity > max_pair_capacity:
         raise InputError(f"the pair list needs {new.pair_capacity} entries, more than "
                          f"max_pair_capacity = {max_pair_capacity}")
