@@ -241,7 +241,8 @@ def fusion_barrier(tree, index):
     ``index`` is an integer that is never negative (a list's first particle index), which XLA
     cannot fold and which, unlike a float, cannot be NaN (a NaN predicate would take the cond's
     other branch). Its derivatives go through the same cond. Under vmap the cond becomes a
-    select (nothing gained, nothing lost). A no-op off CPU and under ``DIFFDEM_XLA_DEFAULTS=1``.
+    select, which costs a little (the engine leaves the barrier out of a vmapped batch). A
+    no-op off CPU and under ``DIFFDEM_XLA_DEFAULTS=1``.
     """
     if not _tangent_barrier_wanted():
         return tree

@@ -81,19 +81,22 @@ def overlap(b: Bodies, pair_i, pair_j):
 
 
 def pair_forces(b: Bodies, tab: Tables, pair_i, pair_j, spring, model,
-                capacity: int = 0) -> PairForces:
+                capacity: int = 0, barriers: bool = True) -> PairForces:
     """Sphere-sphere contacts of the candidate pairs (i < j; padding entries have i == j).
     ``capacity`` > 0 (static): the contact law runs on the touching pairs only, at most
-    ``capacity`` of them (``touching`` says how many there were)."""
+    ``capacity`` of them (``touching`` says how many there were). ``barriers`` (static): the
+    law's inputs and result through :func:`diffdem.compilation.fusion_barrier` (False in a
+    vmapped batch, where the barrier is a select: on four dragged bowls 5-9 % slower)."""
     i, j = pair_i, pair_j
     if i.shape[0] == 0:
         return PairForces([], spring, jnp.zeros(i.shape), jnp.zeros((), jnp.int32))
     if 0 < capacity < i.shape[0]:
-        return _touching_forces(b, tab, i, j, spring, model, capacity)
-    return _listed_forces(b, tab, i, j, spring, model)
+        return _touching_forces(b, tab, i, j, spring, model, capacity, barriers)
+    return _listed_forces(b, tab, i, j, spring, model, barriers)
 
 
-def _touching_forces(b: Bodies, tab: Tables, i, j, spring, model, capacity: int) -> PairForces:
+def _touching_forces(b: Bodies, tab: Tables, i, j, spring, model, capacity: int,
+                     barriers: bool = True) -> PairForces:
     """:func:`pair_forces` of the touching pairs, gathered into ``capacity`` slots and their
     springs and normal forces put back into the list's slots (zero for every other pair)."""
     p = i.shape[0]
@@ -103,13 +106,15 @@ def _touching_forces(b: Bodies, tab: Tables, i, j, spring, model, capacity: int)
     used = slot < p
     src = jnp.minimum(slot, p - 1)
     ci, cj = jnp.where(used, i[src], 0), jnp.where(used, j[src], 0)  # unused: padding i == j
-    res = _listed_forces(b, tab, ci, cj, jnp.where(used[:, None], spring[src], 0.0), model)
+    res = _listed_forces(b, tab, ci, cj, jnp.where(used[:, None], spring[src], 0.0), model,
+                         barriers)
     back = jnp.zeros((p, 4), spring.dtype).at[slot].set(
         jnp.concatenate([res.spring, res.normal[:, None]], 1), mode="drop")
     return PairForces(res.rows, back[:, :3], back[:, 3], count)
 
 
-def _listed_forces(b: Bodies, tab: Tables, i, j, spring, model) -> PairForces:
+def _listed_forces(b: Bodies, tab: Tables, i, j, spring, model, barriers: bool = True
+                   ) -> PairForces:
     """The contact law on every listed pair."""
     v, w, vd, wd, r = b.velocity, b.spin, b.damp_velocity, b.damp_spin, b.radius
     d, dist, delta = overlap(b, i, j)
@@ -125,10 +130,11 @@ def _listed_forces(b: Bodies, tab: Tables, i, j, spring, model) -> PairForces:
                       tab.tangential[a, c], tab.alpha[a, c], tab.friction[a, c])
     # the geometry and the law's result into memory once: fused, each was recomputed by every
     # consumer that reads it (a cross product reads each component twice)
-    delta, n, li, lj, v_rel, v_damp, twist, props = fusion_barrier(
+    barrier = fusion_barrier if barriers else (lambda tree, _index: tree)
+    delta, n, li, lj, v_rel, v_damp, twist, props = barrier(
         (delta, n, li, lj, v_rel, v_damp, twist, props), i[0])
     res = contact_force(delta, n, v_rel, twist, spring, props, model.dt, model.tension, v_damp)
-    res = fusion_barrier(res, i[0])
+    res = barrier(res, i[0])
     arm = jnp.cross(res.tangential, n)  # torques (-l_i n) x F_t on i, (l_j n) x (-F_t) on j
     rows = [(i, jnp.concatenate([res.force, li * arm], 1)),
             (j, jnp.concatenate([-res.force, lj * arm], 1))]

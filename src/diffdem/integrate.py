@@ -107,6 +107,9 @@ class Layout:
     #: static: the name of a ``shard_map`` axis over whose devices the pair list is split
     #: (None: one device evaluates every pair); see :func:`compute_forces`
     pair_axis: str | None = field(default=None, metadata=dict(static=True))
+    #: static: the pair law's inputs and result through compilation.fusion_barrier (see
+    #: diffdem.forces.pair_forces; the engine turns it off in a vmapped batch)
+    fusion_barriers: bool = field(default=True, metadata=dict(static=True))
 
 
 DAMPING_VELOCITIES = ("full-step", "half-step")
@@ -240,7 +243,7 @@ def compute_forces(state: State, params: Params, layout: Layout, model: Model) -
     force, torque = jnp.zeros_like(x), jnp.zeros_like(x)
     if layout.pair_axis is None:
         pairs = pair_forces(bodies, tables, layout.pair_i, layout.pair_j, state.pair_spring,
-                            model, layout.contact_capacity)
+                            model, layout.contact_capacity, layout.fusion_barriers)
         # (particle, (F, 6) force and torque rows) of every listed contact, added by one scatter
         rows = list(pairs.rows)
     else:
@@ -301,7 +304,8 @@ def _split_pair_forces(bodies: Bodies, tables: Tables, layout: Layout, spring, m
     share, n = spring.shape[0], bodies.position.shape[0]
     i, j = (jax.lax.dynamic_slice_in_dim(a, k * share, share)
             for a in (layout.pair_i, layout.pair_j))
-    mine = pair_forces(bodies, tables, i, j, spring, model, -(-layout.contact_capacity // d))
+    mine = pair_forces(bodies, tables, i, j, spring, model, -(-layout.contact_capacity // d),
+                       layout.fusion_barriers)
     # one collective per step, not a psum and a pmax: every share's touching count rides in
     # rows of their own after the particles', at the share's place
     extra = -(-d // 6)

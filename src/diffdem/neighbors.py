@@ -402,12 +402,14 @@ def worst(nbrs: Neighbors) -> Neighbors:
 
 
 def layout_with(layout, nbrs: Neighbors, spec: NeighborSpec | None = None,
-                mesh_contacts: bool = True):
+                mesh_contacts: bool = True, barriers: bool = True):
     """The integrate.Layout whose candidate pairs are the current lists; with ``spec``, the
     contact law runs on its ``contact_capacity`` slots of touching pairs (a step then has to
     report them through :func:`saw_contacts`), and (``mesh_contacts``) a mesh wall's on
-    :func:`mesh_contact_slots` of its entries; without, on every listed pair and entry."""
+    :func:`mesh_contact_slots` of its entries; without, on every listed pair and entry.
+    ``barriers``: see ``integrate.Layout.fusion_barriers``."""
     return replace(layout, pair_i=nbrs.pair_i, pair_j=nbrs.pair_j, wall_pairs=nbrs.wall_pairs,
+                   fusion_barriers=barriers,
                    contact_capacity=0 if spec is None else spec.contact_capacity,
                    wall_contact_capacity=(mesh_contact_slots(spec)
                                           if spec is not None and mesh_contacts else ()))
