@@ -30,8 +30,9 @@ its recomputation made one force evaluation's tangent cost ~9x the evaluation it
 through a ``lax.cond`` and so are computed into memory once; the primal is untouched.
 The forward pass has the same chains (the pair geometry read by the contact law, the law's
 result read by the force and torque rows): :func:`fusion_barrier` passes values themselves
-through such a cond (on the settled bowl the step ran ~7-10 % faster with the pair law's
-inputs and result through one each; benchmarks/LIMITS.md).
+through such a cond (on the settled bowl the whole step ran ~7-10 % faster with the pair
+law's inputs and result through one each, timed ad hoc against the step without; the engine
+leaves it out of a vmapped batch, where it is a select).
 
 ``DIFFDEM_XLA_DEFAULTS=1`` in the environment turns the options off (to measure their effect),
 the tangent barrier included.
