@@ -226,14 +226,14 @@ def _tangent_barrier_wanted() -> bool:
             and jax.default_backend() == "cpu")
 
 
-def _materialize(tree, probe):
-    """``tree`` through a ``lax.cond`` whose predicate XLA cannot fold (``probe == probe``,
-    from a primal: the predicate of the transposed program must not be linear): each leaf is
-    computed into memory once instead of being fused into (and recomputed by) each consumer.
-    Under vmap (a batch of primals) the predicate is batched and the cond becomes a select,
-    which XLA fuses like any other operation: nothing is gained there."""
-    return jax.lax.cond(probe == probe, lambda t: t,
-                        lambda t: jax.tree.map(jax.numpy.zeros_like, t), tree)
+def _materialize(tree, keep):
+    """``tree`` through a ``lax.cond`` on ``keep``, a predicate that holds but that XLA cannot
+    fold (from a primal: the predicate of a transposed program must not be linear): each leaf
+    is computed into memory once instead of being fused into (and recomputed by) each
+    consumer. The other branch gives zeros (XLA removes a cond whose branches are both the
+    identity). Under vmap (a batch of primals) the predicate is batched and the cond becomes
+    a select, which XLA fuses like any other operation: nothing is gained there."""
+    return jax.lax.cond(keep, lambda t: t, lambda t: jax.tree.map(jax.numpy.zeros_like, t), tree)
 
 
 def fusion_barrier(tree, index):
@@ -247,8 +247,7 @@ def fusion_barrier(tree, index):
     """
     if not _tangent_barrier_wanted():
         return tree
-    return jax.lax.cond(index >= 0, lambda t: t,
-                        lambda t: jax.tree.map(jax.numpy.zeros_like, t), tree)
+    return _materialize(tree, index >= 0)
 
 
 @jax.custom_jvp
@@ -262,7 +261,8 @@ def _barrier_jvp(primals, tangents):
     leaves = [x for x in jax.tree.leaves(tree) if x.size]
     if not leaves:
         return tree, tangent
-    return tree, _materialize(tangent, leaves[0].reshape(-1)[0])
+    probe = leaves[0].reshape(-1)[0]
+    return tree, _materialize(tangent, probe == probe)
 
 
 def tangent_barrier(tree):
