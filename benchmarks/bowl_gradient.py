@@ -11,8 +11,9 @@ contact parameters (friction_cs first) in two ways:
 * reverse mode (``jax.grad`` of F_n), each record of ``every`` ~ sqrt(L) steps rematerialised
   (``engine.rollout(checkpoint=True)``): one pass per output for any number of parameters.
 
-Forward mode for one parameter and reverse mode are also timed with the contact law's tangent
-barriers off (``compilation.tangent_barriers(False)``: the derivative as XLA:CPU fuses it by
+Forward mode for one parameter and reverse mode are also timed with the contact law's
+barriers off (``compilation.tangent_barriers(False)``: the pair geometry and law computed in
+no cond, the walls' law without tangent barriers; the derivative as XLA:CPU fuses it by
 itself, which recomputes the law's tangent per vector component), to keep what they gain
 measured.
 

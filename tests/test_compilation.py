@@ -110,3 +110,48 @@ def test_first_true_is_nonzero_one_pass_batched_and_past_its_capacity():
             assert np.array_equal(np.stack([f(m, capacity) for m in masks]), want)
         batched = jax.jit(jax.vmap(compilation.first_true, (0, None)), static_argnums=1)
         assert np.array_equal(batched(masks, capacity), want)
+
+
+def test_computed_apart_is_the_function_in_a_cond_with_the_same_values_and_derivatives():
+    """compilation.computed_apart only changes how XLA computes fn: the pair forces with and
+    without it agree in value, forward-mode and reverse-mode derivatives, a NaN still comes
+    out as a NaN (the predicate is an integer), and on CPU the program has the cond."""
+    import numpy as np
+
+    from diffdem import forces
+    from diffdem.integrate import Model
+
+    rng = np.random.default_rng(5)
+    p = 40
+    x = jnp.asarray(rng.uniform(0.0, 0.01, (p, 3)))
+    b = forces.Bodies(x, *(jnp.asarray(rng.normal(size=(p, 3))) for _ in range(4)),
+                      jnp.full(p, 0.002), jnp.full(p, 1e-4), jnp.zeros(p, jnp.int32))
+    tab = forces.Tables(*(jnp.full((1, 1), v) for v in (1e8, 5e7, 0.3, 0.4)))
+    i, j = np.triu_indices(p, 1)
+    i, j = jnp.asarray(i, jnp.int32), jnp.asarray(j, jnp.int32)
+    spring = jnp.asarray(rng.normal(size=(i.shape[0], 3))) * 1e-3
+    assert int(jnp.sum(forces.overlap(b, i, j)[2] > 0)) > 10  # a good share of pairs touch
+    model = Model(dt=1e-6)
+
+    def pf(barriers):
+        def f(position, velocity, spring):
+            out = forces.pair_forces(b._replace(position=position, velocity=velocity), tab, i, j,
+                                     spring, model, barriers=barriers)
+            return jnp.concatenate([r for _, r in out.rows]), out.spring
+        return f
+
+    args = (b.position, b.velocity, spring)
+    tans = tuple(jnp.asarray(rng.normal(size=a.shape)) * 1e-4 for a in args)
+    runs = {}
+    for on in (True, False):
+        f = pf(on)
+        out, pull = jax.vjp(f, *args)
+        runs[on] = (f(*args), jax.jvp(f, args, tans), pull(jax.tree.map(jnp.ones_like, out)))
+        has_cond = "cond" in str(jax.make_jaxpr(f)(*args))
+        assert has_cond == (on and jax.default_backend() == "cpu")
+    for a, c in zip(jax.tree.leaves(runs[True]), jax.tree.leaves(runs[False]), strict=True):
+        scale = float(jnp.max(jnp.abs(c))) or 1.0
+        assert float(jnp.max(jnp.abs(a - c))) <= 1e-13 * scale
+    bad = b.position.at[3, 0].set(jnp.nan)
+    rows = pf(True)(bad, b.velocity, spring)[0]
+    assert bool(jnp.any(jnp.isnan(rows)))  # not the zeros branch

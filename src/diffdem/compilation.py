@@ -29,10 +29,12 @@ its recomputation made one force evaluation's tangent cost ~9x the evaluation it
 :func:`tangent_barrier` does: an identity whose tangents (and, transposed, cotangents) pass
 through a ``lax.cond`` and so are computed into memory once; the primal is untouched.
 The forward pass has the same chains (the pair geometry read by the contact law, the law's
-result read by the force and torque rows): :func:`fusion_barrier` passes values themselves
-through such a cond (on the settled bowl the whole step ran ~7-10 % faster with the pair
-law's inputs and result through one each, timed ad hoc against the step without; the engine
-leaves it out of a vmapped batch, where it is a select).
+result read by the force and torque rows): :func:`computed_apart` computes a function's
+results inside such a cond. On the dragged bowl the whole step ran ~20 % faster with the
+pair geometry and the law computed apart that way than with their values passed through an
+identity cond after them (which copied every value; that had been ~7-10 % faster than no
+cond at all), and its forward-mode derivative ~15 % faster (timed ad hoc, alternating). The
+engine leaves it out of a vmapped batch, where a cond is a select.
 
 ``DIFFDEM_XLA_DEFAULTS=1`` in the environment turns the options off (to measure their effect),
 the tangent barrier included.
@@ -236,18 +238,25 @@ def _materialize(tree, keep):
     return jax.lax.cond(keep, lambda t: t, lambda t: jax.tree.map(jax.numpy.zeros_like, t), tree)
 
 
-def fusion_barrier(tree, index):
-    """``tree`` unchanged, computed into memory here rather than fused into (and recomputed by)
-    each consumer (see the module's docstring), through a ``lax.cond`` on ``index >= 0``:
+def computed_apart(fn, args, index):
+    """``fn(*args)``, its results computed into memory inside a ``lax.cond`` on ``index >= 0``
+    rather than fused into (and recomputed by) each consumer (see the module's docstring).
     ``index`` is an integer that is never negative (a list's first particle index), which XLA
-    cannot fold and which, unlike a float, cannot be NaN (a NaN predicate would take the cond's
-    other branch). Its derivatives go through the same cond. Under vmap the cond becomes a
-    select, which costs a little (the engine leaves the barrier out of a vmapped batch). A
-    no-op off CPU and under ``DIFFDEM_XLA_DEFAULTS=1``.
-    """
+    cannot fold and which, unlike a float, cannot be NaN (a NaN predicate would take the
+    other branch, which gives zeros; XLA removes a cond whose branches are both the same).
+    The cond's branch computes the results into its outputs (an identity cond after them
+    would copy each), and the derivatives (tangents, residuals, cotangents) pass through
+    the cond as well. Under vmap the cond becomes a select, which costs a little (the engine
+    leaves it out of a vmapped batch). A plain call off CPU and under
+    ``DIFFDEM_XLA_DEFAULTS=1``."""
     if not _tangent_barrier_wanted():
-        return tree
-    return _materialize(tree, index >= 0)
+        return fn(*args)
+
+    def zeros(*a):  # zeros like fn's results (varying as they do inside a shard_map); XLA
+        # drops the unused fn from this branch
+        return jax.tree.map(jax.numpy.zeros_like, fn(*a))
+
+    return jax.lax.cond(index >= 0, fn, zeros, *args)
 
 
 @jax.custom_jvp

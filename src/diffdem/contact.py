@@ -142,7 +142,7 @@ class ContactResult(NamedTuple):
 
 
 def contact_force(delta, n, v_rel, twist_rate, ft_old, props: PairProps, dt, tension="allow",
-                  v_damp=None):
+                  v_damp=None, barriers: bool = True):
     """Full contact force on the sphere for a batch of contacts (broadcasting over leading axes).
 
     ``v_rel`` moves the tangential spring; ``v_damp`` (default ``v_rel``) is the relative
@@ -154,7 +154,8 @@ def contact_force(delta, n, v_rel, twist_rate, ft_old, props: PairProps, dt, ten
     The geometry's and the result's tangents go through :func:`compilation.tangent_barrier`
     (on CPU XLA otherwise recomputes them once per vector component that reads them)."""
     v_damp = v_rel if v_damp is None else v_damp
-    delta, n, v_rel, twist_rate, v_damp = tangent_barrier((delta, n, v_rel, twist_rate, v_damp))
+    barrier = tangent_barrier if barriers else (lambda tree: tree)
+    delta, n, v_rel, twist_rate, v_damp = barrier((delta, n, v_rel, twist_rate, v_damp))
     in_contact = delta > 0
     vn = jnp.sum(v_damp * n, axis=-1)
     v_t = v_rel - jnp.sum(v_rel * n, axis=-1)[..., None] * n
@@ -165,4 +166,4 @@ def contact_force(delta, n, v_rel, twist_rate, ft_old, props: PairProps, dt, ten
     tan = tangential_force(ft_old, n, v_t, twist_rate, kt, cn, fn, props.mu, dt, v_t_damp)
     spring = jnp.where(in_contact[..., None], tan.spring, 0.0)
     ft = jnp.where(in_contact[..., None], tan.force, 0.0)
-    return tangent_barrier(ContactResult(fn[..., None] * n + ft, fn, ft, spring))
+    return barrier(ContactResult(fn[..., None] * n + ft, fn, ft, spring))

@@ -115,7 +115,7 @@ def step(run: Run, params: Params, axis_name=None, pair_axis=None) -> tuple[Run,
     lists = run.spec.lists
     nbrs, state = nb.update(lists, run.nbrs, run.state, params, axis_name, pair_axis)
     # vmapped as a batch (an axis name), the mesh walls run every entry (there lax.cond
-    # would run both of its branches) and the pair law has no fusion barriers (selects there)
+    # would run both of its branches) and the pair law is not computed apart (selects there)
     layout = nb.layout_with(run.layout, nbrs, lists, mesh_contacts=axis_name is None,
                             barriers=axis_name is None)
     if pair_axis is not None:

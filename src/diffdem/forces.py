@@ -23,7 +23,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from diffdem.compilation import first_true, fusion_barrier
+from diffdem.compilation import computed_apart, first_true
 from diffdem.contact import PairProps, contact_force, safe_norm
 from diffdem.materials import harmonic
 from diffdem.walls import listed_contacts
@@ -85,8 +85,9 @@ def pair_forces(b: Bodies, tab: Tables, pair_i, pair_j, spring, model,
     """Sphere-sphere contacts of the candidate pairs (i < j; padding entries have i == j).
     ``capacity`` > 0 (static): the contact law runs on the touching pairs only, at most
     ``capacity`` of them (``touching`` says how many there were). ``barriers`` (static): the
-    law's inputs and result through :func:`diffdem.compilation.fusion_barrier` (False in a
-    vmapped batch, where the barrier is a select: on four dragged bowls 5-9 % slower)."""
+    law's geometry and result computed apart (:func:`_listed_forces`; False in a vmapped
+    batch, where a cond is a select: the earlier barrier, an identity cond, ran 5-9 % slower
+    there on four dragged bowls)."""
     i, j = pair_i, pair_j
     if i.shape[0] == 0:
         return PairForces([], spring, jnp.zeros(i.shape), jnp.zeros((), jnp.int32))
@@ -113,9 +114,9 @@ def _touching_forces(b: Bodies, tab: Tables, i, j, spring, model, capacity: int,
     return PairForces(res.rows, back[:, :3], back[:, 3], count)
 
 
-def _listed_forces(b: Bodies, tab: Tables, i, j, spring, model, barriers: bool = True
-                   ) -> PairForces:
-    """The contact law on every listed pair."""
+def _pair_geometry(b: Bodies, tab: Tables, i, j):
+    """What the contact law needs of the listed pairs: overlap, normal, the levers, the
+    contact-point velocities (the spring's and the dashpots'), the twist rate, the props."""
     v, w, vd, wd, r = b.velocity, b.spin, b.damp_velocity, b.damp_spin, b.radius
     d, dist, delta = overlap(b, i, j)
     n = d / jnp.where(dist > 0, dist, 1.0)[:, None]
@@ -128,13 +129,30 @@ def _listed_forces(b: Bodies, tab: Tables, i, j, spring, model, barriers: bool =
     a, c = b.material[i], b.material[j]
     props = PairProps(tab.modulus[a, c], harmonic(r[i], r[j]), harmonic(b.mass[i], b.mass[j]),
                       tab.tangential[a, c], tab.alpha[a, c], tab.friction[a, c])
-    # the geometry and the law's result into memory once: fused, each was recomputed by every
-    # consumer that reads it (a cross product reads each component twice)
-    barrier = fusion_barrier if barriers else (lambda tree, _index: tree)
-    delta, n, li, lj, v_rel, v_damp, twist, props = barrier(
-        (delta, n, li, lj, v_rel, v_damp, twist, props), i[0])
-    res = contact_force(delta, n, v_rel, twist, spring, props, model.dt, model.tension, v_damp)
-    res = barrier(res, i[0])
+    return delta, n, li, lj, v_rel, v_damp, twist, props
+
+
+def _listed_forces(b: Bodies, tab: Tables, i, j, spring, model, barriers: bool = True
+                   ) -> PairForces:
+    """The contact law on every listed pair. With ``barriers`` the geometry and the law's
+    result are each computed inside a ``lax.cond`` (:func:`diffdem.compilation.computed_apart`):
+    fused, each chain was recomputed by every consumer that reads it (a cross product reads
+    each component twice), and the cond's results are its outputs, not copies of values
+    computed before it. Their tangents and cotangents pass through the same conds, so the law
+    then needs no tangent barriers of its own."""
+
+    def law(geometry, spring):
+        delta, n, _, _, v_rel, v_damp, twist, props = geometry
+        return contact_force(delta, n, v_rel, twist, spring, props, model.dt, model.tension,
+                             v_damp, barriers=not barriers)
+
+    if barriers:
+        geometry = computed_apart(_pair_geometry, (b, tab, i, j), i[0])
+        res = computed_apart(law, (geometry, spring), i[0])
+    else:
+        geometry = _pair_geometry(b, tab, i, j)
+        res = law(geometry, spring)
+    delta, n, li, lj = geometry[:4]
     arm = jnp.cross(res.tangential, n)  # torques (-l_i n) x F_t on i, (l_j n) x (-F_t) on j
     rows = [(i, jnp.concatenate([res.force, li * arm], 1)),
             (j, jnp.concatenate([-res.force, lj * arm], 1))]

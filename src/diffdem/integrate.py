@@ -107,7 +107,7 @@ class Layout:
     #: static: the name of a ``shard_map`` axis over whose devices the pair list is split
     #: (None: one device evaluates every pair); see :func:`compute_forces`
     pair_axis: str | None = field(default=None, metadata=dict(static=True))
-    #: static: the pair law's inputs and result through compilation.fusion_barrier (see
+    #: static: the pair law's geometry and result computed by compilation.computed_apart (see
     #: diffdem.forces.pair_forces; the engine turns it off in a vmapped batch)
     fusion_barriers: bool = field(default=True, metadata=dict(static=True))
 
