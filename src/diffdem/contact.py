@@ -152,7 +152,9 @@ def contact_force(delta, n, v_rel, twist_rate, ft_old, props: PairProps, dt, ten
     is left converges at ~dt^1.5, limited by the t^(1/4) onset cusp).
 
     The geometry's and the result's tangents go through :func:`compilation.tangent_barrier`
-    (on CPU XLA otherwise recomputes them once per vector component that reads them)."""
+    (on CPU XLA otherwise recomputes them once per vector component that reads them);
+    ``barriers=False`` leaves them out, for a caller that computes the law inside a cond of its
+    own (the pair forces: :func:`diffdem.compilation.computed_apart`)."""
     v_damp = v_rel if v_damp is None else v_damp
     barrier = tangent_barrier if barriers else (lambda tree: tree)
     delta, n, v_rel, twist_rate, v_damp = barrier((delta, n, v_rel, twist_rate, v_damp))
