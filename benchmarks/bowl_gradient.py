@@ -206,7 +206,7 @@ def pair_law_tangents(repeats: int, evals: int = 100) -> dict:
     spring = jnp.asarray(np.asarray(state.pair_spring)[touch])
     n = state.position.shape[0]
 
-    def law(st, sp):
+    def law(st, sp, i, j):
         b = integrate.bodies_of(st, params, layout, model)
         pf = forces._listed_forces(b, tab, i, j, sp, model)
         rows = jnp.zeros((n, 6)).at[jnp.concatenate([k for k, _ in pf.rows])].add(
@@ -214,17 +214,18 @@ def pair_law_tangents(repeats: int, evals: int = 100) -> dict:
         return rows, pf.spring
 
     def looped(field):
-        def run(st):
+        def run(st, spring, i, j):  # the list an argument, as in the engine: XLA cannot fold
+            # the conds on its first index that keep the law's parts apart
             def body(_, acc):  # the state moves by a negligible amount: nothing is hoisted
                 st1 = replace(st, position=st.position + 1e-300 * acc[:, :3])
                 if field is None:
-                    return acc + law(st1, spring)[0]
+                    return acc + law(st1, spring, i, j)[0]
                 x0 = spring if field == "pair_spring" else getattr(st1, field)
 
                 def f(x):
                     if field == "pair_spring":
-                        return law(st1, x)
-                    return law(replace(st1, **{field: x}), spring)
+                        return law(st1, x, i, j)
+                    return law(replace(st1, **{field: x}), spring, i, j)
 
                 out, tan = jax.jvp(f, (x0,), (jnp.ones_like(x0),))
                 return acc + out[0] + 1e-300 * tan[0]
@@ -235,14 +236,14 @@ def pair_law_tangents(repeats: int, evals: int = 100) -> dict:
     progs = {f: looped(f) for f in fields}
     with compilation.tangent_barriers(False):  # traced now, barriers off
         progs["position, " + NO_BARRIER] = looped("position")
-        jax.block_until_ready(progs["position, " + NO_BARRIER](state))
+        jax.block_until_ready(progs["position, " + NO_BARRIER](state, spring, i, j))
     for prog in progs.values():
-        jax.block_until_ready(prog(state))
+        jax.block_until_ready(prog(state, spring, i, j))
     times = {f: [] for f in progs}
     for _ in range(repeats):
         for f, prog in progs.items():
             t0 = time.perf_counter()
-            jax.block_until_ready(prog(state))
+            jax.block_until_ready(prog(state, spring, i, j))
             times[f].append((time.perf_counter() - t0) / evals * 1e6)
     med = {("forward" if f is None else f): statistics.median(t) for f, t in times.items()}
     return {"touching_pairs": int(touch.sum()), "us_per_evaluation": med,
