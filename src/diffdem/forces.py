@@ -1,4 +1,4 @@
-"""Contact forces of one step: sphere-sphere pairs and sphere-wall contacts, apart.
+"""Contact forces of one step: sphere-sphere pairs and sphere-wall contacts.
 
 :func:`pair_forces` evaluates the candidate pairs, :func:`wall_forces` one wall, through the
 contact path its kind owns (``wall.contact`` against every sphere, or
@@ -6,7 +6,12 @@ contact path its kind owns (``wall.contact`` against every sphere, or
 :class:`Bodies` and the material pairs as :class:`Tables`, and neither adds anything up: each
 returns per-contact force and torque rows, and the caller (``integrate.compute_forces``) adds
 every listed row in one scatter, which was 1.4x faster than one scatter per array and end
-(measured, 7930 pairs).
+(measured, 7930 pairs). :func:`pair_forces` can take walls' lists too (``walls``): their
+geometry (:func:`wall_geometry`) is appended to the pairs' and one contact law runs on all.
+On XLA:CPU every array operation of the law is a loop of its own, so a wall run apart repeats
+the law's few hundred small loops over a few hundred entries; appended, the dragged bowl's
+step ran 0.96x, its forward-mode derivative 0.91x and reverse mode 0.94-0.96x the time with
+the three walls apart (2026-12-22, one core, alternating in one process).
 
 A Verlet list holds every pair within the skin, touching or not (on the dragged bowl 1261 of
 4840 listed pairs touched). With a ``capacity`` :func:`pair_forces` first finds the touching
@@ -60,6 +65,7 @@ class PairForces(NamedTuple):
     spring: jnp.ndarray  # (P, 3) the pairs' new tangential springs
     normal: jnp.ndarray  # (P,) normal force of each pair (compression > 0)
     touching: jnp.ndarray | None = None  # number of pairs in contact (with a capacity)
+    walls: tuple = ()  # WallForces of the walls whose contacts ran with the pairs' law
 
 
 class WallForces(NamedTuple):
@@ -81,23 +87,26 @@ def overlap(b: Bodies, pair_i, pair_j):
 
 
 def pair_forces(b: Bodies, tab: Tables, pair_i, pair_j, spring, model,
-                capacity: int = 0, barriers: bool = True) -> PairForces:
+                capacity: int = 0, barriers: bool = True, walls: tuple = ()) -> PairForces:
     """Sphere-sphere contacts of the candidate pairs (i < j; padding entries have i == j).
     ``capacity`` > 0 (static): the contact law runs on the touching pairs only, at most
     ``capacity`` of them (``touching`` says how many there were). ``barriers`` (static): the
     law's geometry and result computed apart (:func:`_listed_forces`; False in a vmapped
     batch, where a cond is a select: the earlier barrier, an identity cond, ran 5-9 % slower
-    there on four dragged bowls)."""
+    there on four dragged bowls). ``walls``: (wall, material, list, springs, t) of listed
+    walls whose contacts run through the same law (their :class:`WallForces` in ``walls``
+    of the result, as :func:`wall_forces` gives them)."""
     i, j = pair_i, pair_j
     if i.shape[0] == 0:
-        return PairForces([], spring, jnp.zeros(i.shape), jnp.zeros((), jnp.int32))
+        return PairForces([], spring, jnp.zeros(i.shape), jnp.zeros((), jnp.int32),
+                          tuple(_all_wall_forces(b, tab, *w, model) for w in walls))
     if 0 < capacity < i.shape[0]:
-        return _touching_forces(b, tab, i, j, spring, model, capacity, barriers)
-    return _listed_forces(b, tab, i, j, spring, model, barriers)
+        return _touching_forces(b, tab, i, j, spring, model, capacity, barriers, walls)
+    return _listed_forces(b, tab, i, j, spring, model, barriers, walls)
 
 
 def _touching_forces(b: Bodies, tab: Tables, i, j, spring, model, capacity: int,
-                     barriers: bool = True) -> PairForces:
+                     barriers: bool = True, walls: tuple = ()) -> PairForces:
     """:func:`pair_forces` of the touching pairs, gathered into ``capacity`` slots and their
     springs and normal forces put back into the list's slots (zero for every other pair)."""
     p = i.shape[0]
@@ -108,10 +117,10 @@ def _touching_forces(b: Bodies, tab: Tables, i, j, spring, model, capacity: int,
     src = jnp.minimum(slot, p - 1)
     ci, cj = jnp.where(used, i[src], 0), jnp.where(used, j[src], 0)  # unused: padding i == j
     res = _listed_forces(b, tab, ci, cj, jnp.where(used[:, None], spring[src], 0.0), model,
-                         barriers)
+                         barriers, walls)
     back = jnp.zeros((p, 4), spring.dtype).at[slot].set(
         jnp.concatenate([res.spring, res.normal[:, None]], 1), mode="drop")
-    return PairForces(res.rows, back[:, :3], back[:, 3], count)
+    return PairForces(res.rows, back[:, :3], back[:, 3], count, res.walls)
 
 
 def _pair_geometry(b: Bodies, tab: Tables, i, j):
@@ -132,8 +141,27 @@ def _pair_geometry(b: Bodies, tab: Tables, i, j):
     return delta, n, li, lj, v_rel, v_damp, twist, props
 
 
-def _listed_forces(b: Bodies, tab: Tables, i, j, spring, model, barriers: bool = True
-                   ) -> PairForces:
+def _law_inputs(b: Bodies, tab: Tables, i, j, spring, walls):
+    """The pairs' geometry and springs with those of the ``walls`` (each (wall, material,
+    list, springs, t)) after them, one array per quantity, and what the rows need apart."""
+    delta, n, li, lj, v_rel, v_damp, twist, props = _pair_geometry(b, tab, i, j)
+    if not walls:
+        return (delta, n, v_rel, v_damp, twist, props, spring), (li, lj), ()
+    wg = tuple(wall_geometry(b, tab, *w) for w in walls)
+
+    def cat(first, field):
+        return jnp.concatenate([first] + [getattr(g, field) for g in wg])
+
+    merged = (cat(delta, "delta"), cat(n, "normal"), cat(v_rel, "v_rel"),
+              cat(v_damp, "v_damp"), cat(twist, "twist"),
+              PairProps(*(jnp.concatenate([a] + [g.props[k] for g in wg])
+                          for k, a in enumerate(props))), cat(spring, "spring"))
+    return merged, (li, lj), tuple(g._replace(delta=None, v_rel=None, v_damp=None, twist=None,
+                                              props=None, spring=None) for g in wg)
+
+
+def _listed_forces(b: Bodies, tab: Tables, i, j, spring, model, barriers: bool = True,
+                   walls: tuple = ()) -> PairForces:
     """The contact law on every listed pair. With ``barriers`` the geometry and the law's
     result are each computed inside a ``lax.cond`` (:func:`diffdem.compilation.computed_apart`):
     fused, each chain was recomputed by every consumer that reads it (a cross product reads
@@ -141,22 +169,30 @@ def _listed_forces(b: Bodies, tab: Tables, i, j, spring, model, barriers: bool =
     computed before it. Their tangents and cotangents pass through the same conds, so the law
     then needs no tangent barriers of its own."""
 
-    def law(geometry, spring):
-        delta, n, _, _, v_rel, v_damp, twist, props = geometry
+    def law(merged):
+        delta, n, v_rel, v_damp, twist, props, spring = merged
         return contact_force(delta, n, v_rel, twist, spring, props, model.dt, model.tension,
                              v_damp, barriers=not barriers)
 
     if barriers:
-        geometry = computed_apart(_pair_geometry, (b, tab, i, j), i[0])
-        res = computed_apart(law, (geometry, spring), i[0])
+        merged, (li, lj), wg = computed_apart(_law_inputs, (b, tab, i, j, spring, walls), i[0])
+        res_all = computed_apart(law, (merged,), i[0])
     else:
-        geometry = _pair_geometry(b, tab, i, j)
-        res = law(geometry, spring)
-    delta, n, li, lj = geometry[:4]
+        merged, (li, lj), wg = _law_inputs(b, tab, i, j, spring, walls)
+        res_all = law(merged)
+    p = i.shape[0]
+    res = type(res_all)(*(a[:p] for a in res_all))
+    delta, n = merged[0][:p], merged[1][:p]
     arm = jnp.cross(res.tangential, n)  # torques (-l_i n) x F_t on i, (l_j n) x (-F_t) on j
     rows = [(i, jnp.concatenate([res.force, li * arm], 1)),
             (j, jnp.concatenate([-res.force, lj * arm], 1))]
-    return PairForces(rows, res.spring, res.normal, jnp.sum(delta > 0, dtype=jnp.int32))
+    out, start = [], p
+    for g in wg:
+        f = g.normal.shape[0]
+        out.append(wall_result(g, type(res_all)(*(a[start:start + f] for a in res_all))))
+        start += f
+    return PairForces(rows, res.spring, res.normal, jnp.sum(delta > 0, dtype=jnp.int32),
+                      tuple(out))
 
 
 def wall_forces(b: Bodies, tab: Tables, wall, material, pairs, spring, t, model,
@@ -211,6 +247,29 @@ def _near_wall_forces(b: Bodies, tab: Tables, wall, material, pairs, spring, t, 
 def _all_wall_forces(b: Bodies, tab: Tables, wall, material, pairs, spring, t, model
                      ) -> WallForces:
     """:func:`wall_forces` on every listed entry (or every sphere)."""
+    g = wall_geometry(b, tab, wall, material, pairs, spring, t)
+    res = contact_force(g.delta, g.normal, g.v_rel, g.twist, g.spring, g.props, model.dt,
+                        model.tension, g.v_damp)
+    return wall_result(g, res)
+
+
+class WallGeometry(NamedTuple):
+    """What the contact law needs of one wall's contacts, and what their rows need."""
+
+    particle: jnp.ndarray | None  # (F,) the spheres, None: every sphere in order
+    delta: jnp.ndarray
+    normal: jnp.ndarray
+    lever: jnp.ndarray  # (F, 1) sphere centre to contact point, along -normal
+    v_rel: jnp.ndarray
+    v_damp: jnp.ndarray
+    twist: jnp.ndarray
+    props: PairProps
+    spring: jnp.ndarray  # (F, 3) the springs the contacts start from
+    position: jnp.ndarray  # (F, 3) the spheres' centres
+
+
+def wall_geometry(b: Bodies, tab: Tables, wall, material, pairs, spring, t) -> WallGeometry:
+    """One wall's contact geometry (see :func:`wall_forces` for the arguments)."""
     if pairs is None:
         particle, s = None, b
         wc = wall.contact(b.position, b.radius, t)
@@ -227,9 +286,13 @@ def _all_wall_forces(b: Bodies, tab: Tables, wall, material, pairs, spring, t, m
     props = PairProps(tab.modulus[mt, material], harmonic(s.radius, wc.wall_radius), s.mass,
                       tab.tangential[mt, material], tab.alpha[mt, material],
                       tab.friction[mt, material])
-    res = contact_force(wc.delta, n, v_rel, twist, spring, props, model.dt, model.tension,
-                        v_damp)
-    torque = jnp.cross(-lever * n, res.tangential)
-    contact_point = s.position - lever * n
-    return WallForces(particle, res.force, torque, res.spring, -jnp.sum(res.force, axis=0),
+    return WallGeometry(particle, wc.delta, n, lever, v_rel, v_damp, twist, props, spring,
+                        s.position)
+
+
+def wall_result(g: WallGeometry, res) -> WallForces:
+    """The rows and the wall's force and torque from the law's result on ``g``."""
+    torque = jnp.cross(-g.lever * g.normal, res.tangential)
+    contact_point = g.position - g.lever * g.normal
+    return WallForces(g.particle, res.force, torque, res.spring, -jnp.sum(res.force, axis=0),
                       -jnp.sum(jnp.cross(contact_point, res.force), axis=0))

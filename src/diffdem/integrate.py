@@ -234,32 +234,42 @@ def bodies_of(state: State, params: Params, layout: Layout, model: Model) -> Bod
 def compute_forces(state: State, params: Params, layout: Layout, model: Model) -> Forces:
     """The contact forces and torques on every particle, and on every wall, at ``state``: the
     pairs of ``layout`` and each wall (its contact list where ``layout.wall_pairs`` has one,
-    else every sphere) evaluated apart (:mod:`diffdem.forces`), their rows added up here.
+    else every sphere; :mod:`diffdem.forces`), their rows added up here. An analytic wall's
+    listed contacts go through the pairs' contact law, in the same arrays.
     With ``layout.pair_axis`` (inside a split rollout) the pairs are this device's share and
     the pair springs and normal forces returned are the share's (:func:`_split_pair_forces`)."""
     x = state.position
     bodies = bodies_of(state, params, layout, model)
     tables = material_tables(params, model)
     force, torque = jnp.zeros_like(x), jnp.zeros_like(x)
-    if layout.pair_axis is None:
-        pairs = pair_forces(bodies, tables, layout.pair_i, layout.pair_j, state.pair_spring,
-                            model, layout.contact_capacity, layout.fusion_barriers)
-        # (particle, (F, 6) force and torque rows) of every listed contact, added by one scatter
-        rows = list(pairs.rows)
-    else:
-        pairs, both = _split_pair_forces(bodies, tables, layout, state.pair_spring, model)
-        force, torque, rows = both[:, :3], both[:, 3:], []
     n_walls = len(params.walls)
     wall_pairs = layout.wall_pairs or (None,) * n_walls
     unlisted = state.wall_spring or (None,) * n_walls
     listed = state.listed_spring or (None,) * n_walls
     capacity = layout.wall_contact_capacity or (0,) * n_walls
+    # the analytic walls' listed contacts run through the pairs' contact law, in its arrays
+    # (not where the pairs are split over devices: every device runs every wall)
+    merged = [k for k, w in enumerate(params.walls) if layout.pair_axis is None
+              and wall_pairs[k] is not None and w.mesh is None and layout.pair_i.shape[0]]
+    if layout.pair_axis is None:
+        pairs = pair_forces(bodies, tables, layout.pair_i, layout.pair_j, state.pair_spring,
+                            model, layout.contact_capacity, layout.fusion_barriers,
+                            tuple((params.walls[k], layout.wall_material[k], wall_pairs[k],
+                                   listed[k], state.time) for k in merged))
+        # (particle, (F, 6) force and torque rows) of every listed contact, added by one scatter
+        rows = list(pairs.rows)
+    else:
+        pairs, both = _split_pair_forces(bodies, tables, layout, state.pair_spring, model)
+        force, torque, rows = both[:, :3], both[:, 3:], []
     on_wall, on_wall_torque, wall_spring, listed_spring = [], [], [], []
     for k, wall in enumerate(params.walls):
         is_listed = wall_pairs[k] is not None
-        wf = wall_forces(bodies, tables, wall, layout.wall_material[k], wall_pairs[k],
-                         listed[k] if is_listed else unlisted[k], state.time, model,
-                         capacity[k])
+        if k in merged:
+            wf = pairs.walls[merged.index(k)]
+        else:
+            wf = wall_forces(bodies, tables, wall, layout.wall_material[k], wall_pairs[k],
+                             listed[k] if is_listed else unlisted[k], state.time, model,
+                             capacity[k])
         if is_listed:
             rows.append((wf.particle, jnp.concatenate([wf.force, wf.torque], 1)))
         else:
