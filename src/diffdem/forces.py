@@ -156,6 +156,7 @@ def _law_inputs(b: Bodies, tab: Tables, i, j, spring, walls):
               cat(v_damp, "v_damp"), cat(twist, "twist"),
               PairProps(*(jnp.concatenate([a] + [g.props[k] for g in wg])
                           for k, a in enumerate(props))), cat(spring, "spring"))
+    # the fields the law takes are left out of the rest (results of the cond, computed apart)
     return merged, (li, lj), tuple(g._replace(delta=None, v_rel=None, v_damp=None, twist=None,
                                               props=None, spring=None) for g in wg)
 
@@ -167,7 +168,8 @@ def _listed_forces(b: Bodies, tab: Tables, i, j, spring, model, barriers: bool =
     fused, each chain was recomputed by every consumer that reads it (a cross product reads
     each component twice), and the cond's results are its outputs, not copies of values
     computed before it. Their tangents and cotangents pass through the same conds, so the law
-    then needs no tangent barriers of its own."""
+    then needs no tangent barriers of its own. The ``walls``' contacts run in the same law,
+    after the pairs in its arrays (:func:`_law_inputs`)."""
 
     def law(merged):
         delta, n, v_rel, v_damp, twist, props, spring = merged

@@ -250,7 +250,7 @@ def compute_forces(state: State, params: Params, layout: Layout, model: Model) -
     # the analytic walls' listed contacts run through the pairs' contact law, in its arrays
     # (not where the pairs are split over devices: every device runs every wall)
     merged = [k for k, w in enumerate(params.walls) if layout.pair_axis is None
-              and wall_pairs[k] is not None and w.mesh is None and layout.pair_i.shape[0]]
+              and wall_pairs[k] is not None and w.mesh is None]
     if layout.pair_axis is None:
         pairs = pair_forces(bodies, tables, layout.pair_i, layout.pair_j, state.pair_spring,
                             model, layout.contact_capacity, layout.fusion_barriers,
