@@ -235,7 +235,18 @@ def _materialize(tree, keep):
     consumer. The other branch gives zeros (XLA removes a cond whose branches are both the
     identity). Under vmap (a batch of primals) the predicate is batched and the cond becomes
     a select, which XLA fuses like any other operation: nothing is gained there."""
-    return jax.lax.cond(keep, lambda t: t, lambda t: jax.tree.map(jax.numpy.zeros_like, t), tree)
+    return _in_cond(lambda t: t, (tree,), keep)
+
+
+def _in_cond(fn, args, keep):
+    """``fn(*args)`` as the branch of a ``lax.cond`` on ``keep`` whose other branch gives zeros
+    like its results (varying as they do inside a shard_map; XLA drops the unused ``fn``
+    from that branch)."""
+
+    def zeros(*a):
+        return jax.tree.map(jax.numpy.zeros_like, fn(*a))
+
+    return jax.lax.cond(keep, fn, zeros, *args)
 
 
 def computed_apart(fn, args, index):
@@ -251,12 +262,7 @@ def computed_apart(fn, args, index):
     ``DIFFDEM_XLA_DEFAULTS=1``."""
     if not _tangent_barrier_wanted():
         return fn(*args)
-
-    def zeros(*a):  # zeros like fn's results (varying as they do inside a shard_map); XLA
-        # drops the unused fn from this branch
-        return jax.tree.map(jax.numpy.zeros_like, fn(*a))
-
-    return jax.lax.cond(index >= 0, fn, zeros, *args)
+    return _in_cond(fn, args, index >= 0)
 
 
 @jax.custom_jvp
