@@ -95,9 +95,10 @@ def pair_variants():
         sq = jnp.sum(v * v, 0)
         return jnp.where(sq > 0, jnp.sqrt(jnp.where(sq > 0, sq, 1.0)), 0.0)
 
-    def components_law(b, tab, i, j, spring, model):
+    def components_law(b, tab, i, j, spring, model, barriers=True, walls=()):
         """forces._listed_forces with every vector as (3, P) component rows (structure of
-        arrays) instead of (P, 3): each operation a plain loop over the pairs."""
+        arrays) instead of (P, 3): each operation a plain loop over the pairs (no walls:
+        :func:`walls_apart` runs them)."""
         x, v, w, vd, wd = (a.T for a in (b.position, b.velocity, b.spin, b.damp_velocity,
                                          b.damp_spin))
         r = b.radius
@@ -154,10 +155,21 @@ def pair_variants():
     def none(b, tab, i, j, spring, model, capacity=0):  # every listed pair
         return forces.PairForces([], spring, jnp.zeros(i.shape))
 
-    return {"optimization barriers between the pair geometry, the law and the rows":
-            with_barriers, "one gather of a packed (N, 17) table per pair end": packed,
-            "vectors as (3, P) component rows, the touching pairs as shipped": components,
-            "no pair forces (what the rest of the step costs)": none}
+    def walls_apart(fn):
+        """``fn`` as ``integrate.compute_forces`` calls ``forces.pair_forces`` (its
+        ``barriers`` and ``walls`` too): the walls it is handed run apart, each through its
+        own law, as the engine ran them before they joined the pairs' arrays."""
+        def pair_forces(b, tab, i, j, spring, model, capacity=0, barriers=True, walls=()):
+            res = fn(b, tab, i, j, spring, model, capacity)
+            return res._replace(walls=tuple(forces._all_wall_forces(b, tab, *w, model)
+                                            for w in walls))
+        return pair_forces
+
+    return {name: walls_apart(fn) for name, fn in {
+        "optimization barriers between the pair geometry, the law and the rows": with_barriers,
+        "one gather of a packed (N, 17) table per pair end": packed,
+        "vectors as (3, P) component rows, the touching pairs as shipped": components,
+        "no pair forces (what the rest of the step costs)": none}.items()}
 
 
 def room_variants(sim, params):
@@ -313,7 +325,9 @@ def main(argv=None):
                      f"{', '.join(map(str, row['wall_capacity']))} | {row['us_per_step']:.0f} | "
                      f"{row['particle_steps_per_s']:.3g} | {row['speed_vs_first']:.2f} |")
     lines += ["", f"Other ways to evaluate the pair forces, at capacity {refit:g}x (the shipped "
-              "one is the row above at that capacity):", "",
+              "one is the row above at that capacity; each variant runs the analytic walls apart, "
+              "each through its own law, as the engine did before their contacts joined the "
+              "pairs' arrays, so a variant's ratio holds the merge's gain too):", "",
               "| variant | us/step | speed vs shipped |", "|---|---|---|"]
     for o in others:
         lines.append(f"| {o['variant']} | {o['us_per_step']:.0f} | "
