@@ -101,7 +101,7 @@ def test_a_run_resumed_after_a_refit_grows_its_lists_as_the_uninterrupted_run():
     from diffdem.commands.bowl import REFIT_FACTOR, REFIT_MIN_STEPS, refit_plan
     from diffdem.engine import GROW_FACTOR
 
-    n = 3 * REFIT_MIN_STEPS  # records of one step each: refits at 1e5 and 2e5 are both due
+    n = 3 * REFIT_MIN_STEPS  # records of one step each: refits at both points are due
     points = (REFIT_MIN_STEPS, 2 * REFIT_MIN_STEPS)
     assert refit_plan(points, 0, n, 1) == ((REFIT_MIN_STEPS, 2 * REFIT_MIN_STEPS), GROW_FACTOR)
     assert refit_plan(points, REFIT_MIN_STEPS + 7, n, 1) == ((REFIT_MIN_STEPS - 7,),

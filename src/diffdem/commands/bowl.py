@@ -28,13 +28,16 @@ CHUNK_SECONDS = 0.005
 #: what a resume file holds (a file of another layout is ignored, as one of another scene);
 #: format 4 is format 5 without the wall clock, and is continued with the time before unknown
 RESUME_FORMAT = 5
-#: the lists are cut to size (engine.refit) when the bed has settled, and again once the rod
-#: has moved for STIR_SECONDS (a stirred bed has far fewer touching pairs than a bed at rest,
-#: and the contact law runs on slots sized for them), each only when at least this many steps
-#: follow before the next refit or the end: the step then runs faster, but a refit compiles
-#: the step again (~10-15 s on a CPU, as long as ~50 000 steps of the paper's bowl take),
-#: which a short stretch never earns (the paper's bowl refits once, after STIR_SECONDS)
-REFIT_MIN_STEPS = 100_000
+#: the lists are cut to size (engine.refit) when the bed has settled, once the rod has moved
+#: for STIR_SECONDS and where the averaging window starts (a stirred bed has far fewer
+#: touching pairs than a bed at rest, and the contact law runs on slots sized for them; the
+#: stirred bed goes on loosening after the rod's start: on the packaged scene its touching
+#: pairs fell from ~1860 per chunk at the first refit to ~1100-1430 from the window on,
+#: measured per chunk, 2026-12-22), each only when at least this many steps follow before
+#: the next refit or the end: the step then runs faster, but a refit compiles the step again
+#: (~9 s on a CPU core, as long as ~25 000 steps of the paper's bowl take), which a short
+#: stretch never earns (the paper's bowl refits after STIR_SECONDS and at the window)
+REFIT_MIN_STEPS = 40_000
 #: simulated seconds of rod motion before the stirred bed's refit. The rod's start loosens the
 #: bed at once: on the packaged scene the touching pairs fell to about half within the first
 #: chunk after it (measured per chunk, 2026-12-21), and stayed there; the refit used to wait
@@ -247,10 +250,13 @@ def run_scene(cfg, *, progress=None, resume_file: Path | None = None, stop_after
                             steps_total=n_records * record_every))
 
     # the lists cut to size when the bed has settled (the settling grew them with room to
-    # spare) and once the rod has stirred it (the stirred bed touches less than the bed at rest)
+    # spare), once the rod has stirred it (the stirred bed touches less than the bed at rest)
+    # and where the window starts (by then it has loosened further)
     settled = math.ceil(timing["settle_time"] / (dt * record_every))
     stirred = math.ceil((timing["settle_time"] + STIR_SECONDS) / (dt * record_every))
-    refit, grow = refit_plan((settled, stirred), done, n_records, record_every)
+    window = math.ceil((timing["settle_time"] + timing["window_start"] * 2 * math.pi / omega)
+                       / (dt * record_every))
+    refit, grow = refit_plan((settled, stirred, window), done, n_records, record_every)
     if done < n_records:
         run, _ = engine.simulate(run, run_params, n_records - done, record_every,
                                  chunk_records=chunk, on_chunk=on_chunk, particles=particles,
