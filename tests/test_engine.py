@@ -277,6 +277,36 @@ def test_listed_analytic_walls_give_the_forces_of_walls_that_see_every_sphere():
                                atol=1e-9 * np.abs(r0.wall_force_mean).max())
 
 
+def test_listed_walls_appended_to_the_pair_law_or_run_apart_give_the_same_forces(monkeypatch):
+    """Where the pairs' law runs on more than forces.MERGE_MAX_SLOTS slots the listed analytic
+    walls run their own law: the same forces, torques, springs and wall forces as appended."""
+    from diffdem import forces, integrate
+
+    rod = Moving(SolidCylinder.make(0.003, 0.0, 0.02, center=(0.0121, 0.0, 0.0)),
+                 Translation.make((-2.0, 0.0, 0.0)))
+    x, v, params = _scene(10, seed=2, walls=(Plane.make(), Cylinder.make(0.02, inside=True),
+                                             rod))
+    model = Model(dt=2e-6)
+    sim = engine.setup(x, params, np.zeros(len(x), int), [1, 1, 1], model, velocity=v,
+                       skin=2e-5, list_walls=True)
+    end, _ = engine.simulate(sim, params, 4, 50, chunk_records=4)
+    layout = nb.layout_with(end.layout, end.nbrs)
+    assert forces.law_slots(layout.pair_i.shape[0], 0) <= forces.MERGE_MAX_SLOTS
+
+    def evaluate():  # a new jitted function each time: its trace reads the bound afresh
+        return jax.jit(lambda s: integrate.compute_forces(s, params, layout, model))(end.state)
+
+    appended = evaluate()
+    monkeypatch.setattr(forces, "MERGE_MAX_SLOTS", 0)
+    apart = evaluate()
+    assert np.abs(np.asarray(appended.wall_force)).max() > 0
+    assert any(np.abs(np.asarray(s)).max() > 0 for s in appended.listed_spring)
+    for a, b in zip(jax.tree_util.tree_leaves(appended), jax.tree_util.tree_leaves(apart),
+                    strict=True):
+        scale = max(np.abs(np.asarray(b)).max(), 1e-300)
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=0, atol=1e-12 * scale)
+
+
 def _bounce(e_cs=0.68):
     """Sphere A (index 0) falls onto the floor at 0.3 m/s (no gravity); B and C rest above it,
     apart, just out of list range of A and of each other. The higher A rebounds (the larger

@@ -11,7 +11,8 @@ geometry (:func:`wall_geometry`) is appended to the pairs' and one contact law r
 On XLA:CPU every array operation of the law is a loop of its own, so a wall run apart repeats
 the law's few hundred small loops over a few hundred entries; appended, the dragged bowl's
 step ran 0.96x, its forward-mode derivative 0.91x and reverse mode 0.94-0.96x the time with
-the three walls apart (2026-12-22, one core, alternating in one process).
+the three walls apart (2026-12-22, one core, alternating in one process). On long lists
+the copies into the appended arrays cost more than that (:data:`MERGE_MAX_SLOTS`).
 
 A Verlet list holds every pair within the skin, touching or not (on the dragged bowl 1261 of
 4840 listed pairs touched). With a ``capacity`` :func:`pair_forces` first finds the touching
@@ -84,6 +85,25 @@ def overlap(b: Bodies, pair_i, pair_j):
     d = b.position[i] - b.position[j]
     dist = safe_norm(d)
     return d, dist, jnp.where(i != j, b.radius[i] + b.radius[j] - dist, -1.0)
+
+
+#: the analytic walls' listed contacts go through the pairs' law (:func:`pair_forces`
+#: ``walls``) only where that law runs on at most this many slots (:func:`law_slots`).
+#: Appending them saves the small loops of a law run apart per wall, a cost per step that
+#: does not grow with the lists, but copies every per-contact array of the law into the
+#: appended ones and the results out again, a cost per slot: on the dragged bowl (1674
+#: touching-pair slots, ~600 wall entries) appended was faster (0.96x the step, one core); on
+#: settling columns of 10 000 and 100 000 spheres (21 180 and 217 683 slots, the law on every
+#: listed pair, five walls) slower, 1.14x and 1.18x the step on one core and 2.2x at 100 000
+#: with XLA's threads on two cores (alternating processes, 2026-12-22). Between the two the
+#: crossing was not measured; this bound sits between them.
+MERGE_MAX_SLOTS = 8192
+
+
+def law_slots(n_pairs: int, capacity: int) -> int:
+    """The slots the pairs' law runs on: the touching-pair slots where there are fewer of
+    them than listed pairs (``capacity``), else every listed pair."""
+    return capacity if 0 < capacity < n_pairs else n_pairs
 
 
 def pair_forces(b: Bodies, tab: Tables, pair_i, pair_j, spring, model,
