@@ -70,7 +70,18 @@ def _block(tree):
                            else a, tree)
 
 
-def bench(n: int, steps: int, grad_steps: int, budget: float, log) -> dict:
+def _median_time(fn, repeats: int) -> tuple[float, list]:
+    """The median of ``repeats`` timings of ``fn()`` (blocked on its result), and all of them:
+    one timing of a short run moves by tens of per cent on a shared machine."""
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        _block(fn())
+        times.append(time.perf_counter() - t0)
+    return float(np.median(times)), times
+
+
+def bench(n: int, steps: int, grad_steps: int, budget: float, log, repeats: int = 3) -> dict:
     out = {"N": n}
     t0 = time.perf_counter()
     x, v, params, domain = column(n)
@@ -101,10 +112,10 @@ def bench(n: int, steps: int, grad_steps: int, budget: float, log) -> dict:
         out["note"] = f"forward shortened to {k} steps (budget)"
     if k != probe:
         run(k, s, nbrs)  # compile for k
-    t0 = time.perf_counter()
+    dt_fwd, times = _median_time(lambda: run(k, s, nbrs), repeats)  # the same chunk each time
     s2, n2, _ = run(k, s, nbrs)
-    dt_fwd = time.perf_counter() - t0
-    out.update(forward_steps=k, forward_s=dt_fwd, forward_particle_steps_per_s=n * k / dt_fwd,
+    out.update(forward_steps=k, forward_s=dt_fwd, forward_times_s=times,
+               forward_particle_steps_per_s=n * k / dt_fwd,
                overflow=bool(n2.overflow), rebuilds=int(n2.builds) - int(nbrs.builds))
     log(f"N={n}: forward {n * k / dt_fwd:.3g} particle-steps/s ({k} steps, {dt_fwd:.2f} s, "
         f"compile {out['compile_s']:.1f} s, {out['rebuilds']} rebuilds)")
@@ -138,11 +149,9 @@ def bench(n: int, steps: int, grad_steps: int, budget: float, log) -> dict:
     t0 = time.perf_counter()
     _block(g(*a))
     out["grad_compile_s"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
+    dt_g, times = _median_time(lambda: g(*a), repeats)
     val, grads = g(*a)
-    _block(grads)
-    dt_g = time.perf_counter() - t0
-    out.update(gradient_steps=recs * seg, gradient_s=dt_g,
+    out.update(gradient_steps=recs * seg, gradient_s=dt_g, gradient_times_s=times,
                gradient_particle_steps_per_s=n * recs * seg / dt_g,
                gradient_finite=bool(all(np.isfinite(float(q)) for q in grads)))
     log(f"N={n}: forward+gradient {n * recs * seg / dt_g:.3g} particle-steps/s "
@@ -178,6 +187,8 @@ def main(argv=None):
     ap.add_argument("--sizes", type=int, nargs="+", default=[100, 1000, 10000, 100000])
     ap.add_argument("--steps", type=int, default=200)
     ap.add_argument("--grad-steps", type=int, default=100)
+    ap.add_argument("--repeats", type=int, default=3,
+                    help="timings of each run, the median reported (default 3)")
     ap.add_argument("--budget", type=float, default=None,
                     help="seconds allowed per timed run (default 60 on CPU, 300 otherwise)")
     ap.add_argument("--total", type=float, default=None,
@@ -207,7 +218,8 @@ def main(argv=None):
             "processor": platform.processor() or platform.machine(),
             "jax": jax.__version__, "precision": diffdem.PRECISION,
             "date_utc": time.strftime("%Y-%m-%d %H:%M:%S", time.gmtime()),
-            "budget_s": budget, "steps": args.steps, "grad_steps": args.grad_steps}
+            "budget_s": budget, "steps": args.steps, "grad_steps": args.grad_steps,
+            "repeats": args.repeats}
     log(f"device {info['device']}, {info['cpu_count']} cpus, jax {info['jax']}, "
         f"{info['precision']}")
     results, skipped = [], []
@@ -218,7 +230,7 @@ def main(argv=None):
             log(f"N={n}: skipped (total time limit {total:.0f} s reached)")
             continue
         try:
-            results.append(bench(n, args.steps, args.grad_steps, budget, log))
+            results.append(bench(n, args.steps, args.grad_steps, budget, log, args.repeats))
         except Exception as exc:  # report, don't hide: e.g. out of memory at large N
             log(f"N={n}: failed: {type(exc).__name__}: {str(exc).splitlines()[0][:200]}")
             results.append({"N": n, "error": f"{type(exc).__name__}: {exc}"[:500]})
@@ -230,7 +242,8 @@ def main(argv=None):
     md = [f"# Scaling: settling column ({info['device']})", "",
           f"- command: `{info['command']}`", f"- host: {info['host']}, {info['cpu_count']} cpus "
           f"({info['processor']}), jax {info['jax']}, {info['precision']}, {info['date_utc']} UTC",
-          f"- timed runs capped at {budget:.0f} s each; skipped sizes: {skipped or 'none'}", "",
+          f"- timed runs capped at {budget:.0f} s each, each timed {args.repeats} times (the "
+          f"median reported); skipped sizes: {skipped or 'none'}", "",
           "- the timed chunks are short (0.4 ms of settling) and rarely rebuild the lists; the"
           " cost of one build is timed alone (last column but one)", "",
           "| N | forward particle-steps/s | steps | fwd+grad particle-steps/s | steps | "
