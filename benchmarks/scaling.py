@@ -70,18 +70,11 @@ def _block(tree):
                            else a, tree)
 
 
-def _median_time(fn, repeats: int) -> tuple[float, list]:
-    """The median of ``repeats`` timings of ``fn()`` (blocked on its result), and all of them:
-    one timing of a short run moves by tens of per cent on a shared machine."""
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        _block(fn())
-        times.append(time.perf_counter() - t0)
-    return float(np.median(times)), times
-
-
 def bench(n: int, steps: int, grad_steps: int, budget: float, log, repeats: int = 3) -> dict:
+    # each timing the median of ``repeats``: one timing of a short run moves by tens of per
+    # cent on a shared machine
+    from speed_accuracy_drop import _median_time
+
     out = {"N": n}
     t0 = time.perf_counter()
     x, v, params, domain = column(n)
@@ -112,7 +105,8 @@ def bench(n: int, steps: int, grad_steps: int, budget: float, log, repeats: int 
         out["note"] = f"forward shortened to {k} steps (budget)"
     if k != probe:
         run(k, s, nbrs)  # compile for k
-    dt_fwd, times = _median_time(lambda: run(k, s, nbrs), repeats)  # the same chunk each time
+    # the same chunk, from the same start, each time
+    dt_fwd, times = _median_time(lambda: run(k, s, nbrs), repeats, warm=False)
     s2, n2, _ = run(k, s, nbrs)
     out.update(forward_steps=k, forward_s=dt_fwd, forward_times_s=times,
                forward_particle_steps_per_s=n * k / dt_fwd,
@@ -149,7 +143,7 @@ def bench(n: int, steps: int, grad_steps: int, budget: float, log, repeats: int 
     t0 = time.perf_counter()
     _block(g(*a))
     out["grad_compile_s"] = time.perf_counter() - t0
-    dt_g, times = _median_time(lambda: g(*a), repeats)
+    dt_g, times = _median_time(lambda: _block(g(*a)), repeats, warm=False)
     val, grads = g(*a)
     out.update(gradient_steps=recs * seg, gradient_s=dt_g, gradient_times_s=times,
                gradient_particle_steps_per_s=n * recs * seg / dt_g,

@@ -114,12 +114,16 @@ def pair_forces(b: Bodies, tab: Tables, pair_i, pair_j, spring, model,
     law's geometry and result computed apart (:func:`_listed_forces`; False in a vmapped
     batch, where a cond is a select: the earlier barrier, an identity cond, ran 5-9 % slower
     there on four dragged bowls). ``walls``: (wall, material, list, springs, t) of listed
-    walls whose contacts run through the same law (their :class:`WallForces` in ``walls``
-    of the result, as :func:`wall_forces` gives them)."""
+    walls whose contacts run through the same law, where it runs on at most
+    :data:`MERGE_MAX_SLOTS` slots, else each through its own (their :class:`WallForces` in
+    ``walls`` of the result, as :func:`wall_forces` gives them)."""
     i, j = pair_i, pair_j
+    if walls and (i.shape[0] == 0 or law_slots(i.shape[0], capacity) > MERGE_MAX_SLOTS):
+        # no law to append them to, or one on so many slots that the copies cost more
+        res = pair_forces(b, tab, i, j, spring, model, capacity, barriers)
+        return res._replace(walls=tuple(_all_wall_forces(b, tab, *w, model) for w in walls))
     if i.shape[0] == 0:
-        return PairForces([], spring, jnp.zeros(i.shape), jnp.zeros((), jnp.int32),
-                          tuple(_all_wall_forces(b, tab, *w, model) for w in walls))
+        return PairForces([], spring, jnp.zeros(i.shape), jnp.zeros((), jnp.int32))
     if 0 < capacity < i.shape[0]:
         return _touching_forces(b, tab, i, j, spring, model, capacity, barriers, walls)
     return _listed_forces(b, tab, i, j, spring, model, barriers, walls)

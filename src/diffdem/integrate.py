@@ -35,7 +35,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from diffdem import forces as _forces
 from diffdem.errors import InputError, plain
 from diffdem.forces import Bodies, Tables, pair_forces, wall_forces
 from diffdem.materials import effective_modulus, sphere_mass, tangential_modulus
@@ -249,13 +248,11 @@ def compute_forces(state: State, params: Params, layout: Layout, model: Model) -
     unlisted = state.wall_spring or (None,) * n_walls
     listed = state.listed_spring or (None,) * n_walls
     capacity = layout.wall_contact_capacity or (0,) * n_walls
-    # the analytic walls' listed contacts run through the pairs' contact law, in its arrays,
-    # where that law runs on few slots (forces.MERGE_MAX_SLOTS; not where the pairs are split
-    # over devices: every device runs every wall)
-    appended = layout.pair_axis is None and _forces.law_slots(
-        layout.pair_i.shape[0], layout.contact_capacity) <= _forces.MERGE_MAX_SLOTS
-    merged = [k for k, w in enumerate(params.walls)
-              if appended and wall_pairs[k] is not None and w.mesh is None]
+    # the analytic walls' listed contacts go to the pairs' contact law, which runs them in its
+    # arrays where it runs on few slots (forces.MERGE_MAX_SLOTS); not where the pairs are split
+    # over devices: every device runs every wall
+    merged = [k for k, w in enumerate(params.walls) if layout.pair_axis is None
+              and wall_pairs[k] is not None and w.mesh is None]
     if layout.pair_axis is None:
         pairs = pair_forces(bodies, tables, layout.pair_i, layout.pair_j, state.pair_spring,
                             model, layout.contact_capacity, layout.fusion_barriers,
