@@ -20,7 +20,7 @@ LAYERS = [
     ("diffdem.neighbors", "diffdem.integrate"),
     ("diffdem.engine", "diffdem.health", "diffdem.snapshot", "diffdem.verification",
      "diffdem.scenes", "diffdem.config"),
-    ("diffdem.calibrate", "diffdem.sensitivity"),
+    ("diffdem.calibrate", "diffdem.sensitivity", "diffdem.domains"),
     ("diffdem.commands", "diffdem.cli"),
 ]
 

@@ -113,7 +113,8 @@ def step(run: Run, params: Params, axis_name=None, pair_axis=None) -> tuple[Run,
     :func:`diffdem.neighbors.update`; ``pair_axis``: the pairs split over that shard_map axis,
     see :func:`diffdem.integrate.compute_forces`)."""
     lists = run.spec.lists
-    nbrs, state = nb.update(lists, run.nbrs, run.state, params, axis_name, pair_axis)
+    nbrs, state = nb.update(lists, run.nbrs, run.state, params, axis_name, pair_axis,
+                            run.layout.live)
     # vmapped as a batch (an axis name), the mesh walls run every entry (there lax.cond
     # would run both of its branches) and the pair law is not computed apart (selects there)
     layout = nb.layout_with(run.layout, nbrs, lists, mesh_contacts=axis_name is None,
@@ -126,7 +127,7 @@ def step(run: Run, params: Params, axis_name=None, pair_axis=None) -> tuple[Run,
 
 def rollout(run: Run, params: Params, n_records: int, record_every: int = 1,
             checkpoint: bool = True, particles: bool = True, axis_name=None, active=None,
-            pair_axis=None) -> tuple[Run, Recorded]:
+            pair_axis=None, exchange=None) -> tuple[Run, Recorded]:
     """``n_records * record_every`` steps in one scan under ``run.spec`` (pure; jit with
     ``n_records``, ``record_every``, ``checkpoint`` and ``particles`` static). Check
     :func:`overflowed` on the result before trusting it. With ``checkpoint`` each record
@@ -143,17 +144,21 @@ def rollout(run: Run, params: Params, n_records: int, record_every: int = 1,
     then serves a shorter chunk too (the bowl's last chunk compiled its own, ~15 s).
     ``pair_axis``: called inside a ``shard_map`` of that axis name (every device holding the
     whole Run but its share of the pair springs), the pair list is split over the axis's
-    devices (:func:`rollout_split`)."""
+    devices (:func:`rollout_split`). ``exchange`` (static, optional): ``(run, forces) -> (run,
+    forces)`` after every step, inside the step's checkpoint (a domain's halo exchange,
+    :mod:`diffdem.domains`)."""
 
     def segment(carry, _):
         def body(c, _):
             r, f = step(replace(run, state=c[0], nbrs=c[1]), params, axis_name, pair_axis)
+            if exchange is not None:
+                r, f = exchange(r, f)
             return (r.state, r.nbrs), (f.wall_force, f.wall_torque)
 
         step_fn = jax.checkpoint(body) if checkpoint else body
         (s, n), (wf, wt) = jax.lax.scan(step_fn, carry, None, length=record_every)
-        x, v, w = ((s.position, s.velocity, s.spin) if particles
-                   else (jnp.zeros((0, 3)),) * 3)
+        x, v, w = ((s.position, s.velocity, s.spin) if particles  # (empty: varying as s does)
+                   else (jnp.zeros((0, 3), s.position.dtype) + 0.0 * s.time,) * 3)
         rec = Recorded(s.time, x, v, w, wf[-1], jnp.mean(wf, 0), wt[-1], jnp.mean(wt, 0),
                        n.builds)
         return (s, n), rec
@@ -161,12 +166,16 @@ def rollout(run: Run, params: Params, n_records: int, record_every: int = 1,
     seg = jax.checkpoint(segment) if checkpoint else segment
     carry, xs = (run.state, run.nbrs), None
     if active is not None:
-        idle = jax.tree_util.tree_map(lambda a: jnp.zeros(a.shape, a.dtype),
-                                      jax.eval_shape(seg, carry, None)[1])
+        shapes = jax.eval_shape(seg, carry, None)[1]
         run_seg, xs = seg, jnp.arange(n_records)
 
+        def idle(c):  # zero records that vary as the carry does (inside a shard_map too)
+            z = 0.0 * c[0].time
+            return c, jax.tree_util.tree_map(lambda a: jnp.zeros(a.shape, a.dtype)
+                                             + z.astype(a.dtype), shapes)
+
         def seg(c, k):  # noqa: F811  (the segment, or nothing past ``active``)
-            return jax.lax.cond(k < active, lambda c: run_seg(c, None), lambda c: (c, idle), c)
+            return jax.lax.cond(k < active, lambda c: run_seg(c, None), idle, c)
 
     (state, nbrs), recs = jax.lax.scan(seg, carry, xs, length=n_records)
     return replace(run, state=state, nbrs=nbrs), recs

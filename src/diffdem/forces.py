@@ -46,10 +46,13 @@ class Bodies(NamedTuple):
     radius: jnp.ndarray
     mass: jnp.ndarray
     material: jnp.ndarray  # int material index
+    #: (N,) what each sphere's wall contacts count in the walls' force and torque (None: 1;
+    #: a domain's halo and padding rows count 0, see diffdem.domains)
+    weight: jnp.ndarray | None = None
 
     def take(self, index) -> Bodies:
         """The rows ``index`` (a contact list's particles)."""
-        return Bodies(*(a[index] for a in self))
+        return Bodies(*(None if a is None else a[index] for a in self))
 
 
 class Tables(NamedTuple):
@@ -292,6 +295,7 @@ class WallGeometry(NamedTuple):
     props: PairProps
     spring: jnp.ndarray  # (F, 3) the springs the contacts start from
     position: jnp.ndarray  # (F, 3) the spheres' centres
+    weight: jnp.ndarray | None = None  # (F,) their share in the wall's force (None: 1)
 
 
 def wall_geometry(b: Bodies, tab: Tables, wall, material, pairs, spring, t) -> WallGeometry:
@@ -313,12 +317,13 @@ def wall_geometry(b: Bodies, tab: Tables, wall, material, pairs, spring, t) -> W
                       tab.tangential[mt, material], tab.alpha[mt, material],
                       tab.friction[mt, material])
     return WallGeometry(particle, wc.delta, n, lever, v_rel, v_damp, twist, props, spring,
-                        s.position)
+                        s.position, s.weight)
 
 
 def wall_result(g: WallGeometry, res) -> WallForces:
     """The rows and the wall's force and torque from the law's result on ``g``."""
     torque = jnp.cross(-g.lever * g.normal, res.tangential)
     contact_point = g.position - g.lever * g.normal
-    return WallForces(g.particle, res.force, torque, res.spring, -jnp.sum(res.force, axis=0),
-                      -jnp.sum(jnp.cross(contact_point, res.force), axis=0))
+    counted = res.force if g.weight is None else res.force * g.weight[:, None]
+    return WallForces(g.particle, res.force, torque, res.spring, -jnp.sum(counted, axis=0),
+                      -jnp.sum(jnp.cross(contact_point, counted), axis=0))

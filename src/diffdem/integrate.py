@@ -110,6 +110,12 @@ class Layout:
     #: static: the pair law's geometry and result computed by compilation.computed_apart (see
     #: diffdem.forces.pair_forces; the engine turns it off in a vmapped batch)
     fusion_barriers: bool = field(default=True, metadata=dict(static=True))
+    #: (N,) bool or None: the rows the pair lists may hold (None: all); a domain's padding
+    #: rows are False (diffdem.domains)
+    live: jnp.ndarray | None = None
+    #: (N,) or None: each row's share in the walls' force and torque (None: 1); a domain's
+    #: halo and padding rows are 0, as their owners count them (diffdem.domains)
+    wall_weight: jnp.ndarray | None = None
 
 
 DAMPING_VELOCITIES = ("full-step", "half-step")
@@ -228,7 +234,7 @@ def bodies_of(state: State, params: Params, layout: Layout, model: Model) -> Bod
     """The particles as the contact laws see them at ``state``."""
     vd, wd = _damping_velocity(state, model)
     return Bodies(state.position, state.velocity, state.spin, vd, wd, params.radius,
-                  particle_mass(params, layout), layout.particle_material)
+                  particle_mass(params, layout), layout.particle_material, layout.wall_weight)
 
 
 def compute_forces(state: State, params: Params, layout: Layout, model: Model) -> Forces:

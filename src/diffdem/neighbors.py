@@ -184,11 +184,12 @@ def _build_wall_list(capacity: int, skin: float, wall, x, radius, t):
     return (particle, triangle), xb, count, count > capacity
 
 
-def build(spec: NeighborSpec, position, radius, walls=(), t=0.0) -> Neighbors:
-    """Fresh lists at ``position`` (jittable; ``spec`` static)."""
+def build(spec: NeighborSpec, position, radius, walls=(), t=0.0, live=None) -> Neighbors:
+    """Fresh lists at ``position`` (jittable; ``spec`` static). ``live`` ((N,) bool or None):
+    the rows the pair list may hold (the others are in no cell and no pair)."""
     x = jax.lax.stop_gradient(position)
     radius = jax.lax.stop_gradient(radius)
-    pair_i, pair_j, occ, n_pairs, overflow = _build_pairs(spec, x, radius)
+    pair_i, pair_j, occ, n_pairs, overflow = _build_pairs(spec, x, radius, live)
     wall_pairs, ref_body, max_f = [], [], []
     grids = spec.mesh_grids or (None,) * len(walls)
     caps = spec.facet_capacity or (0,) * len(walls)
@@ -220,12 +221,15 @@ def _touching(x, radius, pair_i, pair_j):
     return jnp.sum((pair_i != pair_j) & (jnp.sum(d * d, -1) < reach * reach), dtype=jnp.int32)
 
 
-def _build_pairs(spec, x, radius):
-    """Verlet pairs (i < j, |x_i - x_j| < r_i + r_j + skin) from the sorted cell list."""
+def _build_pairs(spec, x, radius, live=None):
+    """Verlet pairs (i < j, |x_i - x_j| < r_i + r_j + skin) from the sorted cell list; rows
+    not ``live`` sort after every cell (in none) and scan none."""
     grid, k_cap, p_cap = spec.grid, spec.cell_capacity, spec.pair_capacity
     n = x.shape[0]
     ijk = _cell_ijk(grid, x)
     cid = _flat_cell(grid, ijk)
+    if live is not None:
+        cid = jnp.where(live, cid, grid.n_cells)
     order = jnp.argsort(cid, stable=True).astype(jnp.int32)
     sorted_cid = cid[order]
     cells = jnp.arange(grid.n_cells, dtype=cid.dtype)
@@ -249,6 +253,8 @@ def _build_pairs(spec, x, radius):
         s, c = stencil(ijk, offset)
         j = order[jnp.clip(s[:, None] + slots, 0, n - 1)]
         ok = (slots < c[:, None]) & ((j > me[:, None]) | jnp.any(offset != 0))
+        if live is not None:
+            ok = ok & live[:, None]
         d = x[j] - x[:, None, :]
         cut = radius[:, None] + radius[j] + spec.skin
         return ok & (jnp.sum(d * d, -1) < cut * cut)
@@ -329,8 +335,10 @@ def max_displacement(nbrs: Neighbors, position, walls=(), t=0.0):
     return jnp.sqrt(d)
 
 
-def update(spec: NeighborSpec, nbrs: Neighbors, state, params, axis_name=None, pair_axis=None):
+def update(spec: NeighborSpec, nbrs: Neighbors, state, params, axis_name=None, pair_axis=None,
+           live=None):
     """Rebuild the lists if needed and carry the springs over: returns (nbrs, state).
+    ``live``: see :func:`build`.
 
     ``pair_axis``: the name of an enclosing ``shard_map`` axis whose devices each hold a
     contiguous share of the pair springs (``state.pair_spring``, 1/d of the list's slots) and
@@ -348,7 +356,7 @@ def update(spec: NeighborSpec, nbrs: Neighbors, state, params, axis_name=None, p
         need = jax.lax.psum(need.astype(jnp.int32), axis_name) > 0
 
     def rebuild(_):
-        new = build(spec, state.position, params.radius, walls, state.time)
+        new = build(spec, state.position, params.radius, walls, state.time, live)
         springs = state.pair_spring
         if pair_axis is not None:
             springs = jax.lax.all_gather(springs, pair_axis, tiled=True)
@@ -863,11 +871,12 @@ def cut(spec: NeighborSpec, nbrs: Neighbors, state):
     return _fit_lists(spec, nbrs, state, take)
 
 
-def rebuild_into(spec: NeighborSpec, nbrs: Neighbors, state, params):
+def rebuild_into(spec: NeighborSpec, nbrs: Neighbors, state, params, live=None):
     """Fresh lists with ``spec``'s capacities at the state's positions, springs carried over
     (for a start list that itself overflowed, so that re-padding it would not be enough).
-    Jittable (``spec`` static); jit it, as diffdem.engine does: op by op it is slow."""
-    new = build(spec, state.position, params.radius, tuple(params.walls), state.time)
+    Jittable (``spec`` static); jit it, as diffdem.engine does: op by op it is slow.
+    ``live``: see :func:`build`."""
+    new = build(spec, state.position, params.radius, tuple(params.walls), state.time, live)
     ps, ms = _remap_state(nbrs, new, state.pair_spring, state.listed_spring)
     new = replace(new, builds=nbrs.builds + 1)
     return new, replace(state, pair_spring=ps, listed_spring=ms)

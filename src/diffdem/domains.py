@@ -1,0 +1,528 @@
+"""One run's particles partitioned by space over devices: slabs, halos, one exchange per step.
+
+The spheres are sorted along one axis and cut into as many slabs of equal count as there are
+devices. Each device holds its slab's spheres (its own rows) and copies of its neighbours'
+spheres nearest to it (halo rows): its local rows are ``[left halo | own | right halo]``, the
+halos ``H`` rows each, so that every device has the same shapes. It runs the engine's own step
+(:func:`diffdem.engine.step`: its lists rebuilt inside the scan when its rows have moved, the
+contact law, the walls, the integration) on its local rows, then (:func:`_exchange`) receives
+its halos' new positions, velocities, spins and accelerations from their owners (two
+``ppermute``), resets its padding rows, and sums the walls' forces and torques over the
+devices (one ``psum``; a halo row's wall contacts count on its owner only,
+``Layout.wall_weight``). A pair across a cut is computed by both devices, each keeping its own
+end's force; its tangential spring is kept on both and updated from the same numbers, so the
+two copies stay equal. Memory per device is O(N/d + halo), and nothing is gathered per step.
+
+Ownership is fixed within a chunk; :func:`simulate` re-cuts the slabs on the host after every
+chunk (the springs carried over by the spheres' global ids). Each step checks, from every
+device's extent along the axis (one ``all_gather`` of four numbers), that no sphere outside a
+device's rows can touch one of its own: a chunk in which one could is redone with a wider halo
+(and a chunk whose lists overflowed with larger lists), so a contact is never missed silently.
+The trajectory is one device's to rounding: the forces are summed in another order.
+
+On a CPU the devices are host devices (``XLA_FLAGS=--xla_force_host_platform_device_count=N``
+before JAX starts). Scope: one run (not a vmapped batch), forward simulation and its records;
+``rollout`` is pure and can be differentiated like the engine's, but :func:`simulate` is the
+tested path.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+import time as _time
+from dataclasses import dataclass, replace
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from diffdem import compilation, engine
+from diffdem import neighbors as nb
+from diffdem.errors import InputError, SimulationError
+from diffdem.integrate import Params, State
+
+#: the shard_map axis of the slabs
+AXIS = "space"
+#: the halo's reach beyond the contact reach, in largest radii, before a redo widens it
+MARGIN = 2.0
+#: a halo or list too small for a new cut is enlarged by this factor (fewer recompilations)
+GROW = 1.25
+#: a first cut's lists hold this many times the entries of its slabs (see engine.refit)
+REFIT = 1.15
+
+
+@jax.tree_util.register_dataclass
+@dataclass(frozen=True)
+class Tables:
+    """One device's bookkeeping of its rows (traced; stacked over devices)."""
+
+    send_left: jnp.ndarray  # (H,) own rows that are the left neighbour's right halo, in order
+    send_right: jnp.ndarray  # (H,) own rows that are the right neighbour's left halo
+    live: jnp.ndarray  # (L,) bool: the row holds a sphere (own or halo), not padding
+    own: jnp.ndarray  # (L,) bool: an own sphere
+    sent_left: jnp.ndarray  # (L,) bool: an own sphere in send_left
+    sent_right: jnp.ndarray  # (L,) bool
+    parked: jnp.ndarray  # (L, 15) what a padding row is reset to after every step
+
+
+class Whole(NamedTuple):
+    """A run's state gathered on the host (NumPy), rows in the particles' own order: what a
+    cut is made from and what :func:`simulate` returns. Springs are keyed by the spheres'
+    ids: pair (a, b), a < b, its spring the force on a; a listed wall's (sphere, triangle)."""
+
+    time: float
+    step: int
+    rows: np.ndarray  # (N, 15) position, velocity, spin, acceleration, angular acceleration
+    pairs: tuple  # (a (K,), b (K,), spring (K, 3))
+    wall_spring: tuple  # per wall: None or (N, 3)
+    listed: tuple  # per wall: None or (sphere (F,), triangle (F,), spring (F, 3))
+
+    @property
+    def position(self):
+        return self.rows[:, :3]
+
+    @property
+    def velocity(self):
+        return self.rows[:, 3:6]
+
+    @property
+    def spin(self):
+        return self.rows[:, 6:9]
+
+
+@dataclass
+class Domains:
+    """A run cut into slabs (host): the stacked local Runs and Params on the devices, their
+    tables, the global id of every local row (-1: padding) and how the cut was made."""
+
+    run: engine.Run
+    params: Params
+    tables: Tables
+    gid: np.ndarray  # (D, L)
+    devices: tuple
+    axis: int
+    margin: float  # the halo's reach beyond the contact reach, m
+    halo: int  # H
+
+
+def _rows_of(state: State):
+    return jnp.concatenate([state.position, state.velocity, state.spin, state.acceleration,
+                            state.angular_acceleration], -1)
+
+
+def _with_rows(state: State, rows) -> State:
+    return replace(state, position=rows[..., 0:3], velocity=rows[..., 3:6], spin=rows[..., 6:9],
+                   acceleration=rows[..., 9:12], angular_acceleration=rows[..., 12:15])
+
+
+def whole_of(run: engine.Run) -> Whole:
+    """The host record of a one-device Run (from :func:`diffdem.engine.setup`)."""
+    s, n = run.state, run.nbrs
+    rows = np.asarray(_rows_of(s), dtype=float)
+    i, j = np.asarray(n.pair_i), np.asarray(n.pair_j)
+    ok = i != j
+    pairs = _canonical(i[ok], j[ok], np.asarray(s.pair_spring)[ok])
+    listed = []
+    for w, hist in zip(n.wall_pairs, s.listed_spring or (None,) * len(n.wall_pairs),
+                       strict=True):
+        if w is None:
+            listed.append(None)
+            continue
+        p, tri, hist = np.asarray(w[0]), np.asarray(w[1]), np.asarray(hist)
+        keep = (tri >= 0) & np.any(hist != 0.0, axis=-1)  # the entries holding a spring
+        listed.append((p[keep], tri[keep], hist[keep]))
+    walls = tuple(None if w is None else np.asarray(w) for w in
+                  (s.wall_spring or (None,) * len(n.wall_pairs)))
+    return Whole(float(s.time), int(s.step), rows, pairs, walls, tuple(listed))
+
+
+def _canonical(a, b, spring):
+    """Pairs keyed (lo, hi) with the spring on lo, duplicates dropped, zero springs dropped."""
+    lo, hi = np.minimum(a, b), np.maximum(a, b)
+    sp = np.where((a <= b)[:, None], spring, -spring)
+    keep = np.any(sp != 0.0, axis=1)
+    lo, hi, sp = lo[keep], hi[keep], sp[keep]
+    key = lo.astype(np.int64) * (1 << 32) + hi
+    _, first = np.unique(key, return_index=True)
+    return lo[first], hi[first], sp[first]
+
+
+def _lookup(keys, values, want):
+    """``values`` at ``want`` of sorted unique ``keys`` (zero where absent)."""
+    out = np.zeros((len(want),) + values.shape[1:], values.dtype)
+    if len(keys) == 0 or len(want) == 0:
+        return out
+    k = np.clip(np.searchsorted(keys, want), 0, len(keys) - 1)
+    hit = keys[k] == want
+    out[hit] = values[k[hit]]
+    return out
+
+
+def _cut(whole: Whole, radius, axis: int, d: int, reach: float, halo: int):
+    """Slabs of equal count along ``axis``: per device its own spheres (global ids, sorted),
+    and the halo size that holds every sphere within ``reach`` of a neighbour's slab (at least
+    ``halo``, grown by GROW when it must grow)."""
+    x = whole.position[:, axis]
+    order = np.argsort(x, kind="stable")
+    n = len(order)
+    m = -(-n // d)
+    blocks = [order[k * m:(k + 1) * m] for k in range(d)]
+    if any(len(b) == 0 for b in blocks):
+        raise InputError(f"{n} particles cannot be cut into {d} slabs of {m}: use fewer devices")
+    need = 0
+    for k in range(d - 1):
+        left, right = x[blocks[k]], x[blocks[k + 1]]
+        tail = int(np.sum(left > right.min() - reach))
+        head = int(np.sum(right < left.max() + reach))
+        if tail >= len(left) or head >= len(right):
+            raise InputError(f"slab {k} or {k + 1} of {d} along axis {axis} is thinner than the "
+                             f"contact reach ({reach:g} m): use fewer devices")
+        need = max(need, tail, head)
+    if need > halo:
+        halo = int(math.ceil(need * GROW))
+    return blocks, m, halo
+
+
+def _local(whole: Whole, blocks, m: int, h: int, radius, material):
+    """Per device: the global id of each local row, its tables, its rows' start values."""
+    d = len(blocks)
+    size = m + 2 * h
+    gid = np.full((d, size), -1, np.int64)
+    send_left = np.full((d, h), h, np.int32)
+    send_right = np.full((d, h), h, np.int32)
+    own = np.zeros((d, size), bool)
+    sent_left, sent_right = np.zeros((d, size), bool), np.zeros((d, size), bool)
+    for k, b in enumerate(blocks):
+        gid[k, h:h + len(b)] = b
+        own[k, h:h + len(b)] = True
+        if k > 0:  # the left neighbour's last h spheres, in order, ending at row h
+            tail = blocks[k - 1][-h:]
+            gid[k, h - len(tail):h] = tail
+        if k < d - 1:
+            head = blocks[k + 1][:h]
+            gid[k, h + m:h + m + len(head)] = head
+        t = min(h, len(b))
+        if k < d - 1:  # my last t rows go to the right neighbour's rows h - t .. h
+            send_right[k, h - t:] = np.arange(h + len(b) - t, h + len(b))
+            sent_right[k, h + len(b) - t:h + len(b)] = True
+        if k > 0:
+            send_left[k, :t] = np.arange(h, h + t)
+            sent_left[k, h:h + t] = True
+    live = gid >= 0
+    first = np.array([b[0] for b in blocks])
+    src = np.where(live, gid, first[:, None])
+    rows = whole.rows[src]
+    parked = np.zeros_like(rows)
+    parked[..., :3] = whole.position[first][:, None, :]
+    rows = np.where(live[..., None], rows, parked)
+    tables = Tables(jnp.asarray(send_left), jnp.asarray(send_right), jnp.asarray(live),
+                    jnp.asarray(own), jnp.asarray(sent_left), jnp.asarray(sent_right),
+                    jnp.asarray(parked))
+    return gid, src, rows, tables, np.asarray(radius)[src], np.asarray(material)[src]
+
+
+def _build_members(lists, x, radius, live, walls, t):
+    return jax.vmap(lambda a, r, ok: nb.build(lists, a, r, walls, t, ok))(x, radius, live)
+
+
+_build_jit = compilation.jit(_build_members, static_argnums=0)
+
+
+def _scaled(lists: nb.NeighborSpec, fraction: float) -> nb.NeighborSpec:
+    """A one-device run's capacities scaled to a slab's share of its spheres."""
+
+    def part(c):
+        return 0 if c == 0 else max(16, int(math.ceil(c * fraction)))
+
+    return nb._worth(replace(lists, pair_capacity=part(lists.pair_capacity),
+                             facet_capacity=tuple(part(c) for c in lists.facet_capacity),
+                             contact_capacity=part(lists.contact_capacity)))
+
+
+def split(whole: Whole, base: engine.Run, params: Params, devices, axis: int | None = None,
+          margin: float | None = None, halo: int = 0, lists: nb.NeighborSpec | None = None
+          ) -> Domains:
+    """``whole`` cut into ``len(devices)`` slabs along ``axis`` (None: the packing's longest
+    extent), each with halos reaching ``margin`` (m; None: MARGIN largest radii) beyond the
+    contact reach (two largest radii and the skin), at least ``halo`` rows; the lists sized
+    ``lists`` (None: ``base``'s scaled to a slab) and grown until they hold the new cut.
+    ``base``: the one-device Run the run was set up as (its spec, model and materials)."""
+    devices = tuple(devices)
+    d = len(devices)
+    if d < 2:
+        raise InputError("a run partitioned by space needs two or more devices")
+    x = whole.position
+    if axis is None:
+        axis = int(np.argmax(np.ptp(x, axis=0)))
+    radius = np.asarray(params.radius)
+    rmax = float(radius.max())
+    margin = MARGIN * rmax if margin is None else float(margin)
+    if not margin >= 0.0:
+        raise InputError(f"the halo margin must be a length of at least 0 m, got {margin:g}")
+    base_lists = base.spec.lists
+    reach = 2 * rmax + base_lists.skin + margin
+    blocks, m, h = _cut(whole, radius, axis, d, reach, halo)
+    gid, src, rows, tables, r_local, mat_local = _local(
+        whole, blocks, m, h, radius, np.asarray(base.layout.particle_material))
+    size = m + 2 * h
+    first = lists is None
+    if first:
+        lists = _scaled(base_lists, min(1.0, 1.3 * size / len(x)))
+    live = np.asarray(tables.live)
+    walls = tuple(params.walls)
+    while True:
+        nbrs = _build_jit(lists, jnp.asarray(rows[..., :3]), jnp.asarray(r_local),
+                          jnp.asarray(live), walls, jnp.asarray(whole.time))
+        if not nb.did_overflow(nbrs):
+            break
+        lists = nb.grow(lists, nb.worst(nbrs), GROW)
+    state = _local_state(whole, gid, src, rows, nbrs, lists, d)
+    if first:  # a first cut's lists sized to what its slabs hold (padding slots cost steps)
+        lists = nb.shrink(lists, nb.worst(nbrs), REFIT)
+        nbrs, state = nb.cut(lists, nbrs, state)
+    layout = engine.broadcast(base.layout, d)
+    layout = replace(layout, particle_material=jnp.asarray(mat_local, jnp.int32),
+                     live=jnp.asarray(live), wall_weight=jnp.asarray(tables.own, float))
+    run = engine.Run(state, replace(nbrs, builds=jnp.zeros(d, jnp.int32)), layout,
+                     replace(base.spec, lists=lists))
+    local_params = replace(engine.broadcast(params, d), radius=jnp.asarray(r_local))
+    where = NamedSharding(Mesh(np.array(devices), (AXIS,)), PartitionSpec(AXIS))
+    run, local_params, tables = jax.tree_util.tree_map(
+        lambda a: jax.device_put(a, where), (run, local_params, tables))
+    return Domains(run, local_params, tables, gid, devices, axis, margin, h)
+
+
+def _local_state(whole: Whole, gid, src, rows, nbrs, lists, d) -> State:
+    """The devices' stacked states: rows, and every spring looked up by the spheres' ids."""
+    pi, pj = np.asarray(nbrs.pair_i), np.asarray(nbrs.pair_j)
+    a, b, sp = whole.pairs
+    keys = a.astype(np.int64) * (1 << 32) + b
+    pair_spring = np.zeros(pi.shape + (3,))
+    for k in range(d):
+        gi, gj = src[k][pi[k]], src[k][pj[k]]
+        lo, hi = np.minimum(gi, gj), np.maximum(gi, gj)
+        got = _lookup(keys, sp, lo.astype(np.int64) * (1 << 32) + hi)
+        got = np.where((gi <= gj)[:, None], got, -got)
+        pair_spring[k] = np.where((pi[k] != pj[k])[:, None], got, 0.0)
+    wall_spring, listed = [], []
+    for w, cap in enumerate(lists.facet_capacity):
+        if cap == 0:
+            full = whole.wall_spring[w]
+            wall_spring.append(jnp.asarray(np.where((gid >= 0)[..., None], full[src], 0.0)))
+            listed.append(None)
+            continue
+        wall_spring.append(None)
+        p, tri = np.asarray(nbrs.wall_pairs[w][0]), np.asarray(nbrs.wall_pairs[w][1])
+        hist = np.zeros(p.shape + (3,))
+        if whole.listed[w] is not None:
+            gp, gt, gs = whole.listed[w]
+            order = np.argsort(gp.astype(np.int64) * (1 << 32) + gt)
+            keys_w = (gp.astype(np.int64) * (1 << 32) + gt)[order]
+            for k in range(d):
+                want = src[k][p[k]].astype(np.int64) * (1 << 32) + np.maximum(tri[k], 0)
+                got = _lookup(keys_w, gs[order], want)
+                hist[k] = np.where(((tri[k] >= 0) & (gid[k][p[k]] >= 0))[:, None], got, 0.0)
+        listed.append(jnp.asarray(hist))
+    return State(time=jnp.full(d, whole.time), position=jnp.asarray(rows[..., 0:3]),
+                 velocity=jnp.asarray(rows[..., 3:6]), spin=jnp.asarray(rows[..., 6:9]),
+                 pair_spring=jnp.asarray(pair_spring), wall_spring=tuple(wall_spring),
+                 step=jnp.full(d, whole.step, dtype=int), listed_spring=tuple(listed),
+                 acceleration=jnp.asarray(rows[..., 9:12]),
+                 angular_acceleration=jnp.asarray(rows[..., 12:15]))
+
+
+def gather(dom: Domains) -> Whole:
+    """The host record of the run the devices hold (own rows; springs by the spheres' ids)."""
+    run = jax.tree_util.tree_map(np.asarray, dom.run)
+    s, n, gid = run.state, run.nbrs, dom.gid
+    own = np.asarray(dom.tables.own)
+    count = int(own.sum())
+    rows = np.zeros((count, 15))
+    allrows = np.asarray(_rows_of(s))
+    rows[gid[own]] = allrows[own]
+    a, b, sp = [], [], []
+    for k in range(len(dom.devices)):
+        i, j = n.pair_i[k], n.pair_j[k]
+        ok = (i != j) & (own[k][i] | own[k][j])
+        a.append(gid[k][i[ok]])
+        b.append(gid[k][j[ok]])
+        sp.append(s.pair_spring[k][ok])
+    pairs = _canonical(np.concatenate(a), np.concatenate(b), np.concatenate(sp))
+    walls, listed = [], []
+    for w, hist in enumerate(s.wall_spring):
+        if hist is None:
+            walls.append(None)
+            p, tri = n.wall_pairs[w]
+            gp, gt, gs = [], [], []
+            for k in range(len(dom.devices)):
+                ok = (tri[k] >= 0) & own[k][p[k]] & np.any(s.listed_spring[w][k] != 0, -1)
+                gp.append(gid[k][p[k][ok]])
+                gt.append(tri[k][ok])
+                gs.append(s.listed_spring[w][k][ok])
+            listed.append((np.concatenate(gp), np.concatenate(gt), np.concatenate(gs)))
+        else:
+            full = np.zeros((count, 3))
+            full[gid[own]] = hist[own]
+            walls.append(full)
+            listed.append(None)
+    return Whole(float(s.time[0]), int(s.step[0]), rows, pairs, tuple(walls), tuple(listed))
+
+
+def _exchange(d: int, axis: int, t: Tables, rmax, run: engine.Run, f):
+    """After a device's step: its halo rows from their owners, its padding rows reset, the
+    check that no sphere beyond its rows can reach its own (else the sticky overflow flag),
+    the walls' forces summed over the devices."""
+    s = run.state
+    rows = _rows_of(s)
+    h, size = t.send_left.shape[0], rows.shape[0]
+    to_right = [(k, k + 1) for k in range(d - 1)]
+    to_left = [(k + 1, k) for k in range(d - 1)]
+    from_left = jax.lax.ppermute(rows[t.send_right], AXIS, to_right)
+    from_right = jax.lax.ppermute(rows[t.send_left], AXIS, to_left)
+    rows = rows.at[:h].set(from_left).at[size - h:].set(from_right)
+    rows = jnp.where(t.live[:, None], rows, t.parked)
+    springs = tuple(None if w is None else jnp.where(t.live[:, None], w, 0.0)
+                    for w in s.wall_spring)
+    state = replace(_with_rows(s, rows), wall_spring=springs)
+    # every device's extent along the axis: its own spheres, and those it does not send
+    x = jax.lax.stop_gradient(rows[:, axis])
+    inf = jnp.asarray(jnp.inf, x.dtype)
+    ext = jnp.stack([jnp.min(jnp.where(t.own, x, inf)), jnp.max(jnp.where(t.own, x, -inf)),
+                     jnp.min(jnp.where(t.own & ~t.sent_left, x, inf)),
+                     jnp.max(jnp.where(t.own & ~t.sent_right, x, -inf))])
+    lo, hi, inner_lo, inner_hi = jax.lax.all_gather(ext, AXIS).T  # (d,) each
+    # beyond device k on the right: the right neighbour's unsent spheres, and every slab after
+    after = jnp.concatenate([jax.lax.cummin(lo[::-1])[::-1][2:], jnp.full(2, inf)])
+    right = jnp.minimum(jnp.concatenate([inner_lo[1:], inf[None]]), after)
+    before = jnp.concatenate([jnp.full(2, -inf), jax.lax.cummax(hi)[:-2]])
+    left = jnp.maximum(jnp.concatenate([-inf[None], inner_hi[:-1]]), before)
+    reach = 2.0 * rmax
+    short = jnp.any(hi + reach >= right) | jnp.any(lo - reach <= left)
+    nbrs = replace(run.nbrs, overflow=run.nbrs.overflow | short)
+    # summed, then marked as varying again: the records stay per device, like the rows
+    f = f._replace(**{k: jax.lax.pcast(jax.lax.psum(getattr(f, k), AXIS), AXIS, to="varying")
+                      for k in ("wall_force", "wall_torque")})
+    return replace(run, state=state, nbrs=nbrs), f
+
+
+def rollout(run: engine.Run, params: Params, tables: Tables, active, n_records: int,
+            record_every: int, particles: bool, devices: tuple, axis: int):
+    """:func:`diffdem.engine.rollout` of every slab at once (pure; jit with the last five
+    static): a ``shard_map`` over ``devices``, the stacked Run, Params and Tables split along
+    their leading axis, the halo exchange after every step. Records: per device, its local
+    rows and the walls' whole forces."""
+    mesh = Mesh(np.array(devices), (AXIS,))
+    spec = PartitionSpec(AXIS)
+
+    def one(r, p, t, a):
+        r, p, t = jax.tree_util.tree_map(lambda v: v[0], (r, p, t))
+        rmax = jnp.max(jnp.where(t.live, p.radius, 0.0))
+        ex = functools.partial(_exchange, len(devices), axis, t, rmax)
+        out, rec = engine.rollout(r, p, n_records, record_every, False, particles, None, a,
+                                  exchange=ex)
+        return jax.tree_util.tree_map(lambda v: v[None], (out, rec))
+
+    return jax.shard_map(one, mesh=mesh, in_specs=(spec, spec, spec, PartitionSpec()),
+                         out_specs=(spec, spec))(run, params, tables, active)
+
+
+_rollout_jit = compilation.jit(rollout, static_argnames=("n_records", "record_every",
+                                                         "particles", "devices", "axis"))
+
+
+def _lists_short(lists: nb.NeighborSpec, seen: nb.Neighbors) -> bool:
+    """Whether a list (not the halo) outgrew its capacity."""
+    w = nb.worst(seen)
+    caps = lists.facet_capacity or (0,) * len(w.max_facets)
+    return bool(int(w.max_occupancy) > lists.cell_capacity
+                or int(w.max_pairs) > lists.pair_capacity
+                or any(c and int(f) > c for f, c in zip(w.max_facets, caps, strict=True))
+                or (0 < lists.contact_capacity < lists.pair_capacity
+                    and int(w.max_contacts) > lists.contact_capacity))
+
+
+class Progress(NamedTuple):
+    chunk: int
+    steps_done: int
+    steps_total: int
+    wall_seconds: float
+    redone: int
+    halo: int
+
+
+def simulate(run: engine.Run, params: Params, n_records: int, record_every: int = 1,
+             chunk_records: int | None = None, devices=None, axis: int | None = None,
+             margin: float | None = None, particles: bool = True, max_redo: int = 8,
+             progress=None) -> tuple[Whole, engine.Recorded, int]:
+    """:func:`diffdem.engine.simulate` of one run with its spheres partitioned by space over
+    ``devices`` (default: every device JAX sees): ``run`` as :func:`diffdem.engine.setup`
+    gives it. After every chunk of ``chunk_records`` records the slabs are cut afresh; a chunk
+    whose lists overflowed is redone with larger lists, one in which a sphere could have
+    reached a device's own from beyond its halo with a halo twice as wide (at most
+    ``max_redo`` redos per chunk, then SimulationError). Returns the state at the end (host,
+    :class:`Whole`), the records in the spheres' own order (NumPy; a record's positions are
+    every sphere's) and the number of redos."""
+    devices = tuple(jax.devices() if devices is None else devices)
+    chunk_records = n_records if chunk_records is None else max(1, min(chunk_records, n_records))
+    whole = whole_of(run)
+    n = whole.rows.shape[0]
+    dom = split(whole, run, params, devices, axis, margin)
+    done, k, redone, t0, out = 0, 0, 0, _time.perf_counter(), []
+    while done < n_records:
+        m = min(chunk_records, n_records - done)
+        tries = 0
+        while True:
+            active = jax.device_put(jnp.int32(m), NamedSharding(
+                Mesh(np.array(devices), (AXIS,)), PartitionSpec()))
+            end, rec = _rollout_jit(dom.run, dom.params, dom.tables, active,
+                                    n_records=chunk_records, record_every=record_every,
+                                    particles=particles, devices=devices, axis=dom.axis)
+            if not engine.overflowed(end):
+                break
+            if tries == max_redo:
+                raise SimulationError(f"a chunk still overflowed after {max_redo} redos")
+            tries += 1
+            lists = dom.run.spec.lists
+            if _lists_short(lists, end.nbrs):
+                lists = nb.grow(lists, nb.worst(end.nbrs), GROW)
+                dom = split(whole, run, params, devices, dom.axis, dom.margin, dom.halo, lists)
+            else:  # the halo was too thin for the chunk
+                wider = max(2.0 * dom.margin, MARGIN * float(np.max(np.asarray(params.radius))))
+                dom = split(whole, run, params, devices, dom.axis, wider, dom.halo, lists)
+        redone += tries
+        out.append(_records(dom, rec, m, n, particles))
+        dom = replace(dom, run=end)
+        whole = gather(dom)
+        done += m
+        k += 1
+        if done < n_records:
+            dom = split(whole, run, params, devices, dom.axis, dom.margin, dom.halo,
+                        dom.run.spec.lists)
+        if progress is not None:
+            progress(Progress(k, done * record_every, n_records * record_every,
+                              _time.perf_counter() - t0, redone, dom.halo))
+    recs = engine.Recorded(*(np.concatenate([getattr(r, f) for r in out])
+                             for f in engine.Recorded._fields))
+    return whole, recs, redone
+
+
+def _records(dom: Domains, rec: engine.Recorded, m: int, n: int, particles: bool):
+    """A chunk's records on the host: its first ``m``, the spheres in their own order, the
+    walls' forces as one device's (every device holds their sum)."""
+    rec = jax.tree_util.tree_map(lambda a: np.asarray(a)[:, :m], rec)
+    own = np.asarray(dom.tables.own)
+
+    def spheres(a):  # (D, R, L, 3) -> (R, N, 3)
+        if not particles:
+            return a[0]
+        full = np.zeros((a.shape[1], n, 3))
+        full[:, dom.gid[own]] = np.transpose(a, (1, 0, 2, 3))[:, own]
+        return full
+
+    return engine.Recorded(rec.time[0], spheres(rec.position), spheres(rec.velocity),
+                           spheres(rec.spin), rec.wall_force[0], rec.wall_force_mean[0],
+                           rec.wall_torque[0], rec.wall_torque_mean[0],
+                           np.sum(rec.rebuilds, axis=0))
