@@ -113,11 +113,6 @@ def _rows_of(state: State):
                             state.angular_acceleration], -1)
 
 
-def _with_rows(state: State, rows) -> State:
-    return replace(state, position=rows[..., 0:3], velocity=rows[..., 3:6], spin=rows[..., 6:9],
-                   acceleration=rows[..., 9:12], angular_acceleration=rows[..., 12:15])
-
-
 def whole_of(run: engine.Run) -> Whole:
     """The host record of a one-device Run (from :func:`diffdem.engine.setup`)."""
     s, n = run.state, run.nbrs
@@ -374,25 +369,40 @@ def gather(dom: Domains) -> Whole:
 def _exchange(d: int, axis: int, t: Tables, rmax, run: engine.Run, f):
     """After a device's step: its halo rows from their owners, its padding rows reset, the
     check that no sphere beyond its rows can reach its own (else the sticky overflow flag),
-    the walls' forces summed over the devices."""
+    the walls' forces summed over the devices. Only the rows that can change are written (the
+    left halo; the own block's last ``d - 1`` rows, where a short slab's padding is, and the
+    right halo), in place: a whole-array pass per field cost a 1e5-sphere column's step more
+    than its contacts."""
     s = run.state
-    rows = _rows_of(s)
-    h, size = t.send_left.shape[0], rows.shape[0]
-    to_right = [(k, k + 1) for k in range(d - 1)]
-    to_left = [(k + 1, k) for k in range(d - 1)]
-    from_left = jax.lax.ppermute(rows[t.send_right], AXIS, to_right)
-    from_right = jax.lax.ppermute(rows[t.send_left], AXIS, to_left)
-    rows = rows.at[:h].set(from_left).at[size - h:].set(from_right)
-    rows = jnp.where(t.live[:, None], rows, t.parked)
-    springs = tuple(None if w is None else jnp.where(t.live[:, None], w, 0.0)
-                    for w in s.wall_spring)
-    state = replace(_with_rows(s, rows), wall_spring=springs)
+    h, size = t.send_left.shape[0], s.position.shape[0]
+    tail = size - h - (d - 1)  # from here on a row may be padding or a halo
+    fields = (s.position, s.velocity, s.spin, s.acceleration, s.angular_acceleration)
+
+    def rows(index):
+        return jnp.concatenate([a[index] for a in fields], 1)
+
+    from_left = jax.lax.ppermute(rows(t.send_right), AXIS, [(k, k + 1) for k in range(d - 1)])
+    from_right = jax.lax.ppermute(rows(t.send_left), AXIS, [(k + 1, k) for k in range(d - 1)])
+    head = jnp.where(t.live[:h, None], from_left, t.parked[:h])
+    back = jnp.concatenate([jnp.concatenate([a[tail:size - h] for a in fields], 1), from_right])
+    back = jnp.where(t.live[tail:, None], back, t.parked[tail:])
+    new = [a.at[:h].set(head[:, 3 * k:3 * k + 3]).at[tail:].set(back[:, 3 * k:3 * k + 3])
+           for k, a in enumerate(fields)]
+
+    def unpark(w):  # padding rows hold no wall spring
+        return w.at[:h].set(jnp.where(t.live[:h, None], w[:h], 0.0)).at[tail:].set(
+            jnp.where(t.live[tail:, None], w[tail:], 0.0))
+
+    state = replace(s, position=new[0], velocity=new[1], spin=new[2], acceleration=new[3],
+                    angular_acceleration=new[4],
+                    wall_spring=tuple(None if w is None else unpark(w) for w in s.wall_spring))
     # every device's extent along the axis: its own spheres, and those it does not send
-    x = jax.lax.stop_gradient(rows[:, axis])
+    x = jax.lax.stop_gradient(new[0][h:size - h, axis])
+    own, sl, sr = (m[h:size - h] for m in (t.own, t.sent_left, t.sent_right))
     inf = jnp.asarray(jnp.inf, x.dtype)
-    ext = jnp.stack([jnp.min(jnp.where(t.own, x, inf)), jnp.max(jnp.where(t.own, x, -inf)),
-                     jnp.min(jnp.where(t.own & ~t.sent_left, x, inf)),
-                     jnp.max(jnp.where(t.own & ~t.sent_right, x, -inf))])
+    ext = jnp.stack([jnp.min(jnp.where(own, x, inf)), jnp.max(jnp.where(own, x, -inf)),
+                     jnp.min(jnp.where(own & ~sl, x, inf)),
+                     jnp.max(jnp.where(own & ~sr, x, -inf))])
     lo, hi, inner_lo, inner_hi = jax.lax.all_gather(ext, AXIS).T  # (d,) each
     # beyond device k on the right: the right neighbour's unsent spheres, and every slab after
     after = jnp.concatenate([jax.lax.cummin(lo[::-1])[::-1][2:], jnp.full(2, inf)])
