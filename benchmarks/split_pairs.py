@@ -1,10 +1,11 @@
-"""One run on several devices: the pair list split over them (``engine.rollout_split``).
+"""One run on several devices: the pair list split over them (``engine.rollout_split``), or
+the spheres partitioned by space (``diffdem.domains``).
 
     python benchmarks/split_pairs.py [--devices N] [--steps S] [--repeats R] [--rounds K]
                                      [--sizes ...]
 
-Times the same steps, run by ``engine.advance`` after compilation, in five ways, each in a
-process of its own:
+Times the same steps, run by ``engine.advance`` (or ``domains.simulate``) after compilation,
+in seven ways, each in a process of its own:
 
 * ``default``: one device, XLA's threads on every core the process may use;
 * ``single-threaded``: one device, :data:`SINGLE_THREAD` (XLA's programs on one thread);
@@ -13,15 +14,22 @@ process of its own:
   devices; on a GPU machine the child sees its GPUs) and ``advance(devices=...)``: each device
   the whole state, the contact law on its share of the listed pairs, one sum per step;
 * ``split, single-threaded``: the same with :data:`SINGLE_THREAD` (each device's program on
-  one thread of its own).
+  one thread of its own);
+* ``domains``, ``domains, single-threaded``: N host devices as for ``split``, and
+  ``domains.advance`` of a run ``domains.split`` cut beforehand: each device its slab's
+  spheres and their halos, the halos exchanged after every step. The cut (on the host, and
+  one list build per slab; ``domains.simulate`` cuts again after every chunk) is timed
+  apart.
 
 The cases: the paper's bowl (1422 spheres, stiffness x0.01) from its dragged bed
 (calibration/bowl_sensitivity/runs/mu_cs_0.18.h5), lists refit to 1.15x as the bowl command
 refits them, S steps; and the settling column of benchmarks/scaling.py at each N of
-``--sizes`` (S / 10 steps beyond 1e4 spheres). The five processes take turns, K rounds; each
-times its cases R times (median), and the table gives the median over the rounds. The split
-run must end where the default one ends (largest position difference against the smallest
-radius, largest relative difference of the walls' forces). Writes
+``--sizes`` (S / 10 steps beyond 1e4 spheres), its lists refit to 1.15x too (a domain's first
+cut sizes its lists so: the one-device runs carry no more padding than the slabs). The seven
+processes take turns, K rounds; each times its cases R times (median), and the table gives
+the median over the rounds. Every run on several devices must end where the default one
+ends (largest position difference against the smallest radius, largest relative difference of
+the walls' forces). Writes
 benchmarks/results/split_pairs_<platform>.{json,md} with the machine and the command.
 """
 
@@ -40,7 +48,10 @@ import numpy as np
 
 HERE = Path(__file__).resolve().parent
 RESULTS = HERE / "results"
-WAYS = ("default", "single-threaded", "one core", "split", "split, single-threaded")
+WAYS = ("default", "single-threaded", "one core", "split", "split, single-threaded",
+        "domains", "domains, single-threaded")
+#: the ways whose runs use several devices (their ends are compared with the default's)
+SEVERAL = WAYS[3:]
 #: XLA:CPU's flag that keeps each device's program on one thread (no Eigen thread pool)
 SINGLE_THREAD = "--xla_cpu_multi_thread_eigen=false"
 
@@ -81,6 +92,46 @@ def timed(sim, params, steps: int, repeats: int, devices) -> dict:
             "wall_force": np.asarray(rec.wall_force_mean)}
 
 
+def timed_domains(sim, params, steps: int, repeats: int, devices) -> dict:
+    """:func:`timed` by ``domains.advance``, the spheres cut over ``devices`` by
+    ``domains.split`` beforehand (as ``timed`` starts from lists ``engine.setup`` built); the
+    cut, one list build per slab, timed apart (the median of ``repeats`` after its first)."""
+    import jax
+
+    from diffdem import domains
+
+    record_every = max(1, steps // 4)
+    records = max(1, steps // record_every)
+    whole = domains.whole_of(sim)
+    cuts = []
+    for _ in range(repeats + 1):
+        t0 = time.perf_counter()
+        dom = domains.split(whole, sim, params, devices)
+        cuts.append(time.perf_counter() - t0)
+
+    def go():
+        end, rec, redone = domains.advance(dom, whole, sim, params, records, record_every,
+                                           particles=False)
+        return jax.block_until_ready(end.run), rec, redone
+
+    t0 = time.perf_counter()
+    go()
+    first = time.perf_counter() - t0
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        end, rec, redone = go()
+        times.append(time.perf_counter() - t0)
+    ends = domains.gather(domains.replace(dom, run=end))
+    return {"particles": int(whole.rows.shape[0]), "steps": records * record_every,
+            "first_call_s": first, "all_s": times, "median_s": float(np.median(times)),
+            "cut_s": float(np.median(cuts[1:])), "first_cut_s": cuts[0],
+            "pair_capacity": dom.run.spec.lists.pair_capacity,
+            "rows_per_device": int(dom.gid.shape[1]), "halo": dom.halo, "redone": redone,
+            "overflowed": False, "position": ends.position,
+            "wall_force": np.asarray(rec.wall_force_mean)}
+
+
 def child(args) -> dict:
     import jax
 
@@ -93,19 +144,22 @@ def child(args) -> dict:
     from capacity import dragged_bed
     from scaling import R, column
 
-    devices = tuple(jax.devices()) if args.child.startswith("split") else None
+    several = args.child in SEVERAL
+    devices = tuple(jax.devices()) if several else None
+    clock = timed_domains if args.child.startswith("domains") else timed
     cases = {}
     x, v, r, cfg, params, wall_material, dt, t = dragged_bed()
     sim = engine.setup(x, params, np.zeros(len(r), int), list(wall_material), Model(dt=dt),
                        velocity=v, domain=bowl.domain(cfg, r), time=t, capacity_factor=1.15)
-    cases["bowl, dragged bed"] = (timed(sim, params, args.steps, args.repeats, devices),
+    cases["bowl, dragged bed"] = (clock(sim, params, args.steps, args.repeats, devices),
                                   float(np.min(r)))
     for n in args.sizes:
         xc, vc, pc, domain = column(n)
         sim = engine.setup(xc, pc, np.zeros(n, int), [1] * 5, Model(dt=2e-6), velocity=vc,
                            domain=domain, skin=0.3 * R)
+        sim = engine.refit(sim, pc)
         steps = args.steps if n <= 10_000 else max(4, args.steps // 10)
-        cases[f"settling column, N = {n}"] = (timed(sim, pc, steps, args.repeats, devices),
+        cases[f"settling column, N = {n}"] = (clock(sim, pc, steps, args.repeats, devices),
                                               float(np.min(np.asarray(pc.radius))))
     arrays = {}
     out = {"way": args.child, "platform": jax.devices()[0].platform,
@@ -123,7 +177,7 @@ def run_child(args, way: str, arrays: Path) -> dict:
     """One process timing every case one ``way``."""
     flags = os.environ.get("XLA_FLAGS", "")
     env = dict(os.environ)
-    if way.startswith("split"):
+    if way in SEVERAL:
         flags = f"{flags} --xla_force_host_platform_device_count={args.devices}"
     if way.endswith("single-threaded"):  # one device or several, no core pinned
         flags = f"{flags} {SINGLE_THREAD}"
@@ -158,7 +212,7 @@ def combine(args, runs: dict, tmp: Path) -> dict:
                                        for w, s in row["median_s"].items()}
         one = np.load(tmp / f"{slug('default')}_0.npz")
         dx, df = 0.0, 0.0  # the largest over the split ways
-        for way in WAYS[3:]:
+        for way in SEVERAL:
             split = np.load(tmp / f"{slug(way)}_0.npz")
             dx = max(dx, float(np.max(np.abs(one[f"{2 * c}_position"]
                                              - split[f"{2 * c}_position"]))))
@@ -167,6 +221,13 @@ def combine(args, runs: dict, tmp: Path) -> dict:
         row["max_position_difference_per_radius"] = dx / base["min_radius"]
         row["max_wall_force_difference_relative"] = df
         row["overflowed"] = any(r["cases"][case]["overflowed"] for w in WAYS for r in runs[w])
+        cut = runs["domains"][0]["cases"][case]
+        row["domains"] = {k: cut[k] for k in ("rows_per_device", "halo", "pair_capacity")}
+        row["domains"]["cut_s"] = {w: float(np.median([r["cases"][case]["cut_s"]
+                                                       for r in runs[w]]))
+                                   for w in ("domains", "domains, single-threaded")}
+        row["domains"]["redone"] = [r["cases"][case]["redone"] for w in ("domains",
+                                    "domains, single-threaded") for r in runs[w]]
         rows.append(row)
     split = runs["split"][0]
     return {"single_thread_flag": SINGLE_THREAD, "platform": split["platform"],
@@ -177,40 +238,55 @@ def combine(args, runs: dict, tmp: Path) -> dict:
 
 def write(r: dict) -> str:
     d, prov = r["devices"], r["provenance"]
-    md = [f"# One run split over {d} devices (written by benchmarks/split_pairs.py; do not edit)",
+    md = [f"# One run on {d} devices (written by benchmarks/split_pairs.py; do not edit)",
           "", f"`{r['command']}`, {prov['utc']}, {prov['machine']['cpu']}, "
           f"{prov['machine']['cpu_count']} CPUs, jax {prov['versions']['jax']}, "
           f"{r['platform']} ({r['device_kind']}); 1-minute load average "
           f"{r['load_average_at_start'][0]:.2f} at the start, "
           f"{r['load_average_at_end'][0]:.2f} at the end (a shared machine).", "",
-          "The same steps by `engine.advance` after compilation, five ways, each in a process "
+          "The same steps by `engine.advance` after compilation, seven ways, each in a process "
           f"of its own: **default** (one device, XLA's threads on the process's {r['cpus']} "
           f"cores), **single-threaded** (one device, `{SINGLE_THREAD}`), **one core** (one "
           "device, the process pinned to one core, as the peers' "
           f"single-thread runs), **split** ({d} devices, `advance(devices=...)`: each "
           "device holds the whole state and runs the contact law on its share of the listed "
-          "pairs, one sum per step) and **split, single-threaded** (the same with "
-          f"`{SINGLE_THREAD}`: each device's program on one thread). The processes took turns, "
+          "pairs, one sum per step), **split, single-threaded** (the same with "
+          f"`{SINGLE_THREAD}`: each device's program on one thread), **domains** ({d} devices, "
+          "`diffdem.domains.advance` of a run cut beforehand: the spheres in slabs along the "
+          "packing's longest extent, each device its slab and halos of its neighbours' nearest "
+          "spheres, exchanged after every step; the cut, timed apart, is in its own column) "
+          "and "
+          "**domains, single-threaded**. Lists refit to 1.15x their entries in every way. "
+          "The processes took turns, "
           f"{r['rounds']} rounds of {r['repeats']} timings each; particle-steps/s from the "
           "median over the rounds of each round's median:", "",
-          "| case | spheres | steps | pair slots | default | single-threaded | one core | "
-          "split | split, single-threaded | best split / one core | positions differ by "
-          "[radii] | wall forces differ by [relative] |",
-          "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+          "| case | spheres | steps | pair slots | " + " | ".join(WAYS) + " | best split / "
+          "one core | best domains / one core | best domains / default | rows per device "
+          "(halo) | pair slots per device | one cut [s] | positions differ by [radii] | wall "
+          "forces differ by [relative] |",
+          "|---" * (len(WAYS) + 12) + "|"]
     for row in r["rows"]:
         ps = row["particle_steps_per_s"]
-        best = max(ps[w] for w in WAYS[3:])
+        best = max(ps[w] for w in ("split", "split, single-threaded"))
+        best_d = max(ps[w] for w in ("domains", "domains, single-threaded"))
+        cut = row["domains"]
         md.append(f"| {row['case']} | {row['particles']} | {row['steps']} | "
                   f"{row['pair_capacity']} | " + " | ".join(f"{ps[w]:.3g}" for w in WAYS)
-                  + f" | {best / ps['one core']:.2f} | "
+                  + f" | {best / ps['one core']:.2f} | {best_d / ps['one core']:.2f} | "
+                  f"{best_d / ps['default']:.2f} | {cut['rows_per_device']} ({cut['halo']}) | "
+                  f"{cut['pair_capacity']} | {min(cut['cut_s'].values()):.2g} | "
                   f"{row['max_position_difference_per_radius']:.1g} | "
                   f"{row['max_wall_force_difference_relative']:.1g} |")
-    if any(row["overflowed"] for row in r["rows"]):
-        md += ["", "**A list overflowed in one of the runs: the timings include a redo.**"]
+    if any(row["overflowed"] or any(row["domains"]["redone"]) for row in r["rows"]):
+        md += ["", "**A list overflowed (or a domain's halo was outrun) in one of the runs: the "
+               "timings include a redo.**"]
     md += ["", "On a CPU the devices are host devices sharing its cores. Every device runs the "
            "list check, the walls and the integration of all spheres itself: the split divides "
            "the contact law and its scatter, not the rest of the step (the bowl's share of the "
-           "rest: benchmarks/results/capacity_cpu.md, 'no pair forces').", ""]
+           "rest: benchmarks/results/capacity_cpu.md, 'no pair forces'). The domains divide the "
+           "whole step, at the cost of the halos (their rows run the step too) and of three "
+           "collectives per step (two exchanges and the halo check's gather; the walls' sum is "
+           "a fourth).", ""]
     return "\n".join(md)
 
 

@@ -219,11 +219,21 @@ def _local(whole: Whole, blocks, m: int, h: int, radius, material):
     return gid, src, rows, tables, np.asarray(radius)[src], np.asarray(material)[src]
 
 
-def _build_members(lists, x, radius, live, walls, t):
-    return jax.vmap(lambda a, r, ok: nb.build(lists, a, r, walls, t, ok))(x, radius, live)
+def _build_members(lists, devices, x, radius, live, walls, t):
+    """Each device's lists, built on it (a shard_map: the slabs' builds run at once; the
+    same vmapped build left to XLA's partitioner took 1.8x one slab's time on two devices)."""
+    spec = PartitionSpec(AXIS)
+
+    def one(x, r, ok, walls, t):
+        built = nb.build(lists, x[0], r[0], walls, t, ok[0])
+        return jax.tree_util.tree_map(lambda v: v[None], built)
+
+    return jax.shard_map(one, mesh=Mesh(np.array(devices), (AXIS,)),
+                         in_specs=(spec, spec, spec, PartitionSpec(), PartitionSpec()),
+                         out_specs=spec)(x, radius, live, walls, t)
 
 
-_build_jit = compilation.jit(_build_members, static_argnums=0)
+_build_jit = compilation.jit(_build_members, static_argnums=(0, 1))
 
 
 def _scaled(lists: nb.NeighborSpec, fraction: float) -> nb.NeighborSpec:
@@ -268,9 +278,11 @@ def split(whole: Whole, base: engine.Run, params: Params, devices, axis: int | N
         lists = _scaled(base_lists, min(1.0, 1.3 * size / len(x)))
     live = np.asarray(tables.live)
     walls = tuple(params.walls)
+    where = NamedSharding(Mesh(np.array(devices), (AXIS,)), PartitionSpec(AXIS))
+    # each device builds its slab's lists (the batch axis sharded: no communication)
+    built = [jax.device_put(a, where) for a in (rows[..., :3], r_local, live)]
     while True:
-        nbrs = _build_jit(lists, jnp.asarray(rows[..., :3]), jnp.asarray(r_local),
-                          jnp.asarray(live), walls, jnp.asarray(whole.time))
+        nbrs = _build_jit(lists, devices, *built, walls, jnp.asarray(whole.time))
         if not nb.did_overflow(nbrs):
             break
         lists = nb.grow(lists, nb.worst(nbrs), GROW)
@@ -284,7 +296,6 @@ def split(whole: Whole, base: engine.Run, params: Params, devices, axis: int | N
     run = engine.Run(state, replace(nbrs, builds=jnp.zeros(d, jnp.int32)), layout,
                      replace(base.spec, lists=lists))
     local_params = replace(engine.broadcast(params, d), radius=jnp.asarray(r_local))
-    where = NamedSharding(Mesh(np.array(devices), (AXIS,)), PartitionSpec(AXIS))
     run, local_params, tables = jax.tree_util.tree_map(
         lambda a: jax.device_put(a, where), (run, local_params, tables))
     return Domains(run, local_params, tables, gid, devices, axis, margin, h)
@@ -463,48 +474,67 @@ class Progress(NamedTuple):
     halo: int
 
 
+def advance(dom: Domains, whole: Whole, base: engine.Run, params: Params, n_records: int,
+            record_every: int = 1, *, length: int | None = None, particles: bool = True,
+            max_redo: int = 8) -> tuple[Domains, engine.Recorded, int]:
+    """``n_records * record_every`` steps of the cut run ``dom`` (made from ``whole`` by
+    :func:`split`; ``base`` and ``params`` as there), trusted: a chunk whose lists overflowed
+    is redone from ``whole`` with larger lists, one in which a sphere could have reached a
+    device's own from beyond its halo with a halo twice as wide (at most ``max_redo`` redos,
+    then SimulationError). ``length``: the records of the compiled program, of which the first
+    ``n_records`` run (chunks of different lengths share one program). Returns the Domains
+    after the steps (the slabs as they were cut: :func:`gather` them), the records on the host
+    in the spheres' own order (a record's positions are every sphere's) and the redos."""
+    length = n_records if length is None else max(length, n_records)
+    devices, n = dom.devices, whole.rows.shape[0]
+    active = jax.device_put(jnp.int32(n_records), NamedSharding(
+        Mesh(np.array(devices), (AXIS,)), PartitionSpec()))
+    for tries in range(max_redo + 1):
+        end, rec = _rollout_jit(dom.run, dom.params, dom.tables, active, n_records=length,
+                                record_every=record_every, particles=particles,
+                                devices=devices, axis=dom.axis)
+        if not engine.overflowed(end):
+            return replace(dom, run=end), _records(dom, rec, n_records, n, particles), tries
+        if tries == max_redo:
+            break
+        lists = dom.run.spec.lists
+        if _lists_short(lists, end.nbrs):
+            lists = nb.grow(lists, nb.worst(end.nbrs), GROW)
+            dom = split(whole, base, params, devices, dom.axis, dom.margin, dom.halo, lists)
+            continue
+        # the halo was too thin for the chunk
+        wider = max(2.0 * dom.margin, MARGIN * float(np.max(np.asarray(params.radius))))
+        try:
+            dom = split(whole, base, params, devices, dom.axis, wider, dom.halo, lists)
+        except InputError as e:
+            raise SimulationError(f"a sphere outran its slab's halo within a chunk, and a "
+                                  f"wider halo does not fit the slabs ({e}): use shorter "
+                                  "chunks or fewer devices") from None
+    raise SimulationError(f"a chunk still overflowed after {max_redo} redos")
+
+
 def simulate(run: engine.Run, params: Params, n_records: int, record_every: int = 1,
              chunk_records: int | None = None, devices=None, axis: int | None = None,
              margin: float | None = None, particles: bool = True, max_redo: int = 8,
              progress=None) -> tuple[Whole, engine.Recorded, int]:
     """:func:`diffdem.engine.simulate` of one run with its spheres partitioned by space over
     ``devices`` (default: every device JAX sees): ``run`` as :func:`diffdem.engine.setup`
-    gives it. After every chunk of ``chunk_records`` records the slabs are cut afresh; a chunk
-    whose lists overflowed is redone with larger lists, one in which a sphere could have
-    reached a device's own from beyond its halo with a halo twice as wide (at most
-    ``max_redo`` redos per chunk, then SimulationError). Returns the state at the end (host,
-    :class:`Whole`), the records in the spheres' own order (NumPy; a record's positions are
-    every sphere's) and the number of redos."""
+    gives it. Chunks of ``chunk_records`` records, each an :func:`advance` (redone where its
+    lists overflowed or a sphere outran a halo); after every chunk the slabs are cut afresh
+    (:func:`gather`, :func:`split`). ``progress(Progress)`` after each chunk. Returns the
+    state at the end (host, :class:`Whole`), the records in the spheres' own order (NumPy)
+    and the number of redos."""
     devices = tuple(jax.devices() if devices is None else devices)
     chunk_records = n_records if chunk_records is None else max(1, min(chunk_records, n_records))
     whole = whole_of(run)
-    n = whole.rows.shape[0]
     dom = split(whole, run, params, devices, axis, margin)
     done, k, redone, t0, out = 0, 0, 0, _time.perf_counter(), []
     while done < n_records:
         m = min(chunk_records, n_records - done)
-        tries = 0
-        while True:
-            active = jax.device_put(jnp.int32(m), NamedSharding(
-                Mesh(np.array(devices), (AXIS,)), PartitionSpec()))
-            end, rec = _rollout_jit(dom.run, dom.params, dom.tables, active,
-                                    n_records=chunk_records, record_every=record_every,
-                                    particles=particles, devices=devices, axis=dom.axis)
-            if not engine.overflowed(end):
-                break
-            if tries == max_redo:
-                raise SimulationError(f"a chunk still overflowed after {max_redo} redos")
-            tries += 1
-            lists = dom.run.spec.lists
-            if _lists_short(lists, end.nbrs):
-                lists = nb.grow(lists, nb.worst(end.nbrs), GROW)
-                dom = split(whole, run, params, devices, dom.axis, dom.margin, dom.halo, lists)
-            else:  # the halo was too thin for the chunk
-                wider = max(2.0 * dom.margin, MARGIN * float(np.max(np.asarray(params.radius))))
-                dom = split(whole, run, params, devices, dom.axis, wider, dom.halo, lists)
+        dom, rec, tries = advance(dom, whole, run, params, m, record_every,
+                                  length=chunk_records, particles=particles, max_redo=max_redo)
         redone += tries
-        out.append(_records(dom, rec, m, n, particles))
-        dom = replace(dom, run=end)
+        out.append(rec)
         whole = gather(dom)
         done += m
         k += 1

@@ -12,7 +12,8 @@
   ``checkpoint=True`` each record segment is rematerialised in reverse mode), and vmapped over
   a batch of parameters or start states (:func:`stack`, :func:`broadcast`); the batch axis can
   be sharded over devices like any leading axis (and one Run's pair list split over several
-  devices: :func:`rollout_split`). Nothing raises inside jit: a list that did not
+  devices: :func:`rollout_split`; its spheres partitioned by space: :mod:`diffdem.domains`).
+  Nothing raises inside jit: a list that did not
   fit sets a sticky flag in the Run, which :func:`overflowed` reads on the host for one run or
   for any member of a batch. A Run that overflowed must not be trusted.
 * :func:`advance` (host) is the rollout jitted (vmapped with ``batched=True``), redone from its
