@@ -155,18 +155,27 @@ def ensemble(root: Path = ROOT) -> str:
 
 
 def split_pairs(root: Path = ROOT) -> str:
-    """One run split over host devices (benchmarks/results/split_pairs_cpu.json)."""
+    """One run on several host devices (benchmarks/results/split_pairs_cpu.json): its pair
+    list split, or its spheres partitioned by space."""
     doc = json.loads((root / "benchmarks/results/split_pairs_cpu.json").read_text())
     parts = []
     for row in doc["rows"]:
         ps = row["particle_steps_per_s"]
-        best = max(("split", "split, single-threaded"), key=lambda w: ps[w])
-        parts.append(f"{row['case']}: {ps[best]:.3g} ({best}), {ps[best] / ps['default']:.2f}x "
-                     f"one device with XLA's threads ({ps['default']:.3g}) and "
-                     f"{ps[best] / ps['one core']:.2f}x one pinned core ({ps['one core']:.3g}); "
-                     f"positions {row['max_position_difference_per_radius']:.1g} radii apart")
+        text = []
+        for kind, ways in (("pairs split", ("split", "split, single-threaded")),
+                           ("domains", ("domains", "domains, single-threaded"))):
+            if ways[0] not in ps:
+                continue
+            best = max(ways, key=lambda w: ps[w])
+            text.append(f"{kind} {ps[best]:.3g} ({best}, {ps[best] / ps['default']:.2f}x "
+                        f"and {ps[best] / ps['one core']:.2f}x)")
+        parts.append(f"{row['case']}: one device with XLA's threads {ps['default']:.3g}, one "
+                     f"pinned core {ps['one core']:.3g}; " + ", ".join(text)
+                     + f"; positions {row['max_position_difference_per_radius']:.1g} radii "
+                     "apart")
     load = doc["load_average_at_start"][0], doc["load_average_at_end"][0]
-    return (f"One run split over {doc['devices']} host devices on {doc['cpus']} cores "
+    return (f"One run on {doc['devices']} host devices on {doc['cpus']} cores, each ratio "
+            "against XLA's threads, then one core "
             f"(`benchmarks/results/split_pairs_cpu.md`, {doc['rounds']} rounds; load average "
             f"{load[0]:.2f} at the start, {load[1]:.2f} at the end), particle-steps/s: "
             + "; ".join(parts) + ".")
