@@ -1,5 +1,6 @@
-"""One run partitioned by space over (forced) CPU devices: the trajectory, the springs and the
-walls' forces of one device, the halo check's redo; the pieces it adds to the engine."""
+"""One run partitioned by space over (forced) CPU devices: the trajectory, the springs, the
+walls' forces and the derivatives of one device, the halo check's redo; the pieces it adds to
+the engine."""
 
 import json
 import os
@@ -78,7 +79,9 @@ SCENES = textwrap.dedent("""
 
 SCRIPT = textwrap.dedent("""
     import json
+    from dataclasses import replace
     import jax
+    import jax.numpy as jnp
     import numpy as np
     import diffdem  # noqa: F401  (float64)
     from diffdem import domains, engine
@@ -95,7 +98,7 @@ SCRIPT = textwrap.dedent("""
         one = domains.whole_of(end)
         def listed(w):
             return {} if w is None else {f"{p} {t}": v.tolist() for p, t, v in zip(*w)}
-        return {"devices": len(devices), "redone": redone, "builds": int(end.nbrs.builds),
+        return end, {"devices": len(devices), "redone": redone, "builds": int(end.nbrs.builds),
                 "dx": float(np.max(np.abs(drec.position - rec.position))),
                 "dv": float(np.max(np.abs(whole.velocity - one.velocity))),
                 "dx_end": float(np.max(np.abs(whole.position - one.position))),
@@ -106,9 +109,38 @@ SCRIPT = textwrap.dedent("""
                 "listed": [listed(w) for w in one.listed],
                 "listed_split": [listed(w) for w in whole.listed], "radius": 3e-3}
 
-    out = {"bed": compare(*scenes.bed(), tuple(jax.devices()), 8, 4)}
+    def derivatives(end, params, devices):
+        # d(mean square speed after 40 more steps)/d(friction), one device and split
+        dom = domains.split(domains.whole_of(end), end, params, devices)
+        active = domains.on_every(jnp.int32(2), devices)
+        n = end.state.position.shape[0]
+
+        def one(mu):
+            p = replace(params, friction=params.friction.at[0, 0].set(mu))
+            r, _ = engine.rollout(end, p, 2, 20, True, False)
+            return jnp.mean(jnp.sum(r.state.velocity**2, -1)), r.nbrs.overflow
+
+        def split(mu):
+            table = params.friction.at[0, 0].set(mu)
+            p = replace(dom.params, friction=jnp.broadcast_to(table, dom.params.friction.shape))
+            r, _ = domains.rollout(dom.run, p, dom.tables, active, 2, 20, False, devices,
+                                   dom.axis, checkpoint=True)
+            v2 = jnp.where(dom.tables.own[..., None], r.state.velocity**2, 0.0)
+            return jnp.sum(v2) / n, jnp.any(r.nbrs.overflow)
+
+        mu, out = jnp.asarray(0.34), {}
+        for name, f in (("one", one), ("split", split)):
+            value, jvp, over = jax.jit(lambda m, f=f: jax.jvp(f, (m,), (1.0,), has_aux=True))(mu)
+            out[name] = {"value": float(value), "jvp": float(jvp), "overflow": bool(over)}
+        grad, over = jax.jit(jax.grad(split, has_aux=True))(mu)
+        out["split"].update(grad=float(grad), grad_overflow=bool(over))
+        return out
+
+    run, params = scenes.bed()
+    end, out = compare(run, params, tuple(jax.devices()), 8, 4)
+    out = {"bed": out, "derivatives": derivatives(end, params, tuple(jax.devices()))}
     domains.GROW = 1.0  # halos exactly as wide as the cut needs: the flying spheres outrun them
-    out["gas"] = compare(*scenes.gas(), tuple(jax.devices())[:2], 10, 5, margin=0.0)
+    out["gas"] = compare(*scenes.gas(), tuple(jax.devices())[:2], 10, 5, margin=0.0)[1]
     print(json.dumps(out))
 """)
 
@@ -159,6 +191,16 @@ def test_a_halo_outrun_within_a_chunk_is_redone_wider(runs):
     assert r["redone"] >= 1
     assert r["dx"] < 1e-9 * r["radius"] and r["dx_end"] < 1e-9 * r["radius"]
     _same_springs(r["springs"], r["springs_split"])
+
+
+def test_domains_have_the_derivatives_of_one_device(runs):
+    one, split = runs["derivatives"]["one"], runs["derivatives"]["split"]
+    assert not (one["overflow"] or split["overflow"] or split["grad_overflow"])
+    assert split["value"] == pytest.approx(one["value"], rel=1e-12)
+    # forward and reverse mode through the halo exchange and the walls' sum (transposed)
+    assert one["jvp"] != 0.0
+    assert split["jvp"] == pytest.approx(one["jvp"], rel=1e-9)
+    assert split["grad"] == pytest.approx(one["jvp"], rel=1e-9)
 
 
 def _two_spheres_on_a_floor(pressed=True):

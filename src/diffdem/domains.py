@@ -430,11 +430,14 @@ def _exchange(d: int, axis: int, t: Tables, rmax, run: engine.Run, f):
 
 
 def rollout(run: engine.Run, params: Params, tables: Tables, active, n_records: int,
-            record_every: int, particles: bool, devices: tuple, axis: int):
-    """:func:`diffdem.engine.rollout` of every slab at once (pure; jit with the last five
+            record_every: int, particles: bool, devices: tuple, axis: int,
+            checkpoint: bool = False):
+    """:func:`diffdem.engine.rollout` of every slab at once (pure; jit with the last six
     static): a ``shard_map`` over ``devices``, the stacked Run, Params and Tables split along
     their leading axis, the halo exchange after every step. Records: per device, its local
-    rows and the walls' whole forces."""
+    rows and the walls' whole forces. Differentiable in ``params`` (stacked: one copy per
+    device, whose derivatives add up), forward and reverse mode (``checkpoint``: as in the
+    engine's rollout); ``active`` must be on every device (:func:`on_every`)."""
     mesh = Mesh(np.array(devices), (AXIS,))
     spec = PartitionSpec(AXIS)
 
@@ -442,8 +445,8 @@ def rollout(run: engine.Run, params: Params, tables: Tables, active, n_records: 
         r, p, t = jax.tree_util.tree_map(lambda v: v[0], (r, p, t))
         rmax = jnp.max(jnp.where(t.live, p.radius, 0.0))
         ex = functools.partial(_exchange, len(devices), axis, t, rmax)
-        out, rec = engine.rollout(r, p, n_records, record_every, False, particles, None, a,
-                                  exchange=ex)
+        out, rec = engine.rollout(r, p, n_records, record_every, checkpoint, particles, None,
+                                  a, exchange=ex)
         return jax.tree_util.tree_map(lambda v: v[None], (out, rec))
 
     return jax.shard_map(one, mesh=mesh, in_specs=(spec, spec, spec, PartitionSpec()),
@@ -451,7 +454,14 @@ def rollout(run: engine.Run, params: Params, tables: Tables, active, n_records: 
 
 
 _rollout_jit = compilation.jit(rollout, static_argnames=("n_records", "record_every",
-                                                         "particles", "devices", "axis"))
+                                                         "particles", "devices", "axis",
+                                                         "checkpoint"))
+
+
+def on_every(value, devices):
+    """``value`` with a copy on each of ``devices`` (what :func:`rollout` takes as ``active``)."""
+    return jax.device_put(value, NamedSharding(Mesh(np.array(devices), (AXIS,)),
+                                               PartitionSpec()))
 
 
 def _lists_short(lists: nb.NeighborSpec, seen: nb.Neighbors) -> bool:
@@ -487,8 +497,7 @@ def advance(dom: Domains, whole: Whole, base: engine.Run, params: Params, n_reco
     in the spheres' own order (a record's positions are every sphere's) and the redos."""
     length = n_records if length is None else max(length, n_records)
     devices, n = dom.devices, whole.rows.shape[0]
-    active = jax.device_put(jnp.int32(n_records), NamedSharding(
-        Mesh(np.array(devices), (AXIS,)), PartitionSpec()))
+    active = on_every(jnp.int32(n_records), devices)
     for tries in range(max_redo + 1):
         end, rec = _rollout_jit(dom.run, dom.params, dom.tables, active, n_records=length,
                                 record_every=record_every, particles=particles,
