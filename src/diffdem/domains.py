@@ -21,9 +21,9 @@ device's rows can touch one of its own: a chunk in which one could is redone wit
 The trajectory is one device's to rounding: the forces are summed in another order.
 
 On a CPU the devices are host devices (``XLA_FLAGS=--xla_force_host_platform_device_count=N``
-before JAX starts). Scope: one run (not a vmapped batch), forward simulation and its records;
-``rollout`` is pure and can be differentiated like the engine's, but :func:`simulate` is the
-tested path.
+before JAX starts). Scope: one run (not a vmapped batch). :func:`rollout` of a cut run is
+pure and differentiates in forward and reverse mode (tests/test_domains.py compares both
+with one device's).
 """
 
 from __future__ import annotations
