@@ -60,6 +60,20 @@ def slug(way: str) -> str:
     return "".join(ch if ch.isalnum() else "_" for ch in way)
 
 
+def clocked(go, repeats: int):
+    """``go()`` once (compiling: its time) and ``repeats`` times more: (the first call's
+    seconds, the others', the last result)."""
+    t0 = time.perf_counter()
+    go()
+    first = time.perf_counter() - t0
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        out = go()
+        times.append(time.perf_counter() - t0)
+    return first, times, out
+
+
 def timed(sim, params, steps: int, repeats: int, devices) -> dict:
     """``steps`` steps of ``sim`` by ``engine.advance`` (on ``devices``): the first call
     (compiling) and the median of ``repeats`` more; the end positions and wall forces."""
@@ -75,14 +89,7 @@ def timed(sim, params, steps: int, repeats: int, devices) -> dict:
                                      devices=devices)
         return jax.block_until_ready(end), rec
 
-    t0 = time.perf_counter()
-    go()
-    first = time.perf_counter() - t0
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        end, rec = go()
-        times.append(time.perf_counter() - t0)
+    first, times, (end, rec) = clocked(go, repeats)
     n = int(end.state.position.shape[0])
     return {"particles": n, "steps": records * record_every, "first_call_s": first,
             "all_s": times, "median_s": float(np.median(times)),
@@ -114,14 +121,7 @@ def timed_domains(sim, params, steps: int, repeats: int, devices) -> dict:
                                            particles=False)
         return jax.block_until_ready(end.run), rec, redone
 
-    t0 = time.perf_counter()
-    go()
-    first = time.perf_counter() - t0
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        end, rec, redone = go()
-        times.append(time.perf_counter() - t0)
+    first, times, (end, rec, redone) = clocked(go, repeats)
     ends = domains.gather(domains.replace(dom, run=end))
     return {"particles": int(whole.rows.shape[0]), "steps": records * record_every,
             "first_call_s": first, "all_s": times, "median_s": float(np.median(times)),
