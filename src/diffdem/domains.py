@@ -156,7 +156,7 @@ def _lookup(keys, values, want):
     return out
 
 
-def _cut(whole: Whole, radius, axis: int, d: int, reach: float, halo: int):
+def _cut(whole: Whole, axis: int, d: int, reach: float, halo: int):
     """Slabs of equal count along ``axis``: per device its own spheres (global ids, sorted),
     and the halo size that holds every sphere within ``reach`` of a neighbour's slab (at least
     ``halo``, grown by GROW when it must grow)."""
@@ -269,7 +269,7 @@ def split(whole: Whole, base: engine.Run, params: Params, devices, axis: int | N
         raise InputError(f"the halo margin must be a length of at least 0 m, got {margin:g}")
     base_lists = base.spec.lists
     reach = 2 * rmax + base_lists.skin + margin
-    blocks, m, h = _cut(whole, radius, axis, d, reach, halo)
+    blocks, m, h = _cut(whole, axis, d, reach, halo)
     gid, src, rows, tables, r_local, mat_local = _local(
         whole, blocks, m, h, radius, np.asarray(base.layout.particle_material))
     size = m + 2 * h
