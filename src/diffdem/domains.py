@@ -220,8 +220,9 @@ def _local(whole: Whole, blocks, m: int, h: int, radius, material):
 
 
 def _build_members(lists, devices, x, radius, live, walls, t):
-    """Each device's lists, built on it (a shard_map: the slabs' builds run at once; the
-    same vmapped build left to XLA's partitioner took 1.8x one slab's time on two devices)."""
+    """Each device's lists, built on it (a shard_map, one slab per device). As one vmapped
+    program on the default device the slabs' builds ran one after the other; on this 2-core
+    machine two slabs' builds here, or left to XLA's partitioner, took 1.7x one alone."""
     spec = PartitionSpec(AXIS)
 
     def one(x, r, ok, walls, t):
@@ -279,7 +280,7 @@ def split(whole: Whole, base: engine.Run, params: Params, devices, axis: int | N
     live = np.asarray(tables.live)
     walls = tuple(params.walls)
     where = NamedSharding(Mesh(np.array(devices), (AXIS,)), PartitionSpec(AXIS))
-    # each device builds its slab's lists (the batch axis sharded: no communication)
+    # each device builds its slab's lists (no communication)
     built = [jax.device_put(a, where) for a in (rows[..., :3], r_local, live)]
     while True:
         nbrs = _build_jit(lists, devices, *built, walls, jnp.asarray(whole.time))
