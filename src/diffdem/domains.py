@@ -134,13 +134,18 @@ def whole_of(run: engine.Run) -> Whole:
     return Whole(float(s.time), int(s.step), rows, pairs, walls, tuple(listed))
 
 
+def _key(a, b):
+    """One int64 per (sphere, sphere) or (sphere, triangle) pair, ordered as the pairs are."""
+    return np.asarray(a).astype(np.int64) * (1 << 32) + b
+
+
 def _canonical(a, b, spring):
     """Pairs keyed (lo, hi) with the spring on lo, duplicates dropped, zero springs dropped."""
     lo, hi = np.minimum(a, b), np.maximum(a, b)
     sp = np.where((a <= b)[:, None], spring, -spring)
     keep = np.any(sp != 0.0, axis=1)
     lo, hi, sp = lo[keep], hi[keep], sp[keep]
-    key = lo.astype(np.int64) * (1 << 32) + hi
+    key = _key(lo, hi)
     _, first = np.unique(key, return_index=True)
     return lo[first], hi[first], sp[first]
 
@@ -306,12 +311,12 @@ def _local_state(whole: Whole, gid, src, rows, nbrs, lists, d) -> State:
     """The devices' stacked states: rows, and every spring looked up by the spheres' ids."""
     pi, pj = np.asarray(nbrs.pair_i), np.asarray(nbrs.pair_j)
     a, b, sp = whole.pairs
-    keys = a.astype(np.int64) * (1 << 32) + b
+    keys = _key(a, b)
     pair_spring = np.zeros(pi.shape + (3,))
     for k in range(d):
         gi, gj = src[k][pi[k]], src[k][pj[k]]
         lo, hi = np.minimum(gi, gj), np.maximum(gi, gj)
-        got = _lookup(keys, sp, lo.astype(np.int64) * (1 << 32) + hi)
+        got = _lookup(keys, sp, _key(lo, hi))
         got = np.where((gi <= gj)[:, None], got, -got)
         pair_spring[k] = np.where((pi[k] != pj[k])[:, None], got, 0.0)
     wall_spring, listed = [], []
@@ -326,10 +331,11 @@ def _local_state(whole: Whole, gid, src, rows, nbrs, lists, d) -> State:
         hist = np.zeros(p.shape + (3,))
         if whole.listed[w] is not None:
             gp, gt, gs = whole.listed[w]
-            order = np.argsort(gp.astype(np.int64) * (1 << 32) + gt)
-            keys_w = (gp.astype(np.int64) * (1 << 32) + gt)[order]
+            keys_w = _key(gp, gt)
+            order = np.argsort(keys_w)
+            keys_w = keys_w[order]
             for k in range(d):
-                want = src[k][p[k]].astype(np.int64) * (1 << 32) + np.maximum(tri[k], 0)
+                want = _key(src[k][p[k]], np.maximum(tri[k], 0))
                 got = _lookup(keys_w, gs[order], want)
                 hist[k] = np.where(((tri[k] >= 0) & (gid[k][p[k]] >= 0))[:, None], got, 0.0)
         listed.append(jnp.asarray(hist))

@@ -871,12 +871,11 @@ def cut(spec: NeighborSpec, nbrs: Neighbors, state):
     return _fit_lists(spec, nbrs, state, take)
 
 
-def rebuild_into(spec: NeighborSpec, nbrs: Neighbors, state, params, live=None):
+def rebuild_into(spec: NeighborSpec, nbrs: Neighbors, state, params):
     """Fresh lists with ``spec``'s capacities at the state's positions, springs carried over
     (for a start list that itself overflowed, so that re-padding it would not be enough).
-    Jittable (``spec`` static); jit it, as diffdem.engine does: op by op it is slow.
-    ``live``: see :func:`build`."""
-    new = build(spec, state.position, params.radius, tuple(params.walls), state.time, live)
+    Jittable (``spec`` static); jit it, as diffdem.engine does: op by op it is slow."""
+    new = build(spec, state.position, params.radius, tuple(params.walls), state.time)
     ps, ms = _remap_state(nbrs, new, state.pair_spring, state.listed_spring)
     new = replace(new, builds=nbrs.builds + 1)
     return new, replace(state, pair_spring=ps, listed_spring=ms)
