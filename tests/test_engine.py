@@ -391,3 +391,45 @@ def test_vmapped_rollout_rebuilds_as_one_branch():
     alone = [int(engine.advance(run, _with_e_cs(params, e), 11, 50)[0].nbrs.builds)
              for e in (0.4, 0.9)]
     assert builds[0] == builds[1] >= max(alone) >= 2
+
+
+def _resting_layer(n_side=3):
+    """A square layer of equal spheres, side by side in contact, resting on a floor."""
+    g = np.stack(np.meshgrid(np.arange(n_side), np.arange(n_side), indexing="ij"),
+                 -1).reshape(-1, 2)
+    x = np.column_stack([g * 2 * R, np.full(len(g), R)])
+    params = Params.of(np.full(len(x), R), SOFT, [[0.86, 0.68], [0.68, 0.68]],
+                       [[0.34, 0.28], [0.28, 0.28]], walls=(Plane.make(),))
+    return x, params
+
+
+def test_automatic_refit_cuts_a_still_bed_only_where_it_pays(monkeypatch):
+    """``simulate``'s default refit: lists with 3x room around a layer at rest are cut after
+    the second chunk (the first with a chunk before it to compare) when the steps left make
+    it pay (the bound lowered so that this small run
+    qualifies), giving the trajectory of the uncut run; at the shipped bound, and on a bed
+    whose contacts are still forming, they are not cut."""
+    x, params = _resting_layer()
+    sim = engine.setup(x, params, np.zeros(len(x), int), [1], Model(dt=2e-6), skin=2e-5,
+                       capacity_factor=3.0)
+    never, rec_never = engine.simulate(sim, params, 6, 50, chunk_records=2, refit_at=None)
+    shipped, _ = engine.simulate(sim, params, 6, 50, chunk_records=2)
+    assert shipped.spec.lists == sim.spec.lists  # 2700 particle-steps never pay a compilation
+    monkeypatch.setattr(engine, "AUTO_REFIT_WORTH", 1.0)
+    cut, rec_cut = engine.simulate(sim, params, 6, 50, chunk_records=2)
+    assert cut.spec.lists.pair_capacity < sim.spec.lists.pair_capacity
+    assert not engine.overflowed(cut)
+    np.testing.assert_array_equal(np.asarray(cut.state.position),
+                                  np.asarray(never.state.position))
+    np.testing.assert_array_equal(rec_cut.wall_force_mean, rec_never.wall_force_mean)
+    # the same spheres thrown together: the touching pairs grow over the first chunk
+    v = -0.3 * (x - x.mean(0)) * [1, 1, 0] / R
+    moving = engine.setup(x * [1.05, 1.05, 1], params, np.zeros(len(x), int), [1],
+                          Model(dt=2e-6), velocity=v, skin=2e-5, capacity_factor=3.0)
+    held = nb.census(moving.spec.lists, moving.nbrs, moving.state.position, params.radius)
+    first, _, _ = engine.advance(moving, params, 2, 250)
+    assert int(first.nbrs.max_contacts) > int(held.max_contacts)  # contacts formed
+    assert not engine._auto_refit_due(first, held, 1.15, 10**12)
+    assert engine._auto_refit_due(first, first.nbrs, 1.15, 10**12)  # had they held still
+    with pytest.raises(ValueError, match="refit_at"):
+        engine.simulate(sim, params, 2, 50, refit_at="sometimes")

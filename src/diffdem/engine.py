@@ -314,6 +314,47 @@ def refit(run: Run, params: Params, factor: float = 1.15, batched: bool = False)
     return Run(state, nbrs, run.layout, replace(run.spec, lists=lists))
 
 
+#: ``simulate(refit_at="auto")`` cuts the lists (:func:`refit`) after a chunk only where the
+#: work the cut saves over the steps still to run (its share of a step's slots,
+#: :func:`step_slots`, times the particle-steps left) comes to at least this many
+#: particle-steps: two compilations of the step, which a cut costs once (~9 s on a CPU core
+#: for the paper's bowl, whose step ran 3.6e6 particle-steps/s there)
+AUTO_REFIT_WORTH = 6e7
+#: ... where the most the lists held over that chunk (listed and touching pairs) exceeds the
+#: most they held over the chunk before by less than this share: a bed still compacting
+#: would outgrow lists cut to its present counts, each overflow a redone chunk and a
+#: compilation. (Two maxima over a chunk each: the most over a chunk of counts that come and
+#: go, as a stirred bed's do, lies above the count at any one moment.)
+AUTO_REFIT_STILL = 0.02
+#: ... and where the cut drops at least this share of the step's slots
+AUTO_REFIT_GAIN = 0.1
+
+
+def step_slots(lists: nb.NeighborSpec, n: int) -> int:
+    """What a step's work grows with, counted in slots: one per sphere, per listed pair (its
+    distance), per slot of the contact law, per wall entry (an unlisted wall: every
+    sphere). The measure :data:`AUTO_REFIT_GAIN` and :data:`AUTO_REFIT_WORTH` weigh a cut by
+    (each slot counted alike: on the dragged bowl and the settling columns the step's time
+    fell by about the share of slots a refit dropped, benchmarks/results/capacity_cpu.md)."""
+    walls = sum(c if c else n for c in lists.facet_capacity)
+    return n + lists.pair_capacity + nb.contact_slots(lists) + walls
+
+
+def _auto_refit_due(run: Run, before: nb.Neighbors, factor: float, steps_left: int) -> bool:
+    """Whether :func:`simulate`'s automatic refit cuts ``run``'s lists now, after a chunk
+    whose counters hold the most the lists held over it: ``before`` holds the most over the
+    chunk before, ``steps_left`` the particle-steps still to run (every member of a batch)."""
+    counts = nb.worst(run.nbrs)
+    start = nb.worst(before)
+    growth = max(int(counts.max_pairs) / max(int(start.max_pairs), 1),
+                 int(counts.max_contacts) / max(int(start.max_contacts), 1)) - 1.0
+    n = run.state.position.shape[-2]
+    now = step_slots(run.spec.lists, n)
+    gain = 1.0 - step_slots(nb.shrink(run.spec.lists, counts, factor), n) / now
+    return (growth < AUTO_REFIT_STILL and gain >= AUTO_REFIT_GAIN
+            and gain * steps_left >= AUTO_REFIT_WORTH)
+
+
 def advance(run: Run, params: Params, n_records: int, record_every: int = 1, *,
             batched: bool = False, particles: bool = True, grow_factor: float = GROW_FACTOR,
             max_redo: int = 8, max_pair_capacity: int | None = None,
@@ -459,7 +500,7 @@ def simulate(run: Run, params: Params, n_records: int, record_every: int = 1,
              chunk_records: int | None = None, progress=None, on_chunk=None,
              grow_factor: float = GROW_FACTOR, max_redo: int = 8,
              max_pair_capacity: int | None = None, particles: bool = True,
-             batched: bool = False, refit_at=None, refit_factor: float = 1.15,
+             batched: bool = False, refit_at="auto", refit_factor: float = 1.15,
              settling: int = 0, devices=None) -> tuple[Run, Recorded]:
     """Run ``n_records * record_every`` steps in chunks of ``chunk_records`` records, each an
     :func:`advance` (overflow: grown and redone, see there).
@@ -472,7 +513,12 @@ def simulate(run: Run, params: Params, n_records: int, record_every: int = 1,
     :func:`refit` (e.g. at the end of a settling phase, whose growth left them padded, and once
     a stirred bed has fewer touching pairs than it had at rest), before ``on_chunk`` sees the
     run; from then on an overflow grows them by ``refit_factor``, not ``grow_factor`` (on the
-    bowl, one overflow in the drag had put back the room of the settling). ``settling``: the
+    bowl, one overflow in the drag had put back the room of the settling). ``"auto"`` (the
+    default): after any chunk but the last and those of ``settling``, where the counts held
+    still over the chunk and the cut saves more than it costs (:data:`AUTO_REFIT_WORTH`; a
+    short run is never cut); the rule reads counts and capacities only, so a run cuts at the
+    same chunks every time. ``None``: never. A cut drops padding only: the trajectory is the
+    one the uncut lists give. ``settling``: the
     first this many records are a packing settling under gravity, whose lists are grown as
     ``compacting`` (:func:`diffdem.neighbors.grow`). After every chunk the lists' counters are
     set to what they hold (:func:`diffdem.neighbors.census`), so that they then count the
@@ -483,7 +529,12 @@ def simulate(run: Run, params: Params, n_records: int, record_every: int = 1,
     chunk_records = n_records if chunk_records is None else max(1, min(chunk_records, n_records))
     out, done, t0, redone, k = [], 0, _time.perf_counter(), 0, 0
     grow = grow_factor
-    refits = () if refit_at is None else tuple(np.atleast_1d(refit_at).tolist())
+    auto = isinstance(refit_at, str)
+    if auto and refit_at != "auto":
+        raise ValueError(f"refit_at must be records, 'auto' or None, got {refit_at!r}")
+    refits = () if refit_at is None or auto else tuple(np.atleast_1d(refit_at).tolist())
+    before = None  # the lists' counters after the chunk before: the most they held over it
+    members = int(np.prod(run.state.position.shape[:-1]))  # spheres, of every member
     while done < n_records:
         m = min(chunk_records, n_records - done)
         run, rec, r = advance(run, params, m, record_every, batched=batched, particles=particles,
@@ -494,12 +545,17 @@ def simulate(run: Run, params: Params, n_records: int, record_every: int = 1,
         rec = jax.tree_util.tree_map(np.asarray, rec)
         out.append(rec)
         redone += r
-        if any(done < at <= done + m for at in refits):
+        seen = run.nbrs
+        left = n_records - done - m
+        if any(done < at <= done + m for at in refits) or (
+                auto and left > 0 and done + m > settling and before is not None
+                and _auto_refit_due(run, before, refit_factor, members * left * record_every)):
             run = refit(run, params, refit_factor, batched)
             grow = refit_factor  # an overflow after it grows by as little (1.5x would undo it)
         else:  # the counters start afresh: a refit sizes the lists by the last chunk's counts
             run = replace(run, nbrs=nb.census(run.spec.lists, run.nbrs, run.state.position,
                                               params.radius))
+        before = seen
         done += m
         k += 1
         if progress is not None:
