@@ -303,8 +303,6 @@ def main() -> None:
     if args.child:
         print(json.dumps(child(args)))
         return
-    from diffdem.provenance import provenance
-
     start = os.getloadavg()
     runs = {w: [] for w in WAYS}
     with tempfile.TemporaryDirectory() as tmp:
@@ -316,11 +314,19 @@ def main() -> None:
                     f"{c} {v['median_s']:.3g} s" for c, v in runs[way][-1]["cases"].items()),
                     file=sys.stderr, flush=True)
         r = combine(args, runs, tmp)
+    saved(r, f"split_pairs_{r['platform']}", write, start)
+
+
+def saved(r: dict, name: str, write, start) -> None:
+    """``r`` with what produced it (machine, versions, command, the load average at ``start``
+    and now) written to results/``name``.json and, through ``write(r)``, ``name``.md."""
+    from diffdem.provenance import provenance
+
     r["provenance"] = provenance(sys.argv)
     r["load_average_at_start"], r["load_average_at_end"] = start, os.getloadavg()
     r["command"] = " ".join([sys.executable, *sys.argv])
     RESULTS.mkdir(exist_ok=True)
-    stem = RESULTS / f"split_pairs_{r['platform']}"
+    stem = RESULTS / name
     stem.with_suffix(".json").write_text(json.dumps(r, indent=2) + "\n")
     md = write(r)
     stem.with_suffix(".md").write_text(md)
