@@ -333,9 +333,9 @@ AUTO_REFIT_GAIN = 0.1
 def step_slots(lists: nb.NeighborSpec, n: int) -> int:
     """What a step's work grows with, counted in slots: one per sphere, per listed pair (its
     distance), per slot of the contact law, per wall entry (an unlisted wall: every
-    sphere). The measure :data:`AUTO_REFIT_GAIN` and :data:`AUTO_REFIT_WORTH` weigh a cut by
-    (each slot counted alike: on the dragged bowl and the settling columns the step's time
-    fell by about the share of slots a refit dropped, benchmarks/results/capacity_cpu.md)."""
+    sphere). The measure :data:`AUTO_REFIT_GAIN` and :data:`AUTO_REFIT_WORTH` weigh a cut by,
+    each slot counted alike (on the resting stack of benchmarks/results/auto_refit_cpu.md, a
+    cut of a fifth of these slots ran the steps 1.22x faster)."""
     walls = sum(c if c else n for c in lists.facet_capacity)
     return n + lists.pair_capacity + nb.contact_slots(lists) + walls
 
@@ -514,11 +514,11 @@ def simulate(run: Run, params: Params, n_records: int, record_every: int = 1,
     a stirred bed has fewer touching pairs than it had at rest), before ``on_chunk`` sees the
     run; from then on an overflow grows them by ``refit_factor``, not ``grow_factor`` (on the
     bowl, one overflow in the drag had put back the room of the settling). ``"auto"`` (the
-    default): after any chunk but the last and those of ``settling``, where the counts held
-    still over the chunk and the cut saves more than it costs (:data:`AUTO_REFIT_WORTH`; a
-    short run is never cut); the rule reads counts and capacities only, so a run cuts at the
-    same chunks every time. ``None``: never. A cut drops padding only: the trajectory is the
-    one the uncut lists give. ``settling``: the
+    default): after any chunk but the first, the last and those of ``settling``, where the
+    counts held still over the chunk and the cut saves more than it costs
+    (:data:`AUTO_REFIT_WORTH`; a short run is never cut); the rule reads counts and
+    capacities only, so a run cuts at the same chunks every time. ``None``: never. A cut
+    drops padding only: the trajectory is the one the uncut lists give. ``settling``: the
     first this many records are a packing settling under gravity, whose lists are grown as
     ``compacting`` (:func:`diffdem.neighbors.grow`). After every chunk the lists' counters are
     set to what they hold (:func:`diffdem.neighbors.census`), so that they then count the
