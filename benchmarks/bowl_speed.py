@@ -171,9 +171,11 @@ def whole(args, log, save_state=True):
     """The whole scene, as `diffdem bowl` runs it; saves the final state for the variants."""
     import numpy as np
 
-    from diffdem.commands.bowl import analyse, run_scene
+    from diffdem import driver
     from diffdem.compilation import compile_clock, enable_persistent_cache
     from diffdem.config import load_bowl_config
+    from diffdem.observables import summarise
+    from diffdem.scenes import bowl
 
     if args.cache_dir:  # a persistent compilation cache (empty for the cold run)
         enable_persistent_cache(args.cache_dir)
@@ -190,7 +192,8 @@ def whole(args, log, save_state=True):
         marks.append((p.sim_time, p.steps_done, p.wall_seconds))
 
     t0, compiling = time.perf_counter(), compile_clock()
-    res = run_scene(cfg, progress=progress)
+    scene = bowl.scene(cfg)
+    res = driver.run(scene, progress=progress)
     wall = time.perf_counter() - t0
     compile_s = compiling()
     n = len(res["r"])
@@ -199,7 +202,7 @@ def whole(args, log, save_state=True):
     _, s_steps, s_wall = marks[k]
     # the first chunk holds the compilation: its time is reported apart
     first = marks[0]
-    summary = analyse(cfg, res)
+    summary = summarise(scene, res)
     summary.pop("series")
     state = res["state"]
     # the end state beside the results (the default, STATE, is where profile_bowl_step looks)

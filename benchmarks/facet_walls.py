@@ -54,9 +54,10 @@ def make_state(cfg):
     """Settle the paper's bowl (analytic walls) and drag DRAG seconds; save the state."""
     import numpy as np
 
-    from diffdem.commands.bowl import run_scene
+    from diffdem import driver
+    from diffdem.scenes import bowl
 
-    res = run_scene(cfg, until=cfg["run"]["settle_time"] + DRAG)
+    res = driver.run(bowl.scene(cfg), until=cfg["run"]["settle_time"] + DRAG)
     s = res["state"]
     RESULTS.mkdir(exist_ok=True)
     np.savez(STATE, position=np.asarray(s.position), velocity=np.asarray(s.velocity),

@@ -52,7 +52,7 @@ def start_run():
     """(cfg, run, params, omega, settle, rod index, dt): the dragged state, made if missing."""
     import jax
 
-    from diffdem.commands.bowl import run_scene
+    from diffdem import driver
     from diffdem.config import load_bowl_config
     from diffdem.io.checkpoint import load_checkpoint
     from diffdem.scenes import bowl
@@ -62,7 +62,7 @@ def start_run():
     if saved is None or saved.get("done", 0) == 0:
         print(f"making the start state ({START_CHUNKS} chunks of 5 ms)", flush=True)
         try:
-            run_scene(cfg, resume_file=START, stop_after=START_CHUNKS)
+            driver.run(bowl.scene(cfg), resume_file=START, stop_after=START_CHUNKS)
         except KeyboardInterrupt:
             pass
         saved = load_checkpoint(START)

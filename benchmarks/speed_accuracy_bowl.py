@@ -4,7 +4,7 @@
                                              [--revolutions N] [--report-only]
 
 Each case is the paper's bowl (the packaged 1422-sphere packing, ``diffdem bowl``'s own
-library path: ``commands.bowl.run_scene`` / ``analyse``) with one model choice changed:
+library path: ``driver.run`` / ``observables.summarise``) with one model choice changed:
 
 * ``s1``, ``s0.1``, ``s0.01``, ``s0.001``: Young's moduli scaled by S (``run.stiffness_scale``),
   each at its default time step (``run.dt_fraction`` 0.25 of r_min sqrt(rho / (S E)), so dt
@@ -73,15 +73,18 @@ def child(name: str, speed: float, revolutions: float, settle: float | None, tag
     import numpy as np
 
     import diffdem
-    from diffdem.commands.bowl import analyse, run_scene
+    from diffdem import driver
+    from diffdem.observables import summarise
     from diffdem.provenance import provenance
+    from diffdem.scenes import bowl
 
     cfg = config(name, speed, revolutions, settle)
     RUNS.mkdir(parents=True, exist_ok=True)
     resume = RUNS / f"{tag}.resume"
-    res = run_scene(cfg, resume_file=resume)
+    scene = bowl.scene(cfg)
+    res = driver.run(scene, resume_file=resume)
     wall = res["wall_s"]  # over all the invocations that ran the case (killed and resumed)
-    summary = analyse(cfg, res)
+    summary = summarise(scene, res)
     summary.pop("series")
     n = len(res["r"])
     row = {key: summary[key] for key in ("F_n_mean_N", "F_n_sem_N", "F_n_std_N",

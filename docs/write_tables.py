@@ -6,7 +6,7 @@ Usage: python docs/write_tables.py   (tests/test_schema.py fails while they diff
 
 from pathlib import Path
 
-from diffdem.commands.calibrate import TABLES as CALIBRATE_TABLES
+from diffdem.calibrate.joint import TABLES as CALIBRATE_TABLES
 from diffdem.config import TABLES
 from diffdem.scenes.bowl import BOWL_TABLES
 from diffdem.schema import replace_tables

@@ -8,11 +8,25 @@ import time
 import numpy as np
 import pytest
 
+from diffdem import driver
 from diffdem.cli import main
-from diffdem.commands.bowl import analyse, replica, replica_velocities, run_scene
 from diffdem.config import load_bowl_config
 from diffdem.io.checkpoint import load_checkpoint
+from diffdem.observables import replica, summarise
 from diffdem.scenes import bowl
+
+
+def run_scene(cfg, **options):
+    """The bowl of ``cfg`` built once and run by the driver."""
+    return driver.run(bowl.scene(cfg), **options)
+
+
+def analyse(cfg, res):
+    return summarise(bowl.scene(cfg), res)
+
+
+def replica_velocities(cfg, n):
+    return bowl.scene(cfg).replicas.velocities(n)
 
 SMALL = {("media", "count"): 150, ("rod", "bottom"): 0.004, ("run", "settle_time"): 0.02,
          ("run", "revolutions"): 0.08, ("run", "window_start"): 0.02,
@@ -98,7 +112,7 @@ def test_workpiece_frame_follows_the_rod():
 
 
 def test_a_run_resumed_after_a_refit_grows_its_lists_as_the_uninterrupted_run():
-    from diffdem.commands.bowl import REFIT_FACTOR, REFIT_MIN_STEPS, refit_plan
+    from diffdem.driver import REFIT_FACTOR, REFIT_MIN_STEPS, refit_plan
     from diffdem.engine import GROW_FACTOR
 
     n = 3 * REFIT_MIN_STEPS  # records of one step each: refits at both points are due
@@ -248,7 +262,7 @@ def _stl_scene(tmp_path):
     """The facet model's own bowl (floor and wall) and rod written as STL files in mm."""
     from diffdem.io.stl import write_stl
 
-    surf = bowl.surfaces(load_bowl_config(None), 0.0)
+    surf = bowl.scene(load_bowl_config(None)).surfaces(0.0)
     write_stl(tmp_path / "bowl.stl", 1e3 * surf["bowl"])
     write_stl(tmp_path / "rod.stl", 1e3 * surf["rod"], binary=False)
     cfg = tmp_path / "stl.toml"
@@ -263,7 +277,7 @@ def test_stl_walls_are_the_surfaces_of_the_files(tmp_path):
     census and the grid follow the STL bowl's bounding cylinder."""
     cfg = load_bowl_config(_stl_scene(tmp_path))
     walls, rod_wall = bowl.walls_of(cfg)
-    surf = bowl.surfaces(load_bowl_config(None), 0.0)
+    surf = bowl.scene(load_bowl_config(None)).surfaces(0.0)
     assert rod_wall == 1 and len(walls) == 2
 
     def key(c):
@@ -273,9 +287,9 @@ def test_stl_walls_are_the_surfaces_of_the_files(tmp_path):
         np.testing.assert_allclose(np.sort(key(a), axis=0), np.sort(key(b), axis=0), atol=1e-9)
 
     same(np.asarray(walls[0].triangle_corners), surf["bowl"])
-    later = bowl.surfaces(cfg, cfg["run"]["settle_time"] + 0.01)
-    same(later["rod"], bowl.surfaces(load_bowl_config(None),
-                                     cfg["run"]["settle_time"] + 0.01)["rod"])
+    later = bowl.scene(cfg).surfaces(cfg["run"]["settle_time"] + 0.01)
+    same(later["rod"], bowl.scene(load_bowl_config(None)).surfaces(
+        cfg["run"]["settle_time"] + 0.01)["rod"])
     R, floor, rim = bowl.extent(cfg)
     assert R == pytest.approx(0.05, rel=1e-6) and floor == 0.0 and rim == pytest.approx(0.1)
     assert bowl.rod_reach(cfg) == pytest.approx(0.03, rel=1e-6)

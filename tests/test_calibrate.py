@@ -10,13 +10,12 @@ import pytest
 
 from diffdem.calibrate import bowl as be
 from diffdem.calibrate.experiment import Experiment, components, fit, fit_all, joint, rename
+from diffdem.calibrate.joint import default_values
 from diffdem.calibrate.least_squares import Interval, Shifted
 from diffdem.cli import main
-from diffdem.commands.bowl import stored_parameters
-from diffdem.commands.calibrate import default_values
 from diffdem.config import load_bowl_config
 from diffdem.errors import InputError
-from diffdem.scenes.bowl import BOWL_TABLES
+from diffdem.scenes.bowl import BOWL_TABLES, stored_parameters
 
 MU = "contact.friction_cs"
 

@@ -4,7 +4,10 @@ of lower ones, never of a higher one (so a lower piece can be read, tested and r
 import ast
 from pathlib import Path
 
-SRC = Path(__file__).parents[1] / "src"
+ROOT = Path(__file__).parents[1]
+SRC = ROOT / "src"
+#: folders whose code uses the library as a user's would: through its API, never a command
+USERS = ("tests", "benchmarks", "calibration", "docs")
 
 #: layers from the bottom; a module belongs to the first prefix that matches its name
 LAYERS = [
@@ -19,7 +22,8 @@ LAYERS = [
     ("diffdem.forces",),
     ("diffdem.neighbors", "diffdem.integrate"),
     ("diffdem.engine", "diffdem.health", "diffdem.snapshot", "diffdem.verification",
-     "diffdem.scenes", "diffdem.config"),
+     "diffdem.scene", "diffdem.observables", "diffdem.scenes", "diffdem.config"),
+    ("diffdem.driver", "diffdem.outputs", "diffdem.study"),
     ("diffdem.calibrate", "diffdem.sensitivity", "diffdem.domains"),
     ("diffdem.commands", "diffdem.cli"),
 ]
@@ -61,3 +65,23 @@ def test_every_module_imports_downward_only():
             if _layer(target) > _layer(module):
                 upward.append(f"{module}:{line} imports {target}")
     assert not upward, upward
+
+
+def test_only_the_command_line_imports_the_commands():
+    """A command is a thin shell over the library (arguments, one call, an exit code): the
+    studies, benchmarks and tests use the library itself, so nothing they need lives in a
+    command."""
+    found = []
+    for folder in USERS:
+        for path in sorted((ROOT / folder).rglob("*.py")):
+            for target, line in _imports(path):
+                if target.startswith("diffdem.commands"):
+                    found.append(f"{path.relative_to(ROOT)}:{line} imports {target}")
+    for path in sorted(SRC.rglob("*.py")):
+        module = ".".join(path.relative_to(SRC).with_suffix("").parts)
+        if module.startswith(("diffdem.commands", "diffdem.cli")):
+            continue
+        for target, line in _imports(path):
+            if target.startswith("diffdem.commands"):
+                found.append(f"{module}:{line} imports {target}")
+    assert not found, found

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from diffdem.commands.calibrate import TABLES as CALIBRATE_TABLES
+from diffdem.calibrate.joint import TABLES as CALIBRATE_TABLES
 from diffdem.config import TABLES, parse_drop_config
 from diffdem.errors import InputError
 from diffdem.scenes.bowl import BOWL_TABLES

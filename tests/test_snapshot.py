@@ -48,8 +48,8 @@ def test_contacts_give_the_hertz_forces_and_the_contact_numbers():
 
 def test_vtk_files_hold_the_contacts(tmp_path):
     meshio = pytest.importorskip("meshio")
-    from diffdem.commands.bowl import network
     from diffdem.io import vtk
+    from diffdem.outputs import network
 
     run, params, _, _ = _state()
     snap = snapshot.contacts(run, params)

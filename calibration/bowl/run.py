@@ -5,7 +5,7 @@ Usage:
     python calibration/bowl/run.py --speeds 0.25 0.5 1.0 --revolutions 1.25
     python calibration/bowl/run.py --stiffness-scale 1 --speeds 0.25 --revolutions 2.25 --replica 1
 
-Each case runs `diffdem bowl`'s library path (diffdem.commands.bowl.run_scene / analyse) with a
+Each case runs `diffdem bowl`'s library path (diffdem.driver.run / observables.summarise) with a
 resume file in runs/ (one per stiffness and rod speed, kept when a case ends), so a killed
 study continues where it stopped and a case with more revolutions continues from the end of
 a shorter one (a 4.75-revolution run grows to 13 without running its first 4.75 again);
@@ -47,9 +47,12 @@ def main(argv=None):
         write_summary(json.loads((HERE / "results.json").read_text()))
         return
 
-    from diffdem.commands.bowl import analyse, plot_force, run_scene
+    from diffdem import driver
     from diffdem.config import load_bowl_config
+    from diffdem.observables import summarise
+    from diffdem.outputs import plot_series
     from diffdem.provenance import provenance
+    from diffdem.scenes import bowl
 
     runs = HERE / "runs"
     runs.mkdir(exist_ok=True)
@@ -64,11 +67,12 @@ def main(argv=None):
                                       ("run", "window_end"): args.revolutions,
                                       ("run", "first_replica"): args.replica})
         # one resume file per scene, whatever its length: a case with more revolutions
-        # continues from the end of a shorter one (diffdem.commands.bowl.EXTENDABLE)
+        # continues from the end of a shorter one (diffdem.scenes.bowl.EXTENDABLE)
         resume = runs / f"s{args.stiffness_scale:g}_v{v:g}{rep}.resume"
-        res = run_scene(cfg, resume_file=resume)  # its wall time: over all its invocations
+        scene = bowl.scene(cfg)
+        res = driver.run(scene, resume_file=resume)  # its wall time: over all its invocations
         wall, invocations = res["wall_s"], res["invocations"]
-        summary = analyse(cfg, res)
+        summary = summarise(scene, res)
         series = summary.pop("series")
         n = len(res["r"])
         summary.update({"particles": n, "steps": res["steps"], "dt_s": res["dt"],
@@ -80,7 +84,8 @@ def main(argv=None):
                         "note": "wall time summed over the invocations that ran the case "
                                 "(killed and resumed: each counts until its last saved "
                                 "chunk)"})
-        plot_force(HERE / f"F_n_{name}.png", series, summary)
+        plot_series(HERE / f"F_n_{name}.png", series, summary, "F_n", "N",
+                    scene.references["F_n"])
         summary["provenance"] = provenance(argv if argv is not None else sys.argv)
         # read again: another invocation (another replica, on the other core) may have
         # written its case since this one started

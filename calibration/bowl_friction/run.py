@@ -38,7 +38,7 @@ SCENE = HERE / "scene.toml"
 
 
 def _calibrate(toml: Path, out: Path) -> dict:
-    from diffdem.commands.calibrate import calibrate, load
+    from diffdem.calibrate.joint import calibrate, load
     from diffdem.provenance import provenance
 
     rep = calibrate(load(str(toml)))
@@ -95,7 +95,7 @@ def main(argv=None):
     args = ap.parse_args(argv)
     results = HERE / "results"
     if args.make_run is not None:
-        from diffdem.commands.calibrate import make_run
+        from diffdem.calibrate.joint import make_run
 
         make_run(SCENE, PARAMETER, args.make_run, HERE / "long")
         return

@@ -81,7 +81,7 @@ def read(out: Path, value: float) -> dict:
 
 def long_case(parameter: str, value: float, run: bool = True) -> dict | None:
     """A run of the long scene (LONG_SCENE) at ``parameter = value``, made if missing."""
-    from diffdem.commands.calibrate import make_run, run_file
+    from diffdem.calibrate.joint import make_run, run_file
 
     folder, _ = LONG[parameter]
     out = run_file(folder, parameter, value)

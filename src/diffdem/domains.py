@@ -560,9 +560,7 @@ def simulate(run: engine.Run, params: Params, n_records: int, record_every: int 
         if progress is not None:
             progress(Progress(k, done * record_every, n_records * record_every,
                               _time.perf_counter() - t0, redone, dom.halo))
-    recs = engine.Recorded(*(np.concatenate([getattr(r, f) for r in out])
-                             for f in engine.Recorded._fields))
-    return whole, recs, redone
+    return whole, engine.concatenated(out), redone
 
 
 def _records(dom: Domains, rec: engine.Recorded, m: int, n: int, particles: bool):

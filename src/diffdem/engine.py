@@ -86,6 +86,16 @@ class Recorded(NamedTuple):
     wall_torque: jnp.ndarray  # (W, 3) about the lab origin
     wall_torque_mean: jnp.ndarray
     rebuilds: jnp.ndarray  # number of list builds so far
+    #: what ``rollout(observe=fn)`` evaluated at each record step: ``fn(state, params)``, a
+    #: pytree (None without one)
+    observed: object = None
+
+
+def concatenated(parts, axis: int = 0) -> Recorded:
+    """Chunks' records joined along the record axis (``axis``: 1 behind a batch axis), as
+    NumPy arrays."""
+    return jax.tree_util.tree_map(lambda *a: np.concatenate([np.asarray(b) for b in a], axis),
+                                  *parts)
 
 
 @dataclass(frozen=True)
@@ -128,7 +138,7 @@ def step(run: Run, params: Params, axis_name=None, pair_axis=None) -> tuple[Run,
 
 def rollout(run: Run, params: Params, n_records: int, record_every: int = 1,
             checkpoint: bool = True, particles: bool = True, axis_name=None, active=None,
-            pair_axis=None, exchange=None) -> tuple[Run, Recorded]:
+            pair_axis=None, exchange=None, observe=None) -> tuple[Run, Recorded]:
     """``n_records * record_every`` steps in one scan under ``run.spec`` (pure; jit with
     ``n_records``, ``record_every``, ``checkpoint`` and ``particles`` static). Check
     :func:`overflowed` on the result before trusting it. With ``checkpoint`` each record
@@ -147,7 +157,10 @@ def rollout(run: Run, params: Params, n_records: int, record_every: int = 1,
     whole Run but its share of the pair springs), the pair list is split over the axis's
     devices (:func:`rollout_split`). ``exchange`` (static, optional): ``(run, forces) -> (run,
     forces)`` after every step, inside the step's checkpoint (a domain's halo exchange,
-    :mod:`diffdem.domains`)."""
+    :mod:`diffdem.domains`). ``observe`` (static, optional): ``fn(state, params) -> pytree``
+    evaluated at every record step and recorded as ``Recorded.observed`` (a scene's
+    observables: the slope of a free surface, a mean speed), as diffrax's ``SaveAt(fn=...)``:
+    a long run then keeps what it measures, not every sphere."""
 
     def segment(carry, _):
         def body(c, _):
@@ -161,7 +174,7 @@ def rollout(run: Run, params: Params, n_records: int, record_every: int = 1,
         x, v, w = ((s.position, s.velocity, s.spin) if particles  # (empty: varying as s does)
                    else (jnp.zeros((0, 3), s.position.dtype) + 0.0 * s.time,) * 3)
         rec = Recorded(s.time, x, v, w, wf[-1], jnp.mean(wf, 0), wt[-1], jnp.mean(wt, 0),
-                       n.builds)
+                       n.builds, None if observe is None else observe(s, params))
         return (s, n), rec
 
     seg = jax.checkpoint(segment) if checkpoint else segment
@@ -183,11 +196,12 @@ def rollout(run: Run, params: Params, n_records: int, record_every: int = 1,
 
 
 def _rollout_batch(run: Run, params: Params, n_records: int, record_every: int,
-                   checkpoint: bool, particles: bool, active=None):
+                   checkpoint: bool, particles: bool, active=None, observe=None):
     """:func:`rollout` vmapped over the leading axis of ``run`` and ``params`` (``active`` is
     the batch's, not a member's: the gate stays a branch)."""
     return jax.vmap(lambda r, p: rollout(r, p, n_records, record_every, checkpoint, particles,
-                                         BATCH_AXIS, active), axis_name=BATCH_AXIS)(run, params)
+                                         BATCH_AXIS, active, observe=observe),
+                    axis_name=BATCH_AXIS)(run, params)
 
 
 #: the vmap axis of a batched rollout (the batch rebuilds its lists together)
@@ -232,8 +246,8 @@ def replicated(tree, devices):
 
 
 _STATIC = ("n_records", "record_every", "checkpoint", "particles")
-_rollout = compilation.jit(rollout, static_argnames=_STATIC)
-_rollout_batched = compilation.jit(_rollout_batch, static_argnames=_STATIC)
+_rollout = compilation.jit(rollout, static_argnames=_STATIC + ("observe",))
+_rollout_batched = compilation.jit(_rollout_batch, static_argnames=_STATIC + ("observe",))
 _rollout_split_jit = compilation.jit(rollout_split, static_argnames=_STATIC + ("devices",))
 
 
@@ -358,8 +372,8 @@ def _auto_refit_due(run: Run, before: nb.Neighbors, factor: float, steps_left: i
 def advance(run: Run, params: Params, n_records: int, record_every: int = 1, *,
             batched: bool = False, particles: bool = True, grow_factor: float = GROW_FACTOR,
             max_redo: int = 8, max_pair_capacity: int | None = None,
-            compacting: bool = False, length: int | None = None, devices=None
-            ) -> tuple[Run, Recorded, int]:
+            compacting: bool = False, length: int | None = None, devices=None,
+            observe=None) -> tuple[Run, Recorded, int]:
     """The rollout on the host, trusted: jitted (with ``batched``, vmapped over the leading axis
     of ``run`` and ``params``), and while the lists of any member overflowed, redone from
     ``run`` with capacities grown to ``grow_factor`` times the largest counts any member saw (at
@@ -369,7 +383,8 @@ def advance(run: Run, params: Params, n_records: int, record_every: int = 1, *,
     the first ``n_records`` are run (:func:`rollout`'s ``active``; by default ``n_records``):
     chunks of different lengths then share one program. ``devices`` (two or more, one Run):
     the pair list split over them (:func:`rollout_split`); the Run comes back with a copy on
-    each. Returns the Run after the steps (its
+    each. ``observe``: see :func:`rollout` (not with ``devices``). Returns the Run after the
+    steps (its
     spec grown if needed), the records (device arrays) and the number of redos."""
     length = n_records if length is None else max(length, n_records)
     redone = 0
@@ -383,6 +398,8 @@ def advance(run: Run, params: Params, n_records: int, record_every: int = 1, *,
     if devices is not None:
         if batched:
             raise ValueError("a batch runs on one device per member (diffdem.sweep), not split")
+        if observe is not None:
+            raise ValueError("observables are recorded on one device (not with devices=)")
         rollout_jit = functools.partial(_rollout_split_jit, devices=devices)
         params, active = replicated((params, active), devices)
     axis = 1 if batched else 0
@@ -390,8 +407,9 @@ def advance(run: Run, params: Params, n_records: int, record_every: int = 1, *,
     def go(run):
         if devices is not None:
             run = replicated(split_ready(run, len(devices)), devices)
+        extra = {} if observe is None else {"observe": observe}
         out, rec = rollout_jit(run, params, length, record_every, False, particles,
-                               active=active)
+                               active=active, **extra)
         if length > n_records:
             rec = jax.tree_util.tree_map(
                 lambda a: jax.lax.slice_in_dim(a, 0, n_records, axis=axis), rec)
@@ -501,7 +519,7 @@ def simulate(run: Run, params: Params, n_records: int, record_every: int = 1,
              grow_factor: float = GROW_FACTOR, max_redo: int = 8,
              max_pair_capacity: int | None = None, particles: bool = True,
              batched: bool = False, refit_at="auto", refit_factor: float = 1.15,
-             settling: int = 0, devices=None) -> tuple[Run, Recorded]:
+             settling: int = 0, devices=None, observe=None) -> tuple[Run, Recorded]:
     """Run ``n_records * record_every`` steps in chunks of ``chunk_records`` records, each an
     :func:`advance` (overflow: grown and redone, see there).
 
@@ -524,7 +542,7 @@ def simulate(run: Run, params: Params, n_records: int, record_every: int = 1,
     set to what they hold (:func:`diffdem.neighbors.census`), so that they then count the
     most of the next chunk; every chunk, the last and shorter one too, runs one compiled
     program (:func:`advance`'s ``length``). ``devices``: one run with its pair list split
-    over them (:func:`advance`).
+    over them (:func:`advance`). ``observe``: recorded at every record (:func:`rollout`).
     """
     chunk_records = n_records if chunk_records is None else max(1, min(chunk_records, n_records))
     out, done, t0, redone, k = [], 0, _time.perf_counter(), 0, 0
@@ -541,7 +559,7 @@ def simulate(run: Run, params: Params, n_records: int, record_every: int = 1,
                               grow_factor=grow, max_redo=max_redo,
                               max_pair_capacity=max_pair_capacity,
                               compacting=done < settling, length=chunk_records,
-                              devices=devices)
+                              devices=devices, observe=observe)
         rec = jax.tree_util.tree_map(np.asarray, rec)
         out.append(rec)
         redone += r
@@ -564,7 +582,4 @@ def simulate(run: Run, params: Params, n_records: int, record_every: int = 1,
                               int(np.max(run.nbrs.builds))))
         if on_chunk is not None:
             on_chunk(run, rec)
-    axis = 1 if batched else 0
-    recs = Recorded(*(np.concatenate([getattr(r, f) for r in out], axis=axis)
-                      for f in Recorded._fields))
-    return run, recs
+    return run, concatenated(out, 1 if batched else 0)

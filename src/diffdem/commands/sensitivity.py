@@ -91,10 +91,8 @@ def _out_dir(args):
 
 
 def run_bowl(args) -> int:
-    import math
 
-    from diffdem import engine
-    from diffdem.commands.bowl import run_scene
+    from diffdem import driver, engine
     from diffdem.config import load_bowl_config
     from diffdem.provenance import provenance
     from diffdem.scenes import bowl
@@ -119,22 +117,18 @@ def run_bowl(args) -> int:
     if not names:
         raise InputError("--params: no parameter named")
     out_dir = _out_dir(args)
-    x, r = bowl.read_packing(cfg.packing or bowl.packaged_packing(), cfg["media"].get("count"))
-    bowl.check_geometry(cfg, x, r)
-    dt, _ = bowl.time_step(cfg, r)
-    omega = cfg["rod"]["speed"] / cfg["rod"]["axis_distance"]
-    w = cfg["run"]
-    start = w["settle_time"] + w["window_start"] * 2 * math.pi / omega
+    scene = bowl.scene(cfg)
+    dt, omega, w = scene.schedule.dt, scene.facts["omega"], cfg["run"]
+    start, end = scene.schedule.window
     every = max(1, min(args.segment_steps, round(w["record_interval"] / dt)))
     length = args.segment_steps // every * every
     span = args.segments * length * dt
-    end = w["settle_time"] + w["window_end"] * 2 * math.pi / omega
     if start + span > end + 1e-12:
         raise InputError(f"{args.segments} segments of {length} steps ({span:.4g} s) do not fit "
                          f"in the averaging window [{start:.4g}, {end:.4g}] s; use fewer or "
                          "shorter segments, or widen run.window_end")
-    res = run_scene(cfg, until=start)
-    params, _, _, rod = bowl.build(cfg, x, r)
+    res = driver.run(scene, until=start)
+    params, rod = scene.params, scene.facts["rod_wall"]
     now, starts = res["run"], []
     for _ in range(args.segments):
         starts.append(now)

@@ -30,6 +30,7 @@ import numpy as np
 from diffdem.contact import hertz_stiffness
 from diffdem.errors import InputError, plain
 from diffdem.materials import Material, effective_modulus, sphere_mass
+from diffdem.observables import in_frame
 from diffdem.restitution import TENSION_VARIANTS
 from diffdem.scales import check_time_step, hertz_impact
 from diffdem.schema import INTEGER, NUMBER, STRING, Key
@@ -215,7 +216,7 @@ def read_packing(path: Path, count: int | None = None) -> tuple[np.ndarray, np.n
 
 def stl_walls(cfg: BowlConfig):
     """(bowl mesh, rod mesh) of walls.model = "stl" (InputError naming a missing key or a file
-    that is not STL), cached per config."""
+    that is not STL); :func:`scene` reads them once and hands them to the helpers below."""
     from diffdem.mesh import load_stl
 
     w = cfg["walls"]
@@ -223,22 +224,20 @@ def stl_walls(cfg: BowlConfig):
         if not w.get(key):
             raise InputError(f"{cfg.source}: walls.model = \"stl\" needs walls.{key} (an STL "
                              "file)")
-    key = (w["bowl_stl"], w["rod_stl"], w["stl_scale"])
-    if key not in _STL_CACHE:
-        _STL_CACHE[key] = (load_stl(w["bowl_stl"], w["stl_scale"]),
-                           load_stl(w["rod_stl"], w["stl_scale"]))
-    return _STL_CACHE[key]
+    return load_stl(w["bowl_stl"], w["stl_scale"]), load_stl(w["rod_stl"], w["stl_scale"])
 
 
-_STL_CACHE: dict = {}
+def _meshes(cfg: BowlConfig, meshes):
+    """The STL meshes given, or read (walls.model = "stl" only)."""
+    return meshes if meshes is not None else stl_walls(cfg)
 
 
-def extent(cfg: BowlConfig) -> tuple[float, float, float]:
+def extent(cfg: BowlConfig, meshes=None) -> tuple[float, float, float]:
     """(radius, floor z, rim z) of the bowl: the keys, or an STL bowl's bounding cylinder about
     the z axis (its radius that of the vertices above the lowest level)."""
     if cfg["walls"]["model"] != "stl":
         return cfg["bowl"]["radius"], 0.0, cfg["bowl"]["height"]
-    v = np.asarray(stl_walls(cfg)[0].vertices)
+    v = np.asarray(_meshes(cfg, meshes)[0].vertices)
     floor, rim = float(v[:, 2].min()), float(v[:, 2].max())
     # the wall's vertices (above the floor's level) bound the bowl: a floor may overhang it
     wall = v[v[:, 2] > floor + 1e-6 * (rim - floor)]
@@ -246,19 +245,20 @@ def extent(cfg: BowlConfig) -> tuple[float, float, float]:
     return float(np.max(np.hypot(wall[:, 0], wall[:, 1]))), floor, rim
 
 
-def rod_reach(cfg: BowlConfig) -> float:
+def rod_reach(cfg: BowlConfig, meshes=None) -> float:
     """The rod's largest distance from the bowl's axis (m): its rim moves at omega times it."""
     if cfg["walls"]["model"] != "stl":
         return cfg["rod"]["axis_distance"] + cfg["rod"]["radius"]
-    v = np.asarray(stl_walls(cfg)[1].vertices)
+    v = np.asarray(_meshes(cfg, meshes)[1].vertices)
     return float(np.max(np.hypot(v[:, 0], v[:, 1])))
 
 
-def _check_stl_geometry(cfg: BowlConfig, x: np.ndarray, r: np.ndarray):
+def _check_stl_geometry(cfg: BowlConfig, x: np.ndarray, r: np.ndarray, meshes=None):
     """STL walls: the rod's circle stays inside the bowl's bounding cylinder and every sphere
     starts inside it (overlaps with the meshes are the engine's start check)."""
-    R, floor, rim = extent(cfg)
-    reach = rod_reach(cfg)
+    meshes = _meshes(cfg, meshes)
+    R, floor, rim = extent(cfg, meshes)
+    reach = rod_reach(cfg, meshes)
     if reach >= R:
         raise InputError(f"{cfg.source}: the rod does not fit in the bowl: its STL reaches "
                          f"{plain(round(reach, 6))} m from the axis, the bowl's STL "
@@ -274,7 +274,7 @@ def _check_stl_geometry(cfg: BowlConfig, x: np.ndarray, r: np.ndarray):
                              f"{plain(r[k])} m, {what}")
 
 
-def check_geometry(cfg: BowlConfig, x: np.ndarray, r: np.ndarray):
+def check_geometry(cfg: BowlConfig, x: np.ndarray, r: np.ndarray, meshes=None):
     """The rod must fit in the bowl and every sphere start inside the bowl, clear of its walls
     and of the rod (InputError naming the sphere otherwise)."""
     bowl, rod = cfg["bowl"], cfg["rod"]
@@ -292,7 +292,7 @@ def check_geometry(cfg: BowlConfig, x: np.ndarray, r: np.ndarray):
                          f"{plain(w['window_end'])}] rev must lie inside the "
                          f"{plain(w['revolutions'])} revolutions run")
     if cfg["walls"]["model"] == "stl":
-        _check_stl_geometry(cfg, x, r)
+        _check_stl_geometry(cfg, x, r, meshes)
         return
     rho = np.hypot(x[:, 0], x[:, 1])
     checks = [
@@ -339,7 +339,7 @@ def time_step(cfg: BowlConfig, r: np.ndarray) -> tuple[float, float]:
     return dt, steps
 
 
-def walls_of(cfg: BowlConfig):
+def walls_of(cfg: BowlConfig, meshes=None):
     """(walls, index of the rod): analytic floor, bowl wall and rod; or floor, bowl wall and
     rod as facets (:func:`facet_walls`); or the bowl and the rod of the STL files."""
     bowl, rod = cfg["bowl"], cfg["rod"]
@@ -347,7 +347,7 @@ def walls_of(cfg: BowlConfig):
                          start_time=cfg["run"]["settle_time"])
     centre = (rod["axis_distance"], 0.0, 0.0)
     if cfg["walls"]["model"] == "stl":
-        bowl_mesh, rod_mesh = stl_walls(cfg)
+        bowl_mesh, rod_mesh = _meshes(cfg, meshes)
         return (bowl_mesh, Moving(rod_mesh, turn)), 1
     if cfg["walls"]["model"] == "facets":
         return facet_walls(cfg, turn), 2
@@ -388,46 +388,30 @@ def facet_walls(cfg: BowlConfig, turn):
                                  1, inside=False, cap_lower=True, center=centre), turn))
 
 
-def surfaces(cfg: BowlConfig, t: float) -> dict:
-    """{"bowl": (T, 3, 3), "rod": (T, 3, 3)}: floor and wall, and the rod where it stands at
-    time ``t``, as the facet model's (or the STL files') triangles in the lab frame (for
-    pictures and VTK files; the tessellation is made once per scene)."""
-    import json
-
-    bowl_corners, rod_body, motion = _surface_parts(
-        json.dumps(cfg.values, sort_keys=True, default=str), cfg)
-    rot, c = (np.asarray(a) for a in motion.pose(t))
-    return {"bowl": bowl_corners, "rod": rod_body @ rot.T + c}
-
-
-_SURFACES: dict = {}
-
-
-def _surface_parts(key: str, cfg: BowlConfig):
+def surface_parts(cfg: BowlConfig, meshes=None):
+    """(bowl triangles (T, 3, 3), rod triangles in the rod's body frame, the rod's motion):
+    floor and wall and the rod as the facet model's (or the STL files') triangles, for
+    pictures and VTK files (:func:`scene` makes them once)."""
     from dataclasses import replace
 
-    if key not in _SURFACES:
-        if cfg["walls"]["model"] == "stl":
-            walls, _ = walls_of(cfg)
-        else:
-            facets = replace(cfg, values={**cfg.values,
-                                          "walls": {**cfg["walls"], "model": "facets"}})
-            walls, _ = walls_of(facets)
-        rod = walls[-1]
-        _SURFACES[key] = (
-            np.concatenate([np.asarray(w.triangle_corners) for w in walls[:-1]]),
+    if cfg["walls"]["model"] == "stl":
+        walls, _ = walls_of(cfg, meshes)
+    else:
+        facets = replace(cfg, values={**cfg.values, "walls": {**cfg["walls"], "model": "facets"}})
+        walls, _ = walls_of(facets)
+    rod = walls[-1]
+    return (np.concatenate([np.asarray(w.triangle_corners) for w in walls[:-1]]),
             np.asarray(rod.mesh.triangle_corners), rod.motion)
-    return _SURFACES[key]
 
 
-def build(cfg: BowlConfig, x: np.ndarray, r: np.ndarray):
+def build(cfg: BowlConfig, x: np.ndarray, r: np.ndarray, meshes=None):
     """(Params, wall materials, omega, index of the rod wall): material 0 ceramic, 1 steel."""
     from diffdem.integrate import Params
 
     c, s, k = cfg["ceramic"], cfg["steel"], cfg["contact"]
     e_c, e_s = moduli(cfg)
     omega = cfg["rod"]["speed"] / cfg["rod"]["axis_distance"]
-    walls, rod_wall = walls_of(cfg)
+    walls, rod_wall = walls_of(cfg, meshes)
     e = [[k["restitution_cc"], k["restitution_cs"]], [k["restitution_cs"], k["restitution_cs"]]]
     mu = [[k["friction_cc"], k["friction_cs"]], [k["friction_cs"], k["friction_cs"]]]
     ceramic = Material(e_c, c["poisson_ratio"], c["density"], name="ceramic")
@@ -436,12 +420,12 @@ def build(cfg: BowlConfig, x: np.ndarray, r: np.ndarray):
     return params, (1,) * len(walls), omega, rod_wall
 
 
-def domain(cfg: BowlConfig, r: np.ndarray):
+def domain(cfg: BowlConfig, r: np.ndarray, meshes=None):
     """Corners of the cell grid: the bowl plus a margin (spheres thrown out stay correct)."""
-    R, floor, rim = extent(cfg)
+    R, floor, rim = extent(cfg, meshes)
     top = rim
     if cfg["walls"]["model"] == "stl":
-        top = max(top, float(np.asarray(stl_walls(cfg)[1].vertices)[:, 2].max()))
+        top = max(top, float(np.asarray(_meshes(cfg, meshes)[1].vertices)[:, 2].max()))
     else:
         top = max(top, cfg["rod"]["top"])
     m = 2.0 * float(np.max(r))
@@ -449,21 +433,18 @@ def domain(cfg: BowlConfig, r: np.ndarray):
 
 
 def workpiece_forces(time, force, omega: float, start: float):
-    """(F_n, F_t, F_z) from lab-frame forces (T, 3) on the rod at ``time`` (T,)."""
-    theta = omega * np.maximum(np.asarray(time) - start, 0.0)
-    f = np.asarray(force)
-    fn = -np.sin(theta) * f[:, 0] + np.cos(theta) * f[:, 1]
-    ft = np.cos(theta) * f[:, 0] + np.sin(theta) * f[:, 1]
-    return fn, ft, f[:, 2]
+    """(F_n, F_t, F_z) from lab-frame forces (T, 3) on the rod at ``time`` (T,): the force in
+    the frame of the rod (:func:`diffdem.observables.in_frame`)."""
+    return in_frame(time, force, omega, start)
 
 
-def census(cfg: BowlConfig, x: np.ndarray, r: np.ndarray) -> dict:
+def census(cfg: BowlConfig, x: np.ndarray, r: np.ndarray, meshes=None) -> dict:
     """Where the spheres are: in the bowl, out of it (thrown over the rim, or through its wall:
     :func:`escaped_through_wall` tells those apart chunk by chunk), or under the floor
     (tunnelled: a failure of the time step or the stiffness); and the settled bed height, the
     95th percentile of the tops of the spheres in the bowl (an STL bowl: its bounding cylinder
     about the z axis)."""
-    R, floor, _ = extent(cfg)
+    R, floor, _ = extent(cfg, meshes)
     outside = np.hypot(x[:, 0], x[:, 1]) > R
     below = x[:, 2] < floor - r
     inside = ~outside & ~below
@@ -473,11 +454,161 @@ def census(cfg: BowlConfig, x: np.ndarray, r: np.ndarray) -> dict:
             "bed_height_m": float(np.percentile(tops, 95)) if tops.size else 0.0}
 
 
-def escaped_through_wall(cfg: BowlConfig, x_before: np.ndarray, x_after: np.ndarray):
+def escaped_through_wall(cfg: BowlConfig, x_before: np.ndarray, x_after: np.ndarray,
+                         meshes=None):
     """Spheres that went from inside the bowl to outside it between two states while staying
     below the rim (they cannot have gone over it): tunnelled through the wall."""
-    R, _, h = extent(cfg)
+    R, _, h = extent(cfg, meshes)
     was_in = np.hypot(x_before[:, 0], x_before[:, 1]) <= R
     now_out = np.hypot(x_after[:, 0], x_after[:, 1]) > R
     low = (x_before[:, 2] < h) & (x_after[:, 2] < h)
     return np.flatnonzero(was_in & now_out & low)
+
+
+#: simulated seconds per chunk: progress, overflow check and a resumable save after each
+CHUNK_SECONDS = 0.005
+#: simulated seconds of rod motion before the stirred bed's refit. The rod's start loosens the
+#: bed at once: on the packaged scene the touching pairs fell to about half within the first
+#: chunk after it (measured per chunk, 2026-12-21), and stayed there; the refit used to wait
+#: for the averaging window (53 000 steps later at stiffness x0.01, each running the contact
+#: law on slots sized for the bed at rest)
+STIR_SECONDS = 2 * CHUNK_SECONDS
+#: config keys a resume file need not match: the run's length and the averaging window do not
+#: change the trajectory up to where the shorter run ends, so a finished run's resume file is
+#: continued by the same scene asked for more revolutions
+EXTENDABLE = (("run", "revolutions"), ("run", "window_start"), ("run", "window_end"))
+
+
+def fingerprint(cfg: BowlConfig, x, r, walls) -> str:
+    """What a resume file must match: the config but for :data:`EXTENDABLE`, the packing, the
+    version and the walls' geometry itself (a tessellation that changed between versions of
+    the same scene must not continue a run started on the other)."""
+    import hashlib
+    import json
+
+    import jax
+
+    from diffdem import __version__
+
+    values = {t: dict(v) if isinstance(v, dict) else v for t, v in cfg.values.items()}
+    for table, key in EXTENDABLE:
+        values.get(table, {}).pop(key, None)
+    values.get("run", {}).pop("preset", None)  # it only sets keys that are here themselves
+    blob = json.dumps(values, sort_keys=True, default=str).encode()
+    geometry = b"".join(np.asarray(a).tobytes() for a in jax.tree_util.tree_leaves(walls))
+    return hashlib.sha256(blob + x.tobytes() + r.tobytes() + geometry
+                          + __version__.encode()).hexdigest()
+
+
+def stored_parameters(cfg: BowlConfig) -> dict:
+    """The scene's parameters as ``--out`` stores them (``table.key`` and ``packing``)."""
+    out = {f"{table}.{k}": v for table, keys in cfg.values.items() for k, v in keys.items()}
+    out["packing"] = str(cfg.packing or "packaged")
+    return out
+
+
+def _outline(cfg: BowlConfig, R: float, h: float, omega: float):
+    """The network picture's walls: the bowl from above and from the side, the analytic rod
+    where it stands (an STL rod is not drawn)."""
+    rod, settle = cfg["rod"], cfg["run"]["settle_time"]
+    analytic_rod = cfg["walls"]["model"] != "stl"
+
+    def draw(axes, snap):
+        import matplotlib.pyplot as plt
+
+        theta = omega * max(snap.time - settle, 0.0)
+        rx, ry = rod["axis_distance"] * math.cos(theta), rod["axis_distance"] * math.sin(theta)
+        axes[0].add_patch(plt.Circle((0, 0), 1e3 * R, fill=False, color="0.3"))
+        if analytic_rod:
+            axes[0].add_patch(plt.Circle((1e3 * rx, 1e3 * ry), 1e3 * rod["radius"], color="C0",
+                                         alpha=0.5))
+        axes[0].set(xlim=(-1.05e3 * R, 1.05e3 * R), ylim=(-1.05e3 * R, 1.05e3 * R))
+        axes[1].plot([-1e3 * R, -1e3 * R, 1e3 * R, 1e3 * R], [1e3 * h, 0, 0, 1e3 * h],
+                     color="0.3")
+        if analytic_rod:
+            axes[1].add_patch(plt.Rectangle((1e3 * (rx - rod["radius"]), 1e3 * rod["bottom"]),
+                                            2e3 * rod["radius"],
+                                            1e3 * (rod["top"] - rod["bottom"]), color="C0",
+                                            alpha=0.3))
+        zmax = max(float(np.max(snap.position[:, 2])), rod["bottom"]) + 0.01
+        axes[1].set(xlim=(-1.05e3 * R, 1.05e3 * R), ylim=(-2, 1e3 * min(h, zmax)))
+
+    return draw
+
+
+def scene(cfg: BowlConfig):
+    """The bowl as a :class:`diffdem.scene.Scene`, built once from its validated config:
+    packing, geometry checks, time step, walls (STL files read once), schedule (settling, the
+    revolutions, the window; refits when the bed has settled, once the rod has stirred it and
+    where the window starts), replicas, and the observables: the force on the rod in its own
+    frame (F_n, F_t, F_z), the census of the bed."""
+    from diffdem.integrate import Model
+    from diffdem.scene import Replicas, Scene, Schedule
+
+    meshes = stl_walls(cfg) if cfg["walls"]["model"] == "stl" else None
+    x, r = read_packing(cfg.packing or packaged_packing(), cfg["media"].get("count"))
+    check_geometry(cfg, x, r, meshes)
+    dt, steps_per_contact = time_step(cfg, r)
+    params, wall_material, omega, rod_wall = build(cfg, x, r, meshes)
+    run = cfg["run"]
+    settle = run["settle_time"]
+    record_every = max(1, round(run["record_interval"] / dt))
+    period = 2 * math.pi / omega
+    schedule = Schedule(
+        dt=dt, t_end=settle + run["revolutions"] * 2 * math.pi / omega,
+        record_every=record_every,
+        chunk_records=max(1, round(CHUNK_SECONDS / (dt * record_every))),
+        settle_time=settle,
+        window=(settle + run["window_start"] * period, settle + run["window_end"] * period),
+        # the lists cut to size when the bed has settled (the settling grew them with room to
+        # spare), once the rod has stirred it (the stirred bed touches less than the bed at
+        # rest) and where the window starts (by then it has loosened further)
+        refit_times=(settle, settle + STIR_SECONDS,
+                     settle + run["window_start"] * 2 * math.pi / omega),
+        unit="rev", unit_seconds=period, lowpass_hz=run["lowpass_hz"])
+    R, floor, rim = extent(cfg, meshes)
+    bowl_corners, rod_body, motion = surface_parts(cfg, meshes)
+
+    def series(scene, rec):
+        t = rec.time - 0.5 * dt * record_every  # mid-interval of each mean
+        fn, ft, fz = workpiece_forces(t, rec.wall_force_mean[:, rod_wall], omega, settle)
+        return {"time_s": t, "F_n_N": fn, "F_t_N": ft, "F_z_N": fz}
+
+    def surfaces(t):
+        rot, c = (np.asarray(a) for a in motion.pose(t))
+        return {"bowl": bowl_corners, "rod": rod_body @ rot.T + c}
+
+    return Scene(
+        name="bowl", source=cfg.source, position=x, radius=r, params=params,
+        wall_material=wall_material, model=Model(dt=dt, tension=cfg["contact"]["tension"]),
+        domain=domain(cfg, r, meshes), schedule=schedule, steps_per_contact=steps_per_contact,
+        wall_speed=omega * rod_reach(cfg, meshes),
+        identity=fingerprint(cfg, x, r, params.walls), parameters=stored_parameters(cfg),
+        series=series, census=lambda pos, rad: census(cfg, pos, rad, meshes),
+        escaped=lambda before, after: escaped_through_wall(cfg, before, after, meshes),
+        surfaces=surfaces, moving_surfaces=("rod",),
+        replicas=Replicas(run["replicas"], run["replica_speed"], run["seed"],
+                          run["first_replica"]),
+        facts={"omega": omega, "rod_wall": rod_wall}, series_group="force",
+        summarised=(("F_n", "N"), ("F_t", "N"), ("F_z", "N")), census_means=("bed_height_m",),
+        window_hint="lengthen run.revolutions or shorten run.record_interval",
+        lab_forces={"lab_N": rod_wall},
+        references={"F_n": (("measured (Uhlmann et al. 2015)",) + MEASURED_F_N,
+                            ("paper's Yade model", PAPER_DEM_F_N[0], None))},
+        outline=_outline(cfg, R, rim, omega), census_warnings=census_warnings,
+        reported={"walls": cfg["walls"]["model"],
+                  "stiffness_scale": cfg["run"]["stiffness_scale"],
+                  "rod_speed_m_s": cfg["rod"]["speed"]})
+
+
+def census_warnings(summary: dict) -> list[str]:
+    """Spheres under the floor or through the bowl's wall (the time step or the stiffness does
+    not hold the walls), and spheres that left over the rim."""
+    out = []
+    if summary["under_floor"] or summary["through_wall"]:
+        out.append(f"{summary['under_floor']} sphere(s) under the floor and "
+                   f"{summary['through_wall']} through the bowl's wall: the time step or "
+                   "the stiffness does not hold the walls")
+    if summary["out_of_bowl"]:
+        out.append(f"{summary['out_of_bowl']} sphere(s) left the bowl")
+    return out

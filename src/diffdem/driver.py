@@ -1,0 +1,202 @@
+"""One driver for every many-particle scene: :func:`run` takes a :class:`diffdem.scene.Scene`
+and runs its schedule, knowing nothing of bowls or drums.
+
+It sets the run up (:func:`diffdem.engine.setup`, replicas as one vmapped batch), runs it in
+chunks (:func:`diffdem.engine.simulate`: lists grown and the chunk redone on an overflow, the
+scene's observables evaluated inside the scan), cuts the lists to size at the scene's refit
+times (:func:`refit_plan`, one rule for every scene), checks each replica's health after every
+chunk (:func:`diffdem.health.check`: SimulationError, the resume file kept), follows the
+spheres that leave through a wall (the scene's ``escaped``), saves a resume file after every
+chunk and continues from it when the same scene is run again (the scene's ``identity`` must
+match), and times the run and its compilation over all its invocations.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from diffdem.errors import SimulationError
+from diffdem.observables import member, replica  # noqa: F401  (replica: part of the API)
+from diffdem.scene import Scene
+
+#: what a resume file holds (a file of another layout is ignored, as one of another scene);
+#: format 4 is format 5 without the wall clock, and is continued with the time before unknown
+RESUME_FORMAT = 5
+#: the lists are cut to size (engine.refit) at a scene's refit times (the bowl: when the bed
+#: has settled, once the rod has stirred it and where the averaging window starts: a stirred
+#: bed has far fewer touching pairs than a bed at rest, and the contact law runs on slots
+#: sized for them), each only when at least this many steps follow before the next refit or
+#: the end: the step then runs faster, but a refit compiles the step again (~9 s on a CPU
+#: core, as long as ~25 000 steps of the paper's bowl take), which a short stretch never earns
+REFIT_MIN_STEPS = 40_000
+#: a refit cuts the lists to this many times what they hold, and they grow by as much after it
+REFIT_FACTOR = 1.15
+
+
+def refit_plan(points, done: int, n_records: int, record_every: int) -> tuple[tuple, float]:
+    """(the refits still to come, in records from ``done``; the factor an overflow grows the
+    lists by now): a refit at each of ``points`` (records) that at least REFIT_MIN_STEPS
+    follow before the next refit or the end (decided from the last point back); a run
+    resumed after one grows its lists by REFIT_FACTOR, as the uninterrupted run does from then
+    on (engine.simulate), not by engine.GROW_FACTOR."""
+    from diffdem.engine import GROW_FACTOR
+
+    due, until = [], n_records
+    for at in sorted(set(points), reverse=True):
+        if (until - at) * record_every >= REFIT_MIN_STEPS:
+            due.insert(0, at)
+            until = at
+    return (tuple(at - done for at in due if at > done),
+            REFIT_FACTOR if any(at <= done for at in due) else GROW_FACTOR)
+
+
+def _capacities(spec) -> tuple:
+    return spec.cell_capacity, spec.pair_capacity, spec.facet_capacity, spec.contact_capacity
+
+
+def start(scene: Scene):
+    """(Run, params) at the scene's start: one Run, or with ``scene.replicas.count`` > 1 a
+    batch of them (replica 0 at rest, the others with their random start velocities); a
+    single replica of a split ensemble (``first`` > 0) starts with its own velocities."""
+    import jax.numpy as jnp
+
+    from diffdem import engine
+
+    rep = scene.replicas
+    run = engine.setup(scene.position, scene.params, scene.materials, list(scene.wall_material),
+                       scene.model, domain=scene.domain, settling=True)
+    params = scene.params
+    if rep.count > 1:
+        run = engine.broadcast(run, rep.count)
+        run = replace(run, state=replace(run.state, velocity=jnp.asarray(
+            rep.velocities(len(scene.radius)))))
+        params = engine.broadcast(params, rep.count)
+    elif rep.first > 0:
+        run = replace(run, state=replace(run.state, velocity=jnp.asarray(
+            rep.velocities(len(scene.radius))[0])))
+    return run, params
+
+
+def run(scene: Scene, *, progress=None, resume_file: Path | None = None, stop_after=None,
+        particles: bool = False, on_frame=None, until: float | None = None) -> dict:
+    """Run ``scene``'s schedule; returns a dict of the records (NumPy ``engine.Recorded``;
+    with replicas a leading replica axis, ``res["replicas"]`` says how many), the final
+    ``state`` and ``run``, the ``params`` and the run's facts (``dt``, ``steps``,
+    ``record_every``, ``steps_per_contact``, ``tunnelled``, ``list_enlargements``,
+    ``list_builds``, ``max_overlap``, ``overlap_ulps``, and the scene's ``facts``).
+
+    ``progress(engine.Progress)`` after every chunk, counting the whole run's steps;
+    ``resume_file``: saved after every chunk and continued from when it matches this scene;
+    ``stop_after`` (chunks, for tests) interrupts the run as a kill would; ``particles``
+    also records every sphere's position, velocity and spin at every record; ``until``: stop
+    at this simulated time (s) rather than at the schedule's end; ``on_frame(index, run)``:
+    called with replica 0 at the start (index 0) and after every chunk (a VTK series). After
+    every chunk the health of each replica is checked (a non-finite state, an overlap above
+    5 % of a radius, a sphere faster than the run can make it): SimulationError, the resume
+    file kept. ``res["wall_s"]`` and ``res["compile_s"]``: the wall time of the run and the
+    part of it spent compiling, over all its invocations (NaN when a resume file of format 4
+    did not keep them), ``res["invocations"]``."""
+    import jax
+
+    from diffdem import engine, health
+    from diffdem.compilation import compile_clock
+    from diffdem.io.checkpoint import load_checkpoint, save_checkpoint
+
+    sched = scene.schedule
+    params = scene.params
+    replicas = scene.replicas.count
+    batched = replicas > 1
+    record_every = sched.record_every
+    n_records = sched.records(sched.t_end if until is None else until)
+    chunk = sched.chunk_records
+    run, run_params = start(scene)
+    done, parts, tunnelled = 0, [], [set() for _ in range(replicas)]
+    enlarged = 0  # list enlargements (each redoes a chunk and compiles the step again)
+    worst = 0.0  # largest overlap (fraction of a radius) any chunk's end showed
+    clock = {"t0": time.perf_counter(), "compiling": compile_clock(), "before": 0.0,
+             "compiled_before": 0.0, "invocations": 1}
+    saved = None if resume_file is None else load_checkpoint(resume_file)
+    if (saved is not None and saved.get("fingerprint") == scene.identity
+            and saved.get("format") in (4, RESUME_FORMAT) and saved["done"] <= n_records):
+        run = jax.tree_util.tree_map(jax.numpy.asarray, saved["run"])
+        done, parts = saved["done"], saved["parts"]
+        tunnelled = [set(t) for t in saved["tunnelled"]]
+        enlarged, worst = saved["enlarged"], saved["max_overlap"]
+        clock.update(before=saved.get("wall_s", math.nan),
+                     compiled_before=saved.get("compile_s", math.nan),
+                     invocations=saved.get("invocations", 1) + 1)
+    members = [member(run, k) for k in range(replicas)] if batched else [run]
+    first = {"done": done, "position": [np.asarray(m.state.position) for m in members],
+             "health": [health.health(m, params) for m in members],
+             "caps": _capacities(run.spec.lists), "chunks": 0, "ulps": math.inf}
+
+    if on_frame is not None and done == 0:
+        on_frame(0, members[0])
+
+    def elapsed():  # the wall time of the run so far, this invocation and those before it
+        return clock["before"] + time.perf_counter() - clock["t0"]
+
+    def compiled():  # the part of it spent compiling
+        return clock["compiled_before"] + clock["compiling"]()
+
+    def on_chunk(now, rec):  # census, health, resume file, the interruption a test asks for
+        nonlocal done, enlarged, worst
+        now_members = [member(now, k) for k in range(replicas)] if batched else [now]
+        for k, m in enumerate(now_members):
+            h = health.check(m, params, reference=first["health"][k],
+                             wall_speed=scene.wall_speed)
+            worst = max(worst, h.max_overlap)
+            first["ulps"] = min(first["ulps"], h.overlap_ulps)
+            after = np.asarray(m.state.position)
+            tunnelled[k].update(scene.escaped(first["position"][k], after).tolist())
+            first["position"][k] = after
+        parts.append(rec)
+        done += rec.time.shape[-1]
+        if on_frame is not None:
+            on_frame(math.ceil(done / chunk), now_members[0])
+        caps = _capacities(now.spec.lists)
+        enlarged += caps != first["caps"]
+        first.update(caps=caps, chunks=first["chunks"] + 1)
+        if resume_file is not None:
+            save_checkpoint(resume_file, {"format": RESUME_FORMAT, "fingerprint": scene.identity,
+                                          "run": jax.tree_util.tree_map(np.asarray, now),
+                                          "done": done, "parts": parts,
+                                          "tunnelled": [sorted(t) for t in tunnelled],
+                                          "enlarged": enlarged, "max_overlap": worst,
+                                          "wall_s": elapsed(), "compile_s": compiled(),
+                                          "invocations": clock["invocations"]})
+        if stop_after is not None and first["chunks"] >= stop_after and done < n_records:
+            raise KeyboardInterrupt
+
+    def report(p):  # the whole run's steps, not only those since a resume
+        progress(p._replace(steps_done=p.steps_done + first["done"] * record_every,
+                            steps_total=n_records * record_every))
+
+    settled = sched.records(sched.settle_time)
+    refit, grow = refit_plan(tuple(sched.records(t) for t in sched.refit_times), done,
+                             n_records, record_every)
+    if done < n_records:
+        run, _ = engine.simulate(run, run_params, n_records - done, record_every,
+                                 chunk_records=chunk, on_chunk=on_chunk, particles=particles,
+                                 batched=batched,
+                                 progress=None if progress is None else report,
+                                 refit_at=refit or None, settling=settled - done,
+                                 grow_factor=grow, refit_factor=REFIT_FACTOR,
+                                 observe=scene.observe)
+    recs = engine.concatenated(parts, 1 if batched else 0)
+    if not np.all(np.isfinite(recs.wall_force_mean)):
+        raise SimulationError("the force on the walls became non-finite (unstable time step?)")
+    return {"records": recs, "state": run.state, "run": run, "params": params,
+            "x": scene.position, "r": scene.radius, "dt": sched.dt, "replicas": replicas,
+            "steps": n_records * record_every, "record_every": record_every,
+            "steps_per_contact": scene.steps_per_contact,
+            "tunnelled": [sorted(t) for t in tunnelled] if batched else sorted(tunnelled[0]),
+            "wall_material": scene.wall_material, "list_enlargements": enlarged,
+            "list_builds": int(np.max(run.nbrs.builds)), "max_overlap": worst,
+            "overlap_ulps": first["ulps"], "wall_s": elapsed(), "compile_s": compiled(),
+            "invocations": clock["invocations"], **scene.facts}
