@@ -10,6 +10,7 @@ from diffdem.calibrate.joint import TABLES as CALIBRATE_TABLES
 from diffdem.config import TABLES, parse_drop_config
 from diffdem.errors import InputError
 from diffdem.scenes.bowl import BOWL_TABLES
+from diffdem.scenes.drum import DRUM_TABLES
 from diffdem.scenes.drop import DropParams, DropSetup
 from diffdem.schema import replace_tables
 
@@ -49,7 +50,8 @@ def test_every_declared_key_is_in_the_docs_with_its_default_and_unit():
 
 
 @pytest.mark.parametrize("name, tables", [("drop.md", TABLES), ("bowl.md", BOWL_TABLES),
-                                          ("calibrate.md", CALIBRATE_TABLES)])
+                                          ("calibrate.md", CALIBRATE_TABLES),
+                                          ("drum.md", DRUM_TABLES)])
 def test_docs_key_tables_are_written_from_the_declarations(name, tables):
     text = (ROOT / "docs" / name).read_text()
     assert text.count("<!-- keys: ") == len(tables)

@@ -18,6 +18,7 @@ COMMANDS = {
     "fit-restitution": "fit_restitution",
     "verify": "verify",
     "bowl": "bowl",
+    "drum": "drum",
     "sensitivity": "sensitivity",
     "calibrate": "calibrate",
 }

@@ -1,0 +1,87 @@
+"""``diffdem drum``: the rotating drum; the dynamic angle of repose, the surface velocity and
+the torque on the drum, with their errors."""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+from pathlib import Path
+
+from diffdem.errors import InputError, plain
+
+HELP = ("simulate a rotating drum and report the dynamic angle of repose, the surface velocity "
+        "and the drive torque; with no CONFIG, the default drum (docs/drum.md)")
+
+#: command-line option -> (table, key) of the config it overrides
+OVERRIDES = {"froude": ("drum", "froude"), "fill": ("drum", "fill"),
+             "revolutions": ("run", "revolutions"), "walls": ("walls", "model"),
+             "friction_cc": ("contact", "friction_cc"), "dt": ("run", "dt")}
+
+
+def add_arguments(p):
+    p.add_argument("config", nargs="?", help="drum TOML (every key: docs/drum.md)")
+    p.add_argument("--froude", type=float, metavar="FR", help="Froude number omega^2 R / g")
+    p.add_argument("--fill", type=float, metavar="F", help="share of the drum the bed fills")
+    p.add_argument("--revolutions", type=float, metavar="N", help="revolutions after settling")
+    p.add_argument("--friction-cc", type=float, metavar="MU", help="ceramic-ceramic friction")
+    p.add_argument("--dt", type=float, metavar="DT", help="time step (s)")
+    p.add_argument("--walls", choices=("analytic", "facets"),
+                   help="the drum as analytic surfaces or as triangle facets (walls.model)")
+    p.add_argument("--out", metavar="FILE.h5", help="write the series, parameters, provenance "
+                   "and final state (HDF5), FILE.png and FILE_network.png; a killed run "
+                   "resumes from its last chunk when the same command is given again")
+    p.add_argument("--vtk", metavar="DIR", help="write VTK files for ParaView into DIR at the "
+                   "start and after every chunk")
+    p.add_argument("--json", action="store_true", help="print one JSON object to stdout")
+    p.add_argument("--quiet", action="store_true", help="no progress line on stderr")
+
+
+def run(args) -> int:
+    from diffdem import study
+    from diffdem.compilation import enable_persistent_cache
+    from diffdem.scenes import drum
+
+    overrides = {}
+    for opt, target in OVERRIDES.items():
+        v = getattr(args, opt)
+        if isinstance(v, float) and not math.isfinite(v):
+            raise InputError(f"--{opt.replace('_', '-')} must be finite, got {plain(v)}")
+        if v is not None:
+            overrides[target] = v
+    if args.revolutions is not None:  # a shorter run keeps its window inside it
+        overrides[("run", "window_end")] = args.revolutions
+    cfg = drum.load(args.config, overrides)
+    out = Path(args.out) if args.out else None
+    if out is not None and out.suffix.lower() not in (".h5", ".hdf5"):
+        raise InputError(f"--out {args.out}: the output is HDF5; name it .h5 or .hdf5")
+    vtk_dir = Path(args.vtk) if args.vtk else None
+    if vtk_dir is not None:
+        if vtk_dir.exists() and not vtk_dir.is_dir():
+            raise InputError(f"--vtk {args.vtk}: exists and is not a folder")
+        vtk_dir.mkdir(parents=True, exist_ok=True)
+    enable_persistent_cache()
+    scene = drum.scene(cfg)
+    progress = None if args.quiet else study.progress_line("drum", sys.stderr)
+    s, res = study.simulate(scene, out=out, progress=progress, vtk_dir=vtk_dir)
+    if args.json:
+        json.dump(s, sys.stdout, indent=2)
+        print()
+        return 0
+    print(f"drum: {cfg.source}, {s['particles']} spheres, Fr {plain(s['froude'])} "
+          f"(omega {s['omega_rad_s']:.4g} rad/s), fill {plain(s['fill'])}, stiffness "
+          f"x{plain(s['stiffness_scale'])}, dt {s['dt_s']:.4g} s, {s['steps']} steps")
+    print(f"  dynamic angle of repose {s['angle_mean_deg']:.2f} deg (standard error "
+          f"{s['angle_sem_deg']:.2f}; std {s['angle_std_deg']:.2f})")
+    print(f"  surface velocity {s['surface_velocity_mean_m_s']:.4f} m/s (standard error "
+          f"{s['surface_velocity_sem_m_s']:.4f}); torque of the media on the drum "
+          f"{s['torque_mean_Nm']:.4g} N m (standard error {s['torque_sem_Nm']:.2g})")
+    wall = s["wall_time_s"]
+    if wall is not None:
+        print(f"  {wall:.0f} s ({s['compile_time_s']:.0f} s of it compiling), "
+              f"{s['particle_steps_per_s']:.3g} particle-steps/s")
+    for w in s["warnings"]:
+        print(f"  warning: {w}")
+    if out is not None:
+        print(f"  wrote {', '.join(s['outputs'])}")
+    return 0
