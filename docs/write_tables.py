@@ -1,5 +1,5 @@
-"""Rewrite the key tables of docs/drop.md, docs/bowl.md, docs/calibrate.md and docs/drum.md from the declared
-config tables.
+"""Rewrite the key tables of docs/drop.md, docs/bowl.md, docs/calibrate.md and docs/drum.md
+from the declared config tables.
 
 Usage: python docs/write_tables.py   (tests/test_schema.py fails while they differ)
 """

@@ -10,8 +10,8 @@ from diffdem.calibrate.joint import TABLES as CALIBRATE_TABLES
 from diffdem.config import TABLES, parse_drop_config
 from diffdem.errors import InputError
 from diffdem.scenes.bowl import BOWL_TABLES
-from diffdem.scenes.drum import DRUM_TABLES
 from diffdem.scenes.drop import DropParams, DropSetup
+from diffdem.scenes.drum import DRUM_TABLES
 from diffdem.schema import replace_tables
 
 ROOT = Path(__file__).parents[1]
