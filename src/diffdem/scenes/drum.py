@@ -206,13 +206,27 @@ def _to_drum_axis(corners: np.ndarray) -> np.ndarray:
 
 
 def _disc(radius: float, segments: int, z: float, up: bool) -> np.ndarray:
-    """A flat disc at height z as a fan of triangles (T, 3, 3), normal +z if ``up``."""
-    a = 2 * np.pi * np.arange(segments + 1) / segments
+    """A flat disc at height z (the polygon of the side's ``segments`` rim vertices) as
+    triangles (T, 3, 3), normal +z if ``up``: strips between the chords that join vertex k to
+    vertex n - k. A fan from the centre would have a sphere near the centre list every one of
+    its triangles (the cost of a mesh wall grows with the entries of its list: the facet
+    drum's first run with fans stepped at 3.5e5 particle-steps/s against 2.5e6 analytic);
+    a strip is a sphere radius or so high, so a sphere lists a few."""
+    a = 2 * np.pi * np.arange(segments) / segments
     rim = np.column_stack([radius * np.cos(a), radius * np.sin(a), np.full_like(a, z)])
-    centre = np.array([0.0, 0.0, z])
-    tri = [(centre, rim[k], rim[k + 1]) if up else (centre, rim[k + 1], rim[k])
-           for k in range(segments)]
-    return np.asarray(tri)
+    order = [0]  # the zigzag 0, 1, n-1, 2, n-2, ...: each triangle two neighbouring chords
+    lo, hi = 1, segments - 1
+    while lo <= hi:
+        order.append(lo)
+        if hi != lo:
+            order.append(hi)
+        lo, hi = lo + 1, hi - 1
+    tri = [order[i:i + 3] for i in range(segments - 2)]
+    out = rim[np.asarray(tri)]
+    normal_z = np.cross(out[:, 1] - out[:, 0], out[:, 2] - out[:, 0])[:, 2]
+    flip = (normal_z < 0) if up else (normal_z > 0)
+    out[flip] = out[flip][:, ::-1]
+    return out
 
 
 def surface_triangles(cfg: DrumConfig) -> dict:
