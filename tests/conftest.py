@@ -133,3 +133,16 @@ def declared_requirements():
 @pytest.fixture
 def constraint_pins():
     return _constraints()
+
+
+def forbid_config_readers(mp, module):
+    """Make every function of a scene module that takes the config raise: after the scene is
+    built, nothing may derive anything from the TOML again."""
+    import inspect
+
+    for name, fn in vars(module).items():
+        if (inspect.isfunction(fn) and fn.__module__ == module.__name__
+                and next(iter(inspect.signature(fn).parameters), None) == "cfg"):
+            def refuse(*args, _name=name, **kwargs):
+                raise AssertionError(f"{module.__name__}.{_name} called after the build")
+            mp.setattr(module, name, refuse)

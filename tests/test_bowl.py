@@ -8,6 +8,7 @@ import time
 import numpy as np
 import pytest
 
+from conftest import forbid_config_readers
 from diffdem import driver
 from diffdem.cli import main
 from diffdem.config import load_bowl_config
@@ -36,10 +37,25 @@ SMALL = {("media", "count"): 150, ("rod", "bottom"): 0.004, ("run", "settle_time
 @pytest.fixture(scope="module")
 def small():
     """The small bowl as an ensemble of two replicas (one vmapped batch; the command's test
-    runs the same scene as one run)."""
+    runs the same scene as one run). The scene is built once: the run, its summary and its
+    files never call a function of diffdem.scenes.bowl that reads the config."""
+    import tempfile
+    from pathlib import Path
+
+    from diffdem import outputs
+
     cfg = load_bowl_config(None, {**SMALL, ("run", "replicas"): 2})
-    res = run_scene(cfg, particles=True)
-    return cfg, res, analyse(cfg, res)
+    scene = bowl.scene(cfg)
+    with pytest.MonkeyPatch.context() as mp, tempfile.TemporaryDirectory() as tmp:
+        forbid_config_readers(mp, bowl)
+        with pytest.raises(AssertionError, match="called after the build"):
+            bowl.time_step(cfg, scene.radius)  # the guard is on
+        res = driver.run(scene, particles=True)
+        summary = summarise(scene, res)
+        series = dict(summary)
+        series.pop("series")
+        outputs.write_run(Path(tmp) / "small.h5", scene, res, series, summary["series"])
+    return cfg, res, summary
 
 
 @pytest.mark.parametrize("k", [0, 1])

@@ -8,6 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from conftest import forbid_config_readers
 from diffdem import driver, outputs
 from diffdem.cli import main
 from diffdem.observables import free_surface, summarise
@@ -41,8 +42,10 @@ def test_the_free_surface_of_a_tilted_layer_is_its_tilt():
 def small():
     cfg = drum.load(None, SMALL)
     scene = drum.scene(cfg)
-    res = driver.run(scene, particles=True)
-    return scene, res, summarise(scene, res)
+    with pytest.MonkeyPatch.context() as mp:  # built once: nothing reads the config again
+        forbid_config_readers(mp, drum)
+        res = driver.run(scene, particles=True)
+        return scene, res, summarise(scene, res)
 
 
 def test_the_bed_settles_level_and_climbs_once_the_drum_turns(small):

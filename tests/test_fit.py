@@ -265,7 +265,10 @@ def test_cli_several_configs_are_fitted_together(tmp_path, capsys):
     doc = json.loads(capsys.readouterr().out)
     assert doc["converged"] and [f["config"] for f in doc["fits"]] == [str(a), str(b)]
     assert abs(doc["fits"][0]["e_n"] - 0.75) < 0.01 and abs(doc["fits"][1]["e_n"] - 0.55) < 0.01
-    assert doc["timing"]["records"] == 2 and doc["timing"]["speedup"] > 0
+    timing = doc["timing"]  # the speed-up is the two clocks' ratio (not a number typed in)
+    assert timing["records"] == 2 and timing["fit_wall_s"] > 0
+    assert timing["speedup"] == pytest.approx(timing["sequential_wall_s"] / timing["fit_wall_s"],
+                                              rel=1e-12)
     assert doc["timing"]["batched"] == (jax.default_backend() != "cpu")
     assert sorted(p.name for p in out.iterdir()) == ["01_a", "02_b"]
     assert (out / "02_b" / "fit.json").exists()

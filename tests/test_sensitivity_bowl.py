@@ -61,7 +61,11 @@ def test_truncated_derivatives_equal_central_differences_on_a_struck_sphere():
     mean = np.mean(rep["per_segment"]["jacobians"], axis=0)
     assert rep["sensitivities"]["F_n_mean_N"]["ceramic.youngs_modulus"] == pytest.approx(
         mean[0, 2], rel=1e-12)
-    assert rep["stderr"]["F_n_mean_N"]["contact.friction_cs"] >= 0
+    # the error is the two windows' scatter over sqrt(2): |J1 - J2| / 2 for two windows
+    jacs = np.asarray(rep["per_segment"]["jacobians"])
+    a = NAMES.index("contact.friction_cs")
+    assert rep["stderr"]["F_n_mean_N"]["contact.friction_cs"] == pytest.approx(
+        abs(jacs[0, 0, a] - jacs[1, 0, a]) / 2, rel=1e-9)
 
 
 def test_parameters_set_the_right_entries():

@@ -445,6 +445,11 @@ def census(cfg: BowlConfig, x: np.ndarray, r: np.ndarray, meshes=None) -> dict:
     95th percentile of the tops of the spheres in the bowl (an STL bowl: its bounding cylinder
     about the z axis)."""
     R, floor, _ = extent(cfg, meshes)
+    return bed_census(R, floor, x, r)
+
+
+def bed_census(R: float, floor: float, x: np.ndarray, r: np.ndarray) -> dict:
+    """:func:`census` of a bowl of radius ``R`` with its floor at ``floor`` (m)."""
     outside = np.hypot(x[:, 0], x[:, 1]) > R
     below = x[:, 2] < floor - r
     inside = ~outside & ~below
@@ -459,6 +464,12 @@ def escaped_through_wall(cfg: BowlConfig, x_before: np.ndarray, x_after: np.ndar
     """Spheres that went from inside the bowl to outside it between two states while staying
     below the rim (they cannot have gone over it): tunnelled through the wall."""
     R, _, h = extent(cfg, meshes)
+    return through_wall(R, h, x_before, x_after)
+
+
+def through_wall(R: float, rim: float, x_before: np.ndarray, x_after: np.ndarray):
+    """:func:`escaped_through_wall` of a bowl of radius ``R`` with its rim at ``rim`` (m)."""
+    h = rim
     was_in = np.hypot(x_before[:, 0], x_before[:, 1]) <= R
     now_out = np.hypot(x_after[:, 0], x_after[:, 1]) > R
     low = (x_before[:, 2] < h) & (x_after[:, 2] < h)
@@ -510,7 +521,7 @@ def stored_parameters(cfg: BowlConfig) -> dict:
 def _outline(cfg: BowlConfig, R: float, h: float, omega: float):
     """The network picture's walls: the bowl from above and from the side, the analytic rod
     where it stands (an STL rod is not drawn)."""
-    rod, settle = cfg["rod"], cfg["run"]["settle_time"]
+    rod, settle = dict(cfg["rod"]), cfg["run"]["settle_time"]  # numbers, read at the build
     analytic_rod = cfg["walls"]["model"] != "stl"
 
     def draw(axes, snap):
@@ -584,8 +595,8 @@ def scene(cfg: BowlConfig):
         domain=domain(cfg, r, meshes), schedule=schedule, steps_per_contact=steps_per_contact,
         wall_speed=omega * rod_reach(cfg, meshes),
         identity=fingerprint(cfg, x, r, params.walls), parameters=stored_parameters(cfg),
-        series=series, census=lambda pos, rad: census(cfg, pos, rad, meshes),
-        escaped=lambda before, after: escaped_through_wall(cfg, before, after, meshes),
+        series=series, census=lambda pos, rad: bed_census(R, floor, pos, rad),
+        escaped=lambda before, after: through_wall(R, rim, before, after),
         surfaces=surfaces, moving_surfaces=("rod",),
         replicas=Replicas(run["replicas"], run["replica_speed"], run["seed"],
                           run["first_replica"]),
