@@ -1,4 +1,4 @@
-"""Rewrite the README's measured-results blocks from the results files that hold them.
+"""Rewrite the measured-results blocks of the README and the docs from the results files.
 
 Usage: python docs/write_results.py   (tests/test_docs.py fails while the README differs)
 
@@ -40,6 +40,30 @@ def drop_study(root: Path = ROOT) -> str:
             f"{b['start_max_spread_over_sigma']:.2g}σ (250 kHz); the clamped variant came "
             f"within {a['clamp_max_abs_error']:.2g} (1 MHz) and {b['clamp_max_abs_error']:.2g} "
             "(250 kHz) of its own e_n.")
+
+
+def bowl_headline(root: Path = ROOT) -> str:
+    """The README's line on the bowl: diffdem and the peers on the longest 0.25 m/s scene
+    that all three ran, with the measured force (calibration/bowl/results.json,
+    benchmarks/results/peers_cpu.json)."""
+    from diffdem.scenes.bowl import MEASURED_F_N, PAPER_DEM_F_N
+
+    cases = json.loads((root / "calibration/bowl/results.json").read_text())["cases"]
+    peers = json.loads((root / "benchmarks/results/peers_cpu.json").read_text())["runs"]
+    name = "s0.01_v0.25_rev4.75"
+    c = cases[name]
+    same = {p["code"]: p for p in peers.values()
+            if not p.get("speed_only") and p.get("F_n_mean_N") is not None
+            and p.get("rod_speed_m_s") == c["rod_speed_m_s"]
+            and p.get("stiffness_scale") == c["stiffness_scale"] and p.get("steps") == c["steps"]}
+    codes = ", ".join(f"{code} {p['F_n_mean_N']:.3f} ± {p['F_n_sem_N']:.3f} N"
+                      for code, p in sorted(same.items()))
+    return (f"- **Bowl** (the paper's scene, rod at {c['rod_speed_m_s']:g} m/s, 4.75 revolutions, "
+            f"stiffness x{c['stiffness_scale']:g}; `calibration/bowl`, "
+            f"`benchmarks/results/peers_cpu.json`): mean F_n diffdem {c['F_n_mean_N']:.3f} ± "
+            f"{c['F_n_sem_N']:.3f} N, {codes} on the identical scene. At the paper's 0.5 m/s "
+            f"its Yade model gave {PAPER_DEM_F_N[0]} N, the measurement {MEASURED_F_N[0]} ± "
+            f"{MEASURED_F_N[1]} N (the signal's spread).")
 
 
 def bowl_study(root: Path = ROOT) -> str:
@@ -182,20 +206,38 @@ def split_pairs(root: Path = ROOT) -> str:
 
 
 BLOCKS = {"drop_study": drop_study, "bowl_study": bowl_study, "friction_fit": friction_fit,
-          "ensemble": ensemble, "split_pairs": split_pairs}
+          "ensemble": ensemble, "split_pairs": split_pairs, "bowl_headline": bowl_headline}
+#: the files whose results blocks are written here
+PAGES = ("README.md", "docs/results.md", "docs/engine.md", "benchmarks/README.md")
 #: a block may be empty (a new one), so the newline before its end marker is optional: the
 #: lazy match must stop at the block's own end marker, never run on to the next block's
 PATTERN = re.compile(r"(<!-- results: (\w+) -->\n)(.*?)\n?(<!-- /results -->)", re.S)
 
 
+def wrapped(block: str, width: int = 100) -> str:
+    """``block`` with its paragraphs and list items wrapped at ``width`` (tables as they are)."""
+    import textwrap
+
+    out = []
+    for line in block.split("\n"):
+        if line.startswith("|") or len(line) <= width:
+            out.append(line)
+        else:
+            lead = "  " if line.startswith("- ") else ""
+            out.append(textwrap.fill(line, width, subsequent_indent=lead,
+                                     break_long_words=False, break_on_hyphens=False))
+    return "\n".join(out)
+
+
 def rewrite(text: str, root: Path = ROOT) -> str:
     def fill(m):
-        return m.group(1) + BLOCKS[m.group(2)](root) + "\n" + m.group(4)
+        return m.group(1) + wrapped(BLOCKS[m.group(2)](root)) + "\n" + m.group(4)
 
     return PATTERN.sub(fill, text)
 
 
 if __name__ == "__main__":
-    path = ROOT / "README.md"
-    path.write_text(rewrite(path.read_text()))
-    print(f"wrote the results blocks of {path}")
+    for page in PAGES:
+        path = ROOT / page
+        path.write_text(rewrite(path.read_text()))
+        print(f"wrote the results blocks of {path}")

@@ -36,10 +36,22 @@ def test_readme_results_blocks_are_the_ones_the_results_files_give():
     spec.loader.exec_module(mod)
     text = (ROOT / "README.md").read_text()
     assert "<!-- results: drop_study -->" in text
-    assert mod.rewrite(text) == text, "run: python docs/write_results.py"
+    for page in mod.PAGES:  # the README and the docs pages that hold results blocks
+        text = (ROOT / page).read_text()
+        assert mod.rewrite(text) == text, f"{page}: run: python docs/write_results.py"
     # a new, empty block is filled in place and does not swallow the text up to the next one
     mod.BLOCKS.update(one=lambda root: "1", two=lambda root: "2")
     new = ("<!-- results: one -->\n<!-- /results -->\nkept\n<!-- results: two -->\nold\n"
            "<!-- /results -->\n")
     assert mod.rewrite(new) == ("<!-- results: one -->\n1\n<!-- /results -->\nkept\n"
                                 "<!-- results: two -->\n2\n<!-- /results -->\n")
+
+
+def test_the_readme_is_a_first_screen():
+    """What diffdem is, a picture, the two commands, what it does, the headline figures: at
+    most 150 lines of at most 100 characters (a markdown table row may run longer)."""
+    lines = (ROOT / "README.md").read_text().splitlines()
+    assert len(lines) <= 150, len(lines)
+    long = [(k + 1, len(line)) for k, line in enumerate(lines)
+            if len(line) > 100 and not line.startswith("|")]
+    assert not long, long
