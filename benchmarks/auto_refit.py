@@ -27,13 +27,13 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
+from harness import child_json, provenance_line, saved
 
 HERE = Path(__file__).resolve().parent
 RESULTS = HERE / "results"
@@ -129,24 +129,12 @@ def child(args) -> dict:
 def run_child(args, case: int, way: str, arrays: Path) -> dict:
     cmd = [sys.executable, __file__, "--child", way, "--case", str(case), "--arrays",
            str(arrays), "--sizes", *map(str, args.sizes)]
-
-    def pin():  # one core, the lowest the process may use
-        os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
-
-    out = subprocess.run(cmd, stdout=subprocess.PIPE, text=True, preexec_fn=pin,
-                         cwd=str(HERE))
-    if out.returncode:
-        sys.exit(f"case {case}, {way!r}: the process failed (exit {out.returncode})")
-    return json.loads(out.stdout.strip().splitlines()[-1])
+    return child_json(cmd, pin=True, cwd=HERE, what=f"case {case}, {way!r}")
 
 
 def write(r: dict) -> str:
-    prov = r["provenance"]
     md = ["# Automatic refit of the lists (written by benchmarks/auto_refit.py; do not edit)",
-          "", f"`{r['command']}`, {prov['utc']}, {prov['machine']['cpu']}, "
-          f"{prov['machine']['cpu_count']} CPUs, jax {prov['versions']['jax']}; 1-minute load "
-          f"average {r['load_average_at_start'][0]:.2f} at the start, "
-          f"{r['load_average_at_end'][0]:.2f} at the end (a shared machine).", "",
+          "", provenance_line(r), "",
           "The same `engine.simulate` call in a process of its own pinned to one core, "
           "compilation included, with `refit_at=None` (**never**: the lists as setup and "
           "overflows size them) and with the default `refit_at=\"auto\"` (**auto**), "
@@ -211,7 +199,6 @@ def main() -> None:
                                                               / first["min_radius"])
             rows.append(row)
     import jax
-    from split_pairs import saved
 
     saved({"rows": rows, "rounds": args.rounds}, f"auto_refit_{jax.devices()[0].platform}",
           write, start)

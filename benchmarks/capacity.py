@@ -19,7 +19,6 @@ refit lists' counts. Writes benchmarks/results/capacity_<platform>.{json,md}.
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import os
 import sys
@@ -28,6 +27,7 @@ from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
+from harness import heading, saved
 
 HERE = Path(__file__).resolve().parent
 STATE = HERE.parent / "calibration" / "bowl_sensitivity" / "runs" / "mu_cs_0.18.h5"
@@ -218,16 +218,6 @@ def dragged_bed():
     return x, v, r, cfg, params, wall_material, dt, t
 
 
-def results_header(title: str, script: str, prov: dict) -> list:
-    """The first lines of a results table of the dragged bed's timings: the title, the
-    command, the machine and its load (these timings alternate in one process)."""
-    return [f"# {title} (written by benchmarks/{script}; do not edit)", "",
-            f"`{prov['command']}`, {prov['utc']}, {prov['machine']['cpu']}, "
-            f"{prov['machine']['cpu_count']} CPUs, jax {prov['versions']['jax']}; 1-minute "
-            f"load average {prov['load_average_1min']:.1f} (a shared machine: the ratios are "
-            "from alternating timings in one process)", ""]
-
-
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=400)
@@ -240,9 +230,9 @@ def main(argv=None):
 
     from diffdem import compilation, engine
     from diffdem.integrate import Model
-    from diffdem.provenance import provenance
     from diffdem.scenes import bowl
 
+    start = os.getloadavg()
     x, v, r, cfg, params, wall_material, dt, t = dragged_bed()
     records = max(1, args.steps // 100)
     variants = {}
@@ -308,19 +298,23 @@ def main(argv=None):
              "us_per_step": 1e6 * float(np.median(times[name])) / args.steps,
              "speed_vs_shipped": ref / float(np.median(times[name]))}
             for name, (_, sim) in rooms.items()]
-    prov = provenance(argv if argv is not None else sys.argv)
-    prov["load_average_1min"] = os.getloadavg()[0]
+    ref_lists = sim_refit.spec.lists
     doc = {"state": str(STATE.relative_to(HERE.parent)), "particles": len(r), "dt_s": dt,
            "steps": args.steps, "repeats": args.repeats, "rows": rows,
-           "pair_force_variants": others, "room_variants": room, "provenance": prov}
-    out = HERE / "results" / f"capacity_{prov['machine']['jax_backend']}"
-    out.with_suffix(".json").write_text(json.dumps(doc, indent=2) + "\n")
-    lines = results_header("Step cost against list capacity", "capacity.py", prov) + [
-             f"The paper's bowl ({len(r)} spheres, dragged bed, {doc['state']}), "
-             f"{args.steps} steps per timing, median of {args.repeats}:", "",
+           "pair_force_variants": others, "room_variants": room, "refit_factor": refit,
+           "refit_wall_capacity": list(ref_lists.facet_capacity),
+           "refit_contact_capacity": ref_lists.contact_capacity}
+    saved(doc, f"capacity_{jax.default_backend()}", write, start)
+
+
+def write(doc: dict) -> str:
+    refit = doc["refit_factor"]
+    lines = heading("Step cost against list capacity", "capacity.py", doc) + [
+             f"The paper's bowl ({doc['particles']} spheres, dragged bed, {doc['state']}), "
+             f"{doc['steps']} steps per timing, median of {doc['repeats']}:", "",
              "| capacity / pairs held | pair slots | pairs | wall-list slots | us/step | "
              "particle-steps/s | speed vs first |", "|---|---|---|---|---|---|---|"]
-    for row in rows:
+    for row in doc["rows"]:
         lines.append(f"| {row['capacity_factor']:g} | {row['pair_capacity']} | {row['pairs']} | "
                      f"{', '.join(map(str, row['wall_capacity']))} | {row['us_per_step']:.0f} | "
                      f"{row['particle_steps_per_s']:.3g} | {row['speed_vs_first']:.2f} |")
@@ -329,21 +323,20 @@ def main(argv=None):
               "each through its own law, as the engine did before their contacts joined the "
               "pairs' arrays, so a variant's ratio holds the merge's gain too):", "",
               "| variant | us/step | speed vs shipped |", "|---|---|---|"]
-    for o in others:
+    for o in doc["pair_force_variants"]:
         lines.append(f"| {o['variant']} | {o['us_per_step']:.0f} | "
                      f"{o['speed_vs_shipped']:.2f} |")
-    ref_lists = sim_refit.spec.lists
     lines += ["", f"The room a settle runs on, from the lists at {refit:g}x (wall-list slots "
-              f"{', '.join(map(str, ref_lists.facet_capacity))}, {ref_lists.contact_capacity} "
-              "touching-pair slots; 0: the law on every listed pair):", "",
+              f"{', '.join(map(str, doc['refit_wall_capacity']))}, "
+              f"{doc['refit_contact_capacity']} touching-pair slots; 0: the law on every listed "
+              "pair):", "",
               "| lists | wall-list slots | touching-pair slots | us/step | speed vs shipped |",
               "|---|---|---|---|---|"]
-    for o in room:
+    for o in doc["room_variants"]:
         lines.append(f"| {o['variant']} | {', '.join(map(str, o['wall_capacity']))} | "
                      f"{o['contact_capacity']} | {o['us_per_step']:.0f} | "
                      f"{o['speed_vs_shipped']:.2f} |")
-    out.with_suffix(".md").write_text("\n".join(lines) + "\n")
-    print("\n".join(lines))
+    return "\n".join(lines) + "\n"
 
 
 if __name__ == "__main__":

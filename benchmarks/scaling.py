@@ -73,7 +73,7 @@ def _block(tree):
 def bench(n: int, steps: int, grad_steps: int, budget: float, log, repeats: int = 3) -> dict:
     # each timing the median of ``repeats``: one timing of a short run moves by tens of per
     # cent on a shared machine
-    from speed_accuracy_drop import _median_time
+    from harness import median_time
 
     out = {"N": n}
     t0 = time.perf_counter()
@@ -106,7 +106,7 @@ def bench(n: int, steps: int, grad_steps: int, budget: float, log, repeats: int 
     if k != probe:
         run(k, s, nbrs)  # compile for k
     # the same chunk, from the same start, each time
-    dt_fwd, times = _median_time(lambda: run(k, s, nbrs), repeats, warm=False)
+    dt_fwd, times = median_time(lambda: run(k, s, nbrs), repeats, warm=False)
     s2, n2, _ = run(k, s, nbrs)
     out.update(forward_steps=k, forward_s=dt_fwd, forward_times_s=times,
                forward_particle_steps_per_s=n * k / dt_fwd,
@@ -143,7 +143,7 @@ def bench(n: int, steps: int, grad_steps: int, budget: float, log, repeats: int 
     t0 = time.perf_counter()
     _block(g(*a))
     out["grad_compile_s"] = time.perf_counter() - t0
-    dt_g, times = _median_time(lambda: _block(g(*a)), repeats, warm=False)
+    dt_g, times = median_time(lambda: _block(g(*a)), repeats, warm=False)
     val, grads = g(*a)
     out.update(gradient_steps=recs * seg, gradient_s=dt_g, gradient_times_s=times,
                gradient_particle_steps_per_s=n * recs * seg / dt_g,

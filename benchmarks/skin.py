@@ -16,15 +16,15 @@ the end states are compared. Writes benchmarks/results/skin_<platform>.{json,md}
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import time
 from dataclasses import replace
 from pathlib import Path
 
+from harness import heading, saved
+
 HERE = Path(__file__).resolve().parent
-sys.path.insert(0, str(HERE))
 
 
 def main(argv=None):
@@ -37,12 +37,13 @@ def main(argv=None):
 
     import jax
     import numpy as np
-    from capacity import STATE, dragged_bed, results_header
+    from capacity import STATE, dragged_bed
 
     from diffdem import compilation, engine
     from diffdem.integrate import Model
-    from diffdem.provenance import provenance
     from diffdem.scenes import bowl
+
+    start = os.getloadavg()
 
     x, v, r, cfg, params, wall_material, dt, t = dragged_bed()
     records = max(1, args.steps // 100)
@@ -83,27 +84,27 @@ def main(argv=None):
                      "end_position_difference_m": float(np.max(np.abs(
                          np.asarray(end.state.position) - x_ref))),
                      "all_us_per_step": [1e6 * q / steps for q in times[s]]})
-    prov = provenance(argv if argv is not None else sys.argv)
-    prov["load_average_1min"] = os.getloadavg()[0]
     doc = {"state": str(STATE.relative_to(HERE.parent)), "particles": len(r), "dt_s": dt,
-           "steps": steps, "repeats": args.repeats, "capacity_factor": 1.15, "rows": rows,
-           "provenance": prov}
-    out = HERE / "results" / f"skin_{prov['machine']['jax_backend']}"
-    out.with_suffix(".json").write_text(json.dumps(doc, indent=2) + "\n")
-    lines = results_header("Step cost against the Verlet skin", "skin.py", prov) + [
-             f"The paper's bowl ({len(r)} spheres, dragged bed, {doc['state']}), lists at 1.15x "
-             f"their pairs, {steps} steps per timing, median of {args.repeats}:", "",
+           "steps": steps, "repeats": args.repeats, "capacity_factor": 1.15, "rows": rows}
+    saved(doc, f"skin_{jax.default_backend()}", write, start)
+
+
+def write(doc: dict) -> str:
+    steps = doc["steps"]
+    lines = heading("Step cost against the Verlet skin", "skin.py", doc) + [
+             f"The paper's bowl ({doc['particles']} spheres, dragged bed, {doc['state']}), "
+             f"lists at 1.15x their pairs, {steps} steps per timing, median of "
+             f"{doc['repeats']}:", "",
              "| skin / r_max | pair slots | pairs | wall-list slots | list builds | us/step | "
              "particle-steps/s | speed vs first | end state vs first [m] |",
              "|---|---|---|---|---|---|---|---|---|"]
-    for row in rows:
+    for row in doc["rows"]:
         lines.append(f"| {row['skin_fraction_of_r_max']:g} | {row['pair_capacity']} | "
                      f"{row['pairs']} | {', '.join(map(str, row['wall_capacity']))} | "
                      f"{row['builds']} | {row['us_per_step']:.0f} | "
                      f"{row['particle_steps_per_s']:.3g} | {row['speed_vs_first']:.2f} | "
                      f"{row['end_position_difference_m']:.2g} |")
-    out.with_suffix(".md").write_text("\n".join(lines) + "\n")
-    print("\n".join(lines))
+    return "\n".join(lines) + "\n"
 
 
 if __name__ == "__main__":

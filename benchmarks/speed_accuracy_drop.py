@@ -24,8 +24,9 @@ import json
 import os
 import subprocess
 import sys
-import time
 from pathlib import Path
+
+from harness import median_time
 
 RESULTS = Path(__file__).resolve().parent / "results"
 STEPS = (50, 100, 200, 500, 1000, 2000, 4000, 8000)
@@ -52,21 +53,6 @@ def exact() -> dict:
             "impact_time_3_s": float(c[2][0])}
 
 
-def _median_time(fn, repeats: int, warm: bool = True) -> tuple[float, list]:
-    """The median of ``repeats`` timings of ``fn()`` (which blocks on its result) and all of
-    them, after one untimed call (``warm``: the compilation) unless the caller made it."""
-    import numpy as np
-
-    if warm:
-        fn()
-    ts = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t)
-    return float(np.median(ts)), ts
-
-
 def drop_scene(steps: int, repeats: int) -> dict:
     import jax
 
@@ -76,7 +62,7 @@ def drop_scene(steps: int, repeats: int) -> dict:
     run = jax.jit(lambda p: simulate_drop(p, setup))
     p = DropParams()
     r = run(p)
-    t, _ = _median_time(lambda: jax.block_until_ready(run(p)), repeats)
+    t, _ = median_time(lambda: jax.block_until_ready(run(p)), repeats)
     return {"steps_per_contact": steps, "wall_s": t,
             "values": {"restitution_1": float(r.restitution[0]),
                        "peak_force_1_N": float(r.peak_force[0]),
@@ -153,7 +139,7 @@ def engine_drop(contact_steps: int, repeats: int) -> dict:
     def go():
         return engine.simulate(run, params, n, 1, chunk_records=n)
 
-    t, _ = _median_time(go, repeats)
+    t, _ = median_time(go, repeats)
     _, rec = go()
     time_, z = rec.time, rec.position[:, 0, 2]
     vz, fz = rec.velocity[:, 0, 2], -rec.wall_force[:, 0, 2]

@@ -38,16 +38,15 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
+from harness import child_json, clocked, saved, with_xla_flags
 
 HERE = Path(__file__).resolve().parent
-RESULTS = HERE / "results"
 WAYS = ("default", "single-threaded", "one core", "split", "split, single-threaded",
         "domains", "domains, single-threaded")
 #: the ways whose runs use several devices (their ends are compared with the default's)
@@ -58,20 +57,6 @@ SINGLE_THREAD = "--xla_cpu_multi_thread_eigen=false"
 
 def slug(way: str) -> str:
     return "".join(ch if ch.isalnum() else "_" for ch in way)
-
-
-def clocked(go, repeats: int):
-    """``go()`` once (compiling: its time) and ``repeats`` times more: (the first call's
-    seconds, the others', the last result)."""
-    t0 = time.perf_counter()
-    go()
-    first = time.perf_counter() - t0
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        out = go()
-        times.append(time.perf_counter() - t0)
-    return first, times, out
 
 
 def timed(sim, params, steps: int, repeats: int, devices) -> dict:
@@ -175,24 +160,14 @@ def child(args) -> dict:
 
 def run_child(args, way: str, arrays: Path) -> dict:
     """One process timing every case one ``way``."""
-    flags = os.environ.get("XLA_FLAGS", "")
-    env = dict(os.environ)
-    if way in SEVERAL:
-        flags = f"{flags} --xla_force_host_platform_device_count={args.devices}"
+    flags = [f"--xla_force_host_platform_device_count={args.devices}"] if way in SEVERAL else []
     if way.endswith("single-threaded"):  # one device or several, no core pinned
-        flags = f"{flags} {SINGLE_THREAD}"
-    env["XLA_FLAGS"] = flags.strip()
+        flags.append(SINGLE_THREAD)
     cmd = [sys.executable, __file__, "--child", way, "--arrays", str(arrays),
            "--steps", str(args.steps), "--repeats", str(args.repeats), "--sizes",
            *map(str, args.sizes)]
-    def pin():  # in the child before it starts: one core, the lowest it may use
-        os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
-
-    out = subprocess.run(cmd, env=env, stdout=subprocess.PIPE, text=True,
-                         preexec_fn=pin if way == "one core" else None)
-    if out.returncode:
-        sys.exit(f"the {way!r} process failed (exit {out.returncode})")
-    return json.loads(out.stdout.strip().splitlines()[-1])
+    return child_json(cmd, env=with_xla_flags(*flags), pin=way == "one core",
+                      what=f"the {way!r} process")
 
 
 def combine(args, runs: dict, tmp: Path) -> dict:
@@ -315,22 +290,6 @@ def main() -> None:
                     file=sys.stderr, flush=True)
         r = combine(args, runs, tmp)
     saved(r, f"split_pairs_{r['platform']}", write, start)
-
-
-def saved(r: dict, name: str, write, start) -> None:
-    """``r`` with what produced it (machine, versions, command, the load average at ``start``
-    and now) written to results/``name``.json and, through ``write(r)``, ``name``.md."""
-    from diffdem.provenance import provenance
-
-    r["provenance"] = provenance(sys.argv)
-    r["load_average_at_start"], r["load_average_at_end"] = start, os.getloadavg()
-    r["command"] = " ".join([sys.executable, *sys.argv])
-    RESULTS.mkdir(exist_ok=True)
-    stem = RESULTS / name
-    stem.with_suffix(".json").write_text(json.dumps(r, indent=2) + "\n")
-    md = write(r)
-    stem.with_suffix(".md").write_text(md)
-    print(md)
 
 
 if __name__ == "__main__":

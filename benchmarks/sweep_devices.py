@@ -13,13 +13,10 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import subprocess
 import sys
 import time
-from pathlib import Path
 
-RESULTS = Path(__file__).resolve().parent / "results"
+from harness import child_json, provenance_line, saved, with_xla_flags
 
 
 def child(batch: int, repeats: int) -> dict:
@@ -65,22 +62,16 @@ def main() -> None:
     if args.child:
         print(json.dumps(child(args.batch, args.repeats)))
         return
-    from diffdem.provenance import provenance
+    env = with_xla_flags(f"--xla_force_host_platform_device_count={args.devices}")
+    r = child_json([sys.executable, __file__, "--child", "--batch", str(args.batch),
+                    "--repeats", str(args.repeats)], env=env)
+    saved(r, f"sweep_devices_{r['platform']}", write)
 
-    env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={args.devices}")
-    out = subprocess.run([sys.executable, __file__, "--child", "--batch", str(args.batch),
-                          "--repeats", str(args.repeats)], env=env, capture_output=True,
-                         text=True, check=True)
-    r = json.loads(out.stdout.strip().splitlines()[-1])
-    r["provenance"] = provenance()
-    r["load_average_at_end"] = os.getloadavg()
-    r["command"] = " ".join([Path(sys.executable).name, *sys.argv])
-    RESULTS.mkdir(exist_ok=True)
-    stem = RESULTS / f"sweep_devices_{r['platform']}"
-    stem.with_suffix(".json").write_text(json.dumps(r, indent=2) + "\n")
+
+def write(r: dict) -> str:
     n = str(r["devices"])
     md = [f"# Sharded sweep: {r['batch']} drop tests (3 impacts, 1000 steps per contact)", "",
-          f"Written by `{r['command']}`.", "",
+          f"Written by {provenance_line(r)}", "",
           "| devices | best of {} [s] | drops/s |".format(r["best_of"]), "|---|---|---|",
           f"| 1 | {r['seconds']['1']:.4g} | {r['throughput_drops_per_s']['1']:.4g} |",
           f"| {n} | {r['seconds'][n]:.4g} | {r['throughput_drops_per_s'][n]:.4g} |", "",
@@ -89,8 +80,7 @@ def main() -> None:
           f"Machine: {r['provenance']['machine']}; load average at the end "
           f"{tuple(round(x, 2) for x in r['load_average_at_end'])}.", "",
           f"Versions: {r['provenance']['versions']}", ""]
-    stem.with_suffix(".md").write_text("\n".join(md))
-    print("\n".join(md))
+    return "\n".join(md)
 
 
 if __name__ == "__main__":
