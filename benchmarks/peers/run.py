@@ -109,14 +109,12 @@ def scene(stiffness_scale: float, revolutions: float, steps: int | None,
                                   ("run", "window_end"): revolutions,
                                   **({} if rod_speed is None else {("rod", "speed"): rod_speed}),
                                   **(overrides or {})})
-    x, r = bowl.read_packing(bowl.packaged_packing(), None)
-    bowl.check_geometry(cfg, x, r)
-    dt, _ = bowl.time_step(cfg, r)
-    run, rod, k = cfg["run"], cfg["rod"], cfg["contact"]
-    e_c, e_s = bowl.moduli(cfg)
-    omega = rod["speed"] / rod["axis_distance"]
-    period = 2 * math.pi / omega
-    every = max(1, round(run["record_interval"] / dt))
+    built = bowl.scene(cfg)  # diffdem's own scene: packing, dt, rotation, records
+    x, r, dt = built.position, built.radius, built.schedule.dt
+    run, k = cfg["run"], cfg["contact"]
+    e_c, e_s = (float(e) for e in built.params.youngs_modulus)
+    omega, period = built.facts["omega"], built.schedule.unit_seconds
+    every = built.schedule.record_every
     # the settle phase ends on a record boundary, so that no record straddles the start
     settle = round(run["settle_time"] / (dt * every)) * every
     total = math.ceil((run["settle_time"] + revolutions * period) / (dt * every)) * every
@@ -492,23 +490,23 @@ def check_resume(root: Path, segment: int = 3400) -> dict:
 
 
 def window_statistics(sc: dict, time_s, force) -> dict:
-    """Mean, std and block-averaged SE of F_n, F_t, F_z over the window (None if speed-only)."""
+    """F_n, F_t, F_z over the window as diffdem's own runs summarise them
+    (:func:`diffdem.observables.window_summary`: mean, std raw and low-pass, block-averaged
+    SE, the halves' check; None if speed-only)."""
+    from diffdem.observables import named, window_summary
     from diffdem.scenes import bowl
-    from diffdem.statistics import block_sem
 
     fn, ft, fz = bowl.workpiece_forces(time_s, force, sc["omega"], sc["rod_start_s"])
     lo, hi = sc["window_s"]
     win = (time_s >= lo) & (time_s <= hi)
     out = {"window_s": None if sc["speed_only"] else [lo, hi], "window_records": int(win.sum())}
+    rate = 1.0 / (sc["record_every"] * sc["dt"])
     for name, series in (("F_n", fn), ("F_t", ft), ("F_z", fz)):
         if sc["speed_only"]:
             out.update({f"{name}_{k}": None for k in ("mean_N", "std_N", "sem_N")})
             continue
-        w = series[win]
-        sem = block_sem(w)
-        out.update({f"{name}_mean_N": float(w.mean()), f"{name}_std_N": float(w.std(ddof=1)),
-                    f"{name}_sem_N": sem.sem, f"{name}_sem_converged": sem.converged,
-                    f"{name}_max_abs_N": float(np.max(np.abs(w)))})
+        out.update(named(window_summary(time_s, series, (lo, hi), rate,
+                                        sc["cfg"]["run"]["lowpass_hz"]), name, "N"))
     settled = time_s <= sc["rod_start_s"]
     if settled.any():  # the rod at rest: a check of signs (F_z > 0 from the bed below its cap)
         tail = settled & (time_s >= 0.8 * sc["rod_start_s"])
