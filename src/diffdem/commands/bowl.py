@@ -3,11 +3,11 @@
 from __future__ import annotations
 
 import json
-import math
 import sys
 from pathlib import Path
 
-from diffdem.errors import InputError, plain
+from diffdem.commands.scene_options import add_outputs, outputs, overrides
+from diffdem.errors import plain
 
 HELP = ("simulate the drag-finishing bowl and report the force on the rod; with no CONFIG, the "
         "paper's scene (docs/bowl.md)")
@@ -38,15 +38,7 @@ def add_arguments(p):
     p.add_argument("--replicas", type=int, metavar="R",
                    help="R independent replicas in one vmapped batch (run.replicas): the "
                    "mean's standard error from their scatter too")
-    p.add_argument("--out", metavar="FILE.h5", help="write the force series, parameters, "
-                   "provenance and final state (HDF5), and FILE.png; a run killed before it "
-                   "ended resumes from its last chunk when the same command is given again")
-    p.add_argument("--vtk", metavar="DIR", help="write VTK files for ParaView into DIR at the "
-                   "start and every 5 ms of simulated time (replica 0): particles (velocity, "
-                   "spin, contact force, contact number), the interaction network (normal force "
-                   "per contact), the bowl and the rod")
-    p.add_argument("--json", action="store_true", help="print one JSON object to stdout")
-    p.add_argument("--quiet", action="store_true", help="no progress line on stderr")
+    add_outputs(p, "the force series", "at the start and every 5 ms of simulated time")
 
 
 def simulate(cfg, *, out: Path | None = None, progress=None, vtk_dir: Path | None = None
@@ -65,22 +57,8 @@ def run(args) -> int:
     from diffdem.config import load_bowl_config
     from diffdem.scenes import bowl
 
-    overrides = {}
-    for opt, target in OVERRIDES.items():  # checked by the config reader, which names the key
-        v = getattr(args, opt)
-        if isinstance(v, float) and not math.isfinite(v):
-            raise InputError(f"--{opt.replace('_', '-')} must be finite, got {plain(v)}")
-        if v is not None:
-            overrides[target] = v
-    cfg = load_bowl_config(args.config, overrides)
-    out = Path(args.out) if args.out else None
-    if out is not None and out.suffix.lower() not in (".h5", ".hdf5"):
-        raise InputError(f"--out {args.out}: the output is HDF5; name it .h5 or .hdf5")
-    vtk_dir = Path(args.vtk) if args.vtk else None
-    if vtk_dir is not None:
-        if vtk_dir.exists() and not vtk_dir.is_dir():
-            raise InputError(f"--vtk {args.vtk}: exists and is not a folder")
-        vtk_dir.mkdir(parents=True, exist_ok=True)
+    cfg = load_bowl_config(args.config, overrides(args, OVERRIDES))
+    out, vtk_dir = outputs(args)
     enable_persistent_cache()  # a list that grows compiles the step again: keep those programs
     progress = None if args.quiet else study.progress_line("bowl", sys.stderr)
     summary, res = simulate(cfg, out=out, progress=progress, vtk_dir=vtk_dir)

@@ -4,11 +4,10 @@ the torque on the drum, with their errors."""
 from __future__ import annotations
 
 import json
-import math
 import sys
-from pathlib import Path
 
-from diffdem.errors import InputError, plain
+from diffdem.commands.scene_options import add_outputs, outputs, overrides
+from diffdem.errors import plain
 
 HELP = ("simulate a rotating drum and report the dynamic angle of repose, the surface velocity "
         "and the drive torque; with no CONFIG, the default drum (docs/drum.md)")
@@ -28,13 +27,7 @@ def add_arguments(p):
     p.add_argument("--dt", type=float, metavar="DT", help="time step (s)")
     p.add_argument("--walls", choices=("analytic", "facets"),
                    help="the drum as analytic surfaces or as triangle facets (walls.model)")
-    p.add_argument("--out", metavar="FILE.h5", help="write the series, parameters, provenance "
-                   "and final state (HDF5), FILE.png and FILE_network.png; a killed run "
-                   "resumes from its last chunk when the same command is given again")
-    p.add_argument("--vtk", metavar="DIR", help="write VTK files for ParaView into DIR at the "
-                   "start and after every chunk")
-    p.add_argument("--json", action="store_true", help="print one JSON object to stdout")
-    p.add_argument("--quiet", action="store_true", help="no progress line on stderr")
+    add_outputs(p, "the series", "at the start and after every chunk (0.05 s)")
 
 
 def run(args) -> int:
@@ -42,24 +35,11 @@ def run(args) -> int:
     from diffdem.compilation import enable_persistent_cache
     from diffdem.scenes import drum
 
-    overrides = {}
-    for opt, target in OVERRIDES.items():
-        v = getattr(args, opt)
-        if isinstance(v, float) and not math.isfinite(v):
-            raise InputError(f"--{opt.replace('_', '-')} must be finite, got {plain(v)}")
-        if v is not None:
-            overrides[target] = v
+    over = overrides(args, OVERRIDES)
     if args.revolutions is not None:  # a shorter run keeps its window inside it
-        overrides[("run", "window_end")] = args.revolutions
-    cfg = drum.load(args.config, overrides)
-    out = Path(args.out) if args.out else None
-    if out is not None and out.suffix.lower() not in (".h5", ".hdf5"):
-        raise InputError(f"--out {args.out}: the output is HDF5; name it .h5 or .hdf5")
-    vtk_dir = Path(args.vtk) if args.vtk else None
-    if vtk_dir is not None:
-        if vtk_dir.exists() and not vtk_dir.is_dir():
-            raise InputError(f"--vtk {args.vtk}: exists and is not a folder")
-        vtk_dir.mkdir(parents=True, exist_ok=True)
+        over[("run", "window_end")] = args.revolutions
+    cfg = drum.load(args.config, over)
+    out, vtk_dir = outputs(args)
     enable_persistent_cache()
     scene = drum.scene(cfg)
     progress = None if args.quiet else study.progress_line("drum", sys.stderr)

@@ -33,6 +33,7 @@ from diffdem.materials import Material, effective_modulus, sphere_mass
 from diffdem.observables import in_frame
 from diffdem.restitution import TENSION_VARIANTS
 from diffdem.scales import check_time_step, hertz_impact
+from diffdem.scenes.common import material_tables, time_step_keys
 from diffdem.schema import INTEGER, NUMBER, STRING, Key
 from diffdem.walls import Cylinder, Moving, Plane, Rotation, SolidCylinder
 
@@ -69,17 +70,7 @@ BOWL_TABLES = {
         "count": Key(INTEGER, None, "–", "use only the first N spheres of the packing (the "
                      "lowest first: a smaller bed)", lo=1, default_text="all"),
     },
-    "ceramic": {
-        "youngs_modulus": Key(NUMBER, 77e9, "Pa", "media Young's modulus", **_POS),
-        "poisson_ratio": Key(NUMBER, 0.19, "–", "media Poisson ratio", lo=-1.0, hi=0.5,
-                             open=(True, True)),
-        "density": Key(NUMBER, 2656.0, "kg/m³", "media density", **_POS),
-    },
-    "steel": {
-        "youngs_modulus": Key(NUMBER, 210e9, "Pa", "bowl and rod Young's modulus", **_POS),
-        "poisson_ratio": Key(NUMBER, 0.30, "–", "bowl and rod Poisson ratio", lo=-1.0, hi=0.5,
-                             open=(True, True)),
-    },
+    **material_tables("bowl and rod"),
     "contact": {
         "restitution_cc": Key(NUMBER, 0.86, "–", "restitution ceramic-ceramic", lo=0.0, hi=1.0,
                               open=(True, False)),
@@ -100,11 +91,7 @@ BOWL_TABLES = {
         "stiffness_scale": Key(NUMBER, 0.01, "–", "factor on both Young's moduli (1: physical; "
                                "the default time step grows as its -1/2 power)", lo=0.0, hi=1.0,
                                open=(True, False)),
-        "dt": Key(NUMBER, None, "s", "time step", lo=0.0, open=(True, False),
-                  default_text="`dt_fraction` r_min √(ρ/(s E)) of the ceramic"),
-        "dt_fraction": Key(NUMBER, 0.25, "–", "the default time step as a fraction of "
-                           "r_min √(ρ/(s E)) (Yade's PWaveTimeStep)", lo=0.0, hi=1.0,
-                           open=(True, False)),
+        **time_step_keys(),
         "settle_time": Key(NUMBER, 0.25, "s", "settling under gravity with the rod at rest",
                            lo=0.0),
         "revolutions": Key(NUMBER, 1.25, "–", "revolutions of the rod after settling", **_POS),

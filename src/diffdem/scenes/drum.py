@@ -28,6 +28,7 @@ from diffdem.errors import InputError, plain
 from diffdem.materials import Material
 from diffdem.restitution import TENSION_VARIANTS
 from diffdem.scales import check_time_step
+from diffdem.scenes.common import material_tables, time_step_keys
 from diffdem.schema import INTEGER, NUMBER, STRING, Key
 
 _POS = dict(lo=0.0, open=(True, False))
@@ -56,17 +57,7 @@ DRUM_TABLES = {
         "seed": Key(INTEGER, 0, "–", "seed of the radii and of the start lattice's jitter",
                     lo=0),
     },
-    "ceramic": {
-        "youngs_modulus": Key(NUMBER, 77e9, "Pa", "media Young's modulus", **_POS),
-        "poisson_ratio": Key(NUMBER, 0.19, "–", "media Poisson ratio", lo=-1.0, hi=0.5,
-                             open=(True, True)),
-        "density": Key(NUMBER, 2656.0, "kg/m³", "media density", **_POS),
-    },
-    "steel": {
-        "youngs_modulus": Key(NUMBER, 210e9, "Pa", "drum and end walls' Young's modulus", **_POS),
-        "poisson_ratio": Key(NUMBER, 0.30, "–", "drum and end walls' Poisson ratio", lo=-1.0,
-                             hi=0.5, open=(True, True)),
-    },
+    **material_tables("drum and end walls'"),
     "contact": {
         "restitution_cc": Key(NUMBER, 0.86, "–", "restitution ceramic-ceramic", lo=0.0, hi=1.0,
                               open=(True, False)),
@@ -85,11 +76,7 @@ DRUM_TABLES = {
                                "the default time step grows as its -1/2 power). The drum's "
                                "impacts are slow (about omega R): at 0.001 its overlaps stay "
                                "near 0.5 % of a radius", lo=0.0, hi=1.0, open=(True, False)),
-        "dt": Key(NUMBER, None, "s", "time step", lo=0.0, open=(True, False),
-                  default_text="`dt_fraction` r_min √(ρ/(s E)) of the ceramic"),
-        "dt_fraction": Key(NUMBER, 0.25, "–", "the default time step as a fraction of "
-                           "r_min √(ρ/(s E)) (Yade's PWaveTimeStep)", lo=0.0, hi=1.0,
-                           open=(True, False)),
+        **time_step_keys(),
         "settle_time": Key(NUMBER, 0.3, "s", "settling under gravity with the drum at rest",
                            lo=0.0),
         "revolutions": Key(NUMBER, 1.5, "–", "revolutions of the drum after settling", **_POS),
