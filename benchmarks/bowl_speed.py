@@ -53,6 +53,8 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
+from harness import child_json, float32_env
+
 HERE = Path(__file__).resolve().parent
 #: the state at the end of the whole run, where the variants start (ignored by git)
 STATE = HERE / "results" / "bowl_speed_state.npz"
@@ -142,15 +144,11 @@ def variants(state_npz, steps, repeats, log):
         out[k] = {"seconds": best[k], "steps": s, "particle_steps_per_s": n * s / best[k],
                   "refit_factor": factor}
         log(f"  {k}: {n * s / best[k]:.3g} particle-steps/s")
-    env = dict(os.environ, DIFFDEM_PRECISION="float32")
     cmd = [sys.executable, __file__, "--float32-child", str(state_npz), "--steps", str(steps),
            "--repeats", str(repeats)]
-    child = subprocess.run(cmd, env=env, capture_output=True, text=True)
-    if child.returncode == 0:
-        out["float32"] = json.loads(child.stdout.strip().splitlines()[-1])
+    out["float32"] = child_json(cmd, env=float32_env(), soft=True)
+    if "error" not in out["float32"]:
         log(f"  float32: {out['float32']['particle_steps_per_s']:.3g} particle-steps/s")
-    else:
-        out["float32"] = {"error": child.stderr.strip().splitlines()[-1:]}
     base = out["engine (as shipped)"]["particle_steps_per_s"]
     for v in out.values():
         if "particle_steps_per_s" in v:
@@ -396,10 +394,7 @@ def _whole_child(args, extra=(), env=None):
            "--stiffness-scale", str(args.stiffness_scale), *extra]
     if args.settle_time is not None:
         cmd += ["--settle-time", str(args.settle_time)]
-    child = subprocess.run(cmd, env=env, capture_output=True, text=True)
-    if child.returncode != 0:
-        return {"error": child.stderr.strip().splitlines()[-1:]}
-    return json.loads(child.stdout.strip().splitlines()[-1])
+    return child_json(cmd, env=env, soft=True)
 
 
 def whole_float32(args, log):

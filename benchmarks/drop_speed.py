@@ -17,10 +17,11 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import subprocess
 import sys
 import time
 from pathlib import Path
+
+from harness import child_json
 
 HERE = Path(__file__).resolve().parent
 RESULTS = HERE / "results"
@@ -64,10 +65,8 @@ def features_and_timings(steps: int, repeats: int) -> dict:
 
 def in_child(env: dict, repeats: int) -> dict:
     """features_and_timings(1000, repeats) in a new process with ``env`` added."""
-    out = subprocess.run([sys.executable, __file__, "--child", str(repeats)],
-                         env=dict(os.environ, **env), capture_output=True, text=True,
-                         check=True)
-    return json.loads(out.stdout.strip().splitlines()[-1])
+    return child_json([sys.executable, __file__, "--child", str(repeats)],
+                      env=dict(os.environ, **env))
 
 
 def main() -> None:

@@ -32,14 +32,24 @@ def pin_to_one_core():
 
 
 def child_json(cmd: list[str], *, env: dict | None = None, pin: bool = False,
-               cwd: Path | None = None, what: str | None = None) -> dict:
-    """Run ``cmd`` (a benchmark's ``--child`` mode) and return the JSON object its last line
-    of stdout holds; exit with a message naming ``what`` (or the command) if it failed."""
+               cwd: Path | None = None, what: str | None = None, soft: bool = False):
+    """Run ``cmd`` (a benchmark's ``--child`` mode) and return the JSON value its last line
+    of stdout holds. If it failed: exit with a message naming ``what`` (or the command), or
+    with ``soft`` return ``{"error": [its last line of stderr]}`` (a variant that may fail,
+    as float32 may, is then a row that says so)."""
     out = subprocess.run(cmd, env=env, stdout=subprocess.PIPE, text=True, cwd=cwd,
+                         stderr=subprocess.PIPE if soft else None,
                          preexec_fn=pin_to_one_core if pin else None)
     if out.returncode:
+        if soft:
+            return {"error": out.stderr.strip().splitlines()[-1:]}
         sys.exit(f"{what or ' '.join(cmd)}: the process failed (exit {out.returncode})")
     return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def float32_env() -> dict:
+    """The environment of a child that runs diffdem in float32 (set before it imports)."""
+    return dict(os.environ, DIFFDEM_PRECISION="float32")
 
 
 def with_xla_flags(*flags: str) -> dict:

@@ -21,12 +21,10 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import subprocess
 import sys
 from pathlib import Path
 
-from harness import median_time
+from harness import child_json, float32_env, median_time
 
 RESULTS = Path(__file__).resolve().parent / "results"
 STEPS = (50, 100, 200, 500, 1000, 2000, 4000, 8000)
@@ -88,12 +86,10 @@ def main() -> None:
 
     ref = exact()
     methods = {"drop scene, float64": [drop_scene(s, args.repeats) for s in steps]}
-    env = dict(os.environ, DIFFDEM_PRECISION="float32")
     cmd = [sys.executable, __file__, "--child-float32", "--repeats", str(args.repeats)]
     if args.quick:
         cmd.append("--quick")
-    out = subprocess.run(cmd, env=env, capture_output=True, text=True, check=True)
-    methods["drop scene, float32"] = json.loads(out.stdout.strip().splitlines()[-1])
+    methods["drop scene, float32"] = child_json(cmd, env=float32_env())
     methods.update(engine_rows(args.quick, args.repeats))
     for rows in methods.values():
         for row in rows:

@@ -35,11 +35,11 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
-import subprocess
 import sys
 import time
 from pathlib import Path
+
+from harness import child_json, float32_env
 
 RESULTS = Path(__file__).resolve().parent / "results"
 R = 3e-3
@@ -209,10 +209,8 @@ def float32_child(quick: bool) -> None:
 
 
 def float32_rows(quick: bool) -> list[dict]:
-    env = dict(os.environ, DIFFDEM_PRECISION="float32")
     cmd = [sys.executable, __file__, "--child-float32"] + (["--quick"] if quick else [])
-    res = subprocess.run(cmd, env=env, capture_output=True, text=True, check=True)
-    rows = json.loads(res.stdout.strip().splitlines()[-1])
+    rows = child_json(cmd, env=float32_env())
     from diffdem.health import MIN_OVERLAP_ULPS
 
     for row in rows:  # the exact depth is the float64 one asked for
