@@ -55,6 +55,7 @@ SCENES = textwrap.dedent("""
         run = engine.setup(x, params, np.zeros(len(x), int), [1] * len(walls), Model(dt=4e-6),
                            velocity=rng.normal(0, 0.05, x.shape) - [0, 0, 0.5],
                            domain=((0, 0, 0), (lx, ly, lz)), skin=0.3 * R)
+        bed.domain = ((0, 0, 0), (lx, ly, lz))
         return run, params
 
     def gas():
@@ -136,9 +137,48 @@ SCRIPT = textwrap.dedent("""
         out["split"].update(grad=float(grad), grad_overflow=bool(over))
         return out
 
+    def driven(run, params, devices, tmp):
+        # the same bed as a Scene run by the driver over slabs: the records domains.simulate
+        # gives, its health checked after every chunk, and a run killed after its first
+        # chunk resumed from its file to the same records
+        from diffdem import driver
+        from diffdem.scene import Scene, Schedule
+
+        dt, every, records = 4e-6, 100, 8
+        scene = Scene(name="bed", source="bed", position=np.asarray(run.state.position),
+                      radius=np.asarray(params.radius), params=params,
+                      wall_material=(1,) * len(params.walls), model=run.spec.model,
+                      domain=scenes.bed.domain,
+                      schedule=Schedule(dt=dt, t_end=records * every * dt, record_every=every,
+                                        chunk_records=4, settle_time=0.0,
+                                        window=(0.0, records * every * dt)),
+                      steps_per_contact=30.0, wall_speed=3.0, identity="bed", parameters={},
+                      series=lambda scene, rec: {"time_s": rec.time})
+        part = driver.Partition(devices)
+        res = driver.run(scene, particles=True, partition=part)
+        start = driver.start(scene)[0]
+        _, want, _ = domains.simulate(start, params, records, every, chunk_records=4,
+                                      devices=devices)
+        resume = tmp + "/bed.resume"
+        try:
+            driver.run(scene, particles=True, partition=part, resume_file=resume,
+                       stop_after=1)
+        except KeyboardInterrupt:
+            pass
+        again = driver.run(scene, particles=True, partition=part, resume_file=resume)
+        return {"dx": float(np.max(np.abs(res["records"].position - want.position))),
+                "resumed_dx": float(np.max(np.abs(again["records"].position
+                                                  - res["records"].position))),
+                "invocations": again["invocations"], "records": len(res["records"].time),
+                "moved": float(np.max(np.abs(res["records"].position[-1]
+                                             - scene.position))),
+                "max_overlap": res["max_overlap"]}
+
+    import sys
     run, params = scenes.bed()
     end, out = compare(run, params, tuple(jax.devices()), 8, 4)
-    out = {"bed": out, "derivatives": derivatives(end, params, tuple(jax.devices()))}
+    out = {"bed": out, "derivatives": derivatives(end, params, tuple(jax.devices())),
+           "driver": driven(run, params, tuple(jax.devices()), sys.argv[1])}
     domains.GROW = 1.0  # halos exactly as wide as the cut needs: the flying spheres outrun them
     out["gas"] = compare(*scenes.gas(), tuple(jax.devices())[:2], 10, 5, margin=0.0)[1]
     print(json.dumps(out))
@@ -152,8 +192,8 @@ def runs(tmp_path_factory):
     env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=3",
            "JAX_PLATFORMS": "cpu", "PYTHONPATH": os.pathsep.join(
                [str(tmp), os.environ.get("PYTHONPATH", "")])}
-    out = subprocess.run([sys.executable, "-c", SCRIPT], env=env, capture_output=True,
-                         text=True, timeout=900, cwd=tmp)
+    out = subprocess.run([sys.executable, "-c", SCRIPT, str(tmp)], env=env,
+                         capture_output=True, text=True, timeout=900, cwd=tmp)
     assert out.returncode == 0, out.stderr[-3000:]
     return json.loads(out.stdout.strip().splitlines()[-1])
 
@@ -201,6 +241,16 @@ def test_domains_have_the_derivatives_of_one_device(runs):
     assert one["jvp"] != 0.0
     assert split["jvp"] == pytest.approx(one["jvp"], rel=1e-9)
     assert split["grad"] == pytest.approx(one["jvp"], rel=1e-9)
+
+
+def test_the_driver_runs_a_scene_over_slabs_and_resumes_it(runs):
+    """driver.run(scene, partition=...) is the slabs' run (the same chunk loop, the same
+    records as domains.simulate), with its health checked after every chunk; killed after its
+    first chunk and run again, it resumes from its file to the same records."""
+    r = runs["driver"]
+    assert r["records"] == 8 and r["dx"] == 0.0
+    assert r["resumed_dx"] == 0.0 and r["invocations"] == 2
+    assert r["moved"] > 1e-4 and 0.0 < r["max_overlap"] < 0.05  # the bed fell and touched
 
 
 def _two_spheres_on_a_floor(pressed=True):

@@ -23,8 +23,9 @@ LAYERS = [
     ("diffdem.neighbors", "diffdem.integrate"),
     ("diffdem.engine", "diffdem.health", "diffdem.snapshot", "diffdem.verification",
      "diffdem.scene", "diffdem.observables", "diffdem.scenes", "diffdem.config"),
+    ("diffdem.domains",),
     ("diffdem.driver", "diffdem.outputs", "diffdem.study"),
-    ("diffdem.calibrate", "diffdem.sensitivity", "diffdem.domains"),
+    ("diffdem.calibrate", "diffdem.sensitivity"),
     ("diffdem.commands", "diffdem.cli"),
 ]
 

@@ -45,7 +45,7 @@ import numpy as np
 HERE = Path(__file__).resolve().parent
 RUNS = HERE / "runs"
 RESULTS = HERE / "results.json"
-REVOLUTIONS = 2.5
+REVOLUTIONS = 3.5
 WINDOW_START = 0.5
 FILLS = (0.25, 0.35)
 MU_CC = (0.2, 0.34, 0.5)
@@ -207,7 +207,7 @@ def run_liggghts(name: str, cfg) -> dict:
     if rc != 0:
         raise SystemExit(f"liggghts exited with {rc}: see {work / 'out.log'}")
     steps, pos, vel = read_dump(work / "spheres.dump")  # ids 1..N: the scene's order
-    angle = _angles(scene, pos, vel)
+    angle, surface = _observed(scene, pos, vel)
     t = steps * scene.schedule.dt
     s = scene.schedule
     stats = window_summary(t, angle, s.window, 1.0 / s.record_dt,
@@ -217,25 +217,34 @@ def run_liggghts(name: str, cfg) -> dict:
     if m:
         version = m.group(1)
     out = named(stats, "angle", "deg")
+    out.update(named(window_summary(t, surface, s.window, 1.0 / s.record_dt,
+                                    hint="lengthen the run"), "surface_velocity", "m_s"))
     out.update({"engine": "LIGGGHTS", "liggghts_version": version, "wall_time_s": wall,
                 "particles": len(scene.radius), "steps": facts["steps"], "dt_s": s.dt,
                 "particle_steps_per_s": len(scene.radius) * facts["steps"] / wall,
                 "window_s": list(s.window), "provenance": provenance()})
     out["in_drum"] = int(np.sum(np.hypot(pos[-1][:, 0], pos[-1][:, 2])
                                  <= cfg["drum"]["radius"]))
-    np.savez_compressed(work / "angle.npz", time_s=t, angle_deg=angle)
+    np.savez_compressed(work / "angle.npz", time_s=t, angle_deg=angle,
+                        surface_velocity_m_s=surface)
     (work / "spheres.dump").unlink()  # hundreds of MB; the angles are kept
     return out
 
 
-def _angles(scene, pos, vel) -> np.ndarray:
-    """The drum scene's own in-scan observable (its angle, deg), on the dumped states."""
+def _observed(scene, pos, vel) -> tuple[np.ndarray, np.ndarray]:
+    """The drum scene's own in-scan observables (angle, deg; downhill surface velocity, m/s)
+    on the dumped states."""
     import jax
     import jax.numpy as jnp
 
-    angle = jax.jit(lambda p, v: scene.observe(_Positions(p, v), scene.params)["angle_deg"])
-    return np.asarray([float(angle(jnp.asarray(p), jnp.asarray(v)))
-                       for p, v in zip(pos, vel, strict=True)])
+    def both(p, v):
+        o = scene.observe(_Positions(p, v), scene.params)
+        return o["angle_deg"], o["surface_velocity_m_s"]
+
+    f = jax.jit(both)
+    out = np.asarray([[float(q) for q in f(jnp.asarray(p), jnp.asarray(v))]
+                      for p, v in zip(pos, vel, strict=True)])
+    return out[:, 0], out[:, 1]
 
 
 class _Positions:

@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import functools
 import math
-import time as _time
 from dataclasses import dataclass, replace
 from typing import NamedTuple
 
@@ -482,15 +481,6 @@ def _lists_short(lists: nb.NeighborSpec, seen: nb.Neighbors) -> bool:
                     and int(w.max_contacts) > lists.contact_capacity))
 
 
-class Progress(NamedTuple):
-    chunk: int
-    steps_done: int
-    steps_total: int
-    wall_seconds: float
-    redone: int
-    halo: int
-
-
 def advance(dom: Domains, whole: Whole, base: engine.Run, params: Params, n_records: int,
             record_every: int = 1, *, length: int | None = None, particles: bool = True,
             max_redo: int = 8) -> tuple[Domains, engine.Recorded, int]:
@@ -532,35 +522,38 @@ def advance(dom: Domains, whole: Whole, base: engine.Run, params: Params, n_reco
 def simulate(run: engine.Run, params: Params, n_records: int, record_every: int = 1,
              chunk_records: int | None = None, devices=None, axis: int | None = None,
              margin: float | None = None, particles: bool = True, max_redo: int = 8,
-             progress=None) -> tuple[Whole, engine.Recorded, int]:
+             progress=None, on_chunk=None, start: Whole | None = None
+             ) -> tuple[Whole, engine.Recorded, int]:
     """:func:`diffdem.engine.simulate` of one run with its spheres partitioned by space over
     ``devices`` (default: every device JAX sees): ``run`` as :func:`diffdem.engine.setup`
-    gives it. Chunks of ``chunk_records`` records, each an :func:`advance` (redone where its
-    lists overflowed or a sphere outran a halo); after every chunk the slabs are cut afresh
-    (:func:`gather`, :func:`split`). ``progress(Progress)`` after each chunk. Returns the
-    state at the end (host, :class:`Whole`), the records in the spheres' own order (NumPy)
-    and the number of redos."""
+    gives it (``start``: the state to go on from instead, a :class:`Whole` a chunk ended
+    with). Chunks of ``chunk_records`` records, each an :func:`advance` (redone where its
+    lists overflowed or a sphere outran a halo), run by the engine's one chunk loop
+    (:func:`diffdem.engine.chunked`); after every chunk the slabs are cut afresh
+    (:func:`gather`, :func:`split`). ``progress(engine.Progress)`` and ``on_chunk(whole,
+    records)`` after each chunk. Returns the state at the end (host, :class:`Whole`), the
+    records in the spheres' own order (NumPy) and the number of redos."""
     devices = tuple(jax.devices() if devices is None else devices)
     chunk_records = n_records if chunk_records is None else max(1, min(chunk_records, n_records))
-    whole = whole_of(run)
+    whole = whole_of(run) if start is None else start
     dom = split(whole, run, params, devices, axis, margin)
-    done, k, redone, t0, out = 0, 0, 0, _time.perf_counter(), []
-    while done < n_records:
-        m = min(chunk_records, n_records - done)
-        dom, rec, tries = advance(dom, whole, run, params, m, record_every,
-                                  length=chunk_records, particles=particles, max_redo=max_redo)
-        redone += tries
-        out.append(rec)
+    tries = {"redone": 0}
+
+    def chunk(carry, done, m):
+        dom, whole = carry
+        dom, rec, r = advance(dom, whole, run, params, m, record_every, length=chunk_records,
+                              particles=particles, max_redo=max_redo)
+        tries["redone"] += r
         whole = gather(dom)
-        done += m
-        k += 1
-        if done < n_records:
+        if done + m < n_records:
             dom = split(whole, run, params, devices, dom.axis, dom.margin, dom.halo,
                         dom.run.spec.lists)
-        if progress is not None:
-            progress(Progress(k, done * record_every, n_records * record_every,
-                              _time.perf_counter() - t0, redone, dom.halo))
-    return whole, engine.concatenated(out), redone
+        return (dom, whole), rec, r, (whole.time, int(np.max(np.asarray(dom.run.nbrs.builds))))
+
+    (dom, whole), recs = engine.chunked(
+        (dom, whole), n_records, record_every, chunk_records, chunk, progress=progress,
+        on_chunk=None if on_chunk is None else (lambda carry, rec: on_chunk(carry[1], rec)))
+    return whole, recs, tries["redone"]
 
 
 def _records(dom: Domains, rec: engine.Recorded, m: int, n: int, particles: bool):

@@ -8,19 +8,22 @@ times (:func:`refit_plan`, one rule for every scene), checks each replica's heal
 chunk (:func:`diffdem.health.check`: SimulationError, the resume file kept), follows the
 spheres that leave through a wall (the scene's ``escaped``), saves a resume file after every
 chunk and continues from it when the same scene is run again (the scene's ``identity`` must
-match), and times the run and its compilation over all its invocations.
+match), and times the run and its compilation over all its invocations. One chunk loop
+(:func:`diffdem.engine.chunked`) serves both strategies: one device (or a vmapped batch of
+replicas) and the spheres partitioned by space over several devices (:class:`Partition`,
+:mod:`diffdem.domains`), as diffrax's ``diffeqsolve`` takes its solver as an object.
 """
 
 from __future__ import annotations
 
 import math
 import time
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
 
-from diffdem.errors import SimulationError
+from diffdem.errors import InputError, SimulationError
 from diffdem.observables import member, replica  # noqa: F401  (replica: part of the API)
 from diffdem.scene import Scene
 
@@ -82,8 +85,32 @@ def start(scene: Scene):
     return run, params
 
 
+@dataclass(frozen=True)
+class Partition:
+    """How :func:`run` drives a scene with its spheres partitioned by space over ``devices``
+    (:mod:`diffdem.domains`: slabs along ``axis``, None the packing's longest extent, halos
+    ``margin`` m beyond the contact reach, None the default), in the same chunk loop as one
+    device: the same checks, resume files and records."""
+
+    devices: tuple
+    axis: int | None = None
+    margin: float | None = None
+
+
+def _view(scene: Scene, whole):
+    """A one-device Run at a partitioned run's state (host ``Whole``), its lists built afresh:
+    what the health checks, the census and the pictures read (its springs are not carried)."""
+    from diffdem import engine
+
+    return engine.setup(whole.position, scene.params, scene.materials,
+                        list(scene.wall_material), scene.model, velocity=whole.velocity,
+                        spin=whole.spin, domain=scene.domain, time=whole.time,
+                        overlap_tolerance=math.inf)
+
+
 def run(scene: Scene, *, progress=None, resume_file: Path | None = None, stop_after=None,
-        particles: bool = False, on_frame=None, until: float | None = None) -> dict:
+        particles: bool = False, on_frame=None, until: float | None = None,
+        partition: Partition | None = None) -> dict:
     """Run ``scene``'s schedule; returns a dict of the records (NumPy ``engine.Recorded``;
     with replicas a leading replica axis, ``res["replicas"]`` says how many), the final
     ``state`` and ``run``, the ``params`` and the run's facts (``dt``, ``steps``,
@@ -100,7 +127,10 @@ def run(scene: Scene, *, progress=None, resume_file: Path | None = None, stop_af
     5 % of a radius, a sphere faster than the run can make it): SimulationError, the resume
     file kept. ``res["wall_s"]`` and ``res["compile_s"]``: the wall time of the run and the
     part of it spent compiling, over all its invocations (NaN when a resume file of format 4
-    did not keep them), ``res["invocations"]``."""
+    did not keep them), ``res["invocations"]``. ``partition``: the spheres partitioned by
+    space (:class:`Partition`; one replica, no in-scan observables: the slabs do not evaluate
+    them); the chunks then run on the slabs, and ``res["run"]`` is a one-device Run at the
+    final state (lists built afresh, no springs)."""
     import jax
 
     from diffdem import engine, health
@@ -115,6 +145,13 @@ def run(scene: Scene, *, progress=None, resume_file: Path | None = None, stop_af
     n_records = sched.records(sched.t_end if until is None else until)
     chunk = sched.chunk_records
     run, run_params = start(scene)
+    base = run  # the Run as set up: what slabs are cut from
+    strategy = "one device" if partition is None else "slabs"
+    if partition is not None and (batched or scene.observe is not None):
+        raise InputError(f"{scene.source}: a run partitioned by space runs one replica and "
+                         "no in-scan observables (this scene has "
+                         + ("replicas" if batched else "observables") + ")")
+    whole = None  # a partitioned run's state on the host
     done, parts, tunnelled = 0, [], [set() for _ in range(replicas)]
     enlarged = 0  # list enlargements (each redoes a chunk and compiles the step again)
     worst = 0.0  # largest overlap (fraction of a radius) any chunk's end showed
@@ -122,8 +159,13 @@ def run(scene: Scene, *, progress=None, resume_file: Path | None = None, stop_af
              "compiled_before": 0.0, "invocations": 1}
     saved = None if resume_file is None else load_checkpoint(resume_file)
     if (saved is not None and saved.get("fingerprint") == scene.identity
-            and saved.get("format") in (4, RESUME_FORMAT) and saved["done"] <= n_records):
-        run = jax.tree_util.tree_map(jax.numpy.asarray, saved["run"])
+            and saved.get("format") in (4, RESUME_FORMAT) and saved["done"] <= n_records
+            and saved.get("strategy", "one device") == strategy):
+        if partition is None:
+            run = jax.tree_util.tree_map(jax.numpy.asarray, saved["run"])
+        else:
+            whole = saved["run"]
+            run = _view(scene, whole)
         done, parts = saved["done"], saved["parts"]
         tunnelled = [set(t) for t in saved["tunnelled"]]
         enlarged, worst = saved["enlarged"], saved["max_overlap"]
@@ -144,7 +186,7 @@ def run(scene: Scene, *, progress=None, resume_file: Path | None = None, stop_af
     def compiled():  # the part of it spent compiling
         return clock["compiled_before"] + clock["compiling"]()
 
-    def on_chunk(now, rec):  # census, health, resume file, the interruption a test asks for
+    def on_chunk(now, rec, kept=None):  # census, health, resume file, a test's interruption
         nonlocal done, enlarged, worst
         now_members = [member(now, k) for k in range(replicas)] if batched else [now]
         for k, m in enumerate(now_members):
@@ -160,11 +202,13 @@ def run(scene: Scene, *, progress=None, resume_file: Path | None = None, stop_af
         if on_frame is not None:
             on_frame(math.ceil(done / chunk), now_members[0])
         caps = _capacities(now.spec.lists)
-        enlarged += caps != first["caps"]
+        enlarged += kept is None and caps != first["caps"]  # (slabs are cut every chunk)
         first.update(caps=caps, chunks=first["chunks"] + 1)
         if resume_file is not None:
             save_checkpoint(resume_file, {"format": RESUME_FORMAT, "fingerprint": scene.identity,
-                                          "run": jax.tree_util.tree_map(np.asarray, now),
+                                          "strategy": strategy,
+                                          "run": (jax.tree_util.tree_map(np.asarray, now)
+                                                  if kept is None else kept),
                                           "done": done, "parts": parts,
                                           "tunnelled": [sorted(t) for t in tunnelled],
                                           "enlarged": enlarged, "max_overlap": worst,
@@ -180,7 +224,16 @@ def run(scene: Scene, *, progress=None, resume_file: Path | None = None, stop_af
     settled = sched.records(sched.settle_time)
     refit, grow = refit_plan(tuple(sched.records(t) for t in sched.refit_times), done,
                              n_records, record_every)
-    if done < n_records:
+    if done < n_records and partition is not None:
+        from diffdem import domains
+
+        whole, _, _ = domains.simulate(
+            base, params, n_records - done, record_every, chunk_records=chunk,
+            devices=tuple(partition.devices), axis=partition.axis, margin=partition.margin,
+            particles=particles, progress=None if progress is None else report,
+            on_chunk=lambda w, rec: on_chunk(_view(scene, w), rec, w), start=whole)
+        run = _view(scene, whole)
+    elif done < n_records:
         run, _ = engine.simulate(run, run_params, n_records - done, record_every,
                                  chunk_records=chunk, on_chunk=on_chunk, particles=particles,
                                  batched=batched,

@@ -545,41 +545,58 @@ def simulate(run: Run, params: Params, n_records: int, record_every: int = 1,
     over them (:func:`advance`). ``observe``: recorded at every record (:func:`rollout`).
     """
     chunk_records = n_records if chunk_records is None else max(1, min(chunk_records, n_records))
-    out, done, t0, redone, k = [], 0, _time.perf_counter(), 0, 0
-    grow = grow_factor
     auto = isinstance(refit_at, str)
     if auto and refit_at != "auto":
         raise ValueError(f"refit_at must be records, 'auto' or None, got {refit_at!r}")
     refits = () if refit_at is None or auto else tuple(np.atleast_1d(refit_at).tolist())
-    before = None  # the lists' counters after the chunk before: the most they held over it
     members = int(np.prod(run.state.position.shape[:-1]))  # spheres, of every member
-    while done < n_records:
-        m = min(chunk_records, n_records - done)
-        run, rec, r = advance(run, params, m, record_every, batched=batched, particles=particles,
-                              grow_factor=grow, max_redo=max_redo,
-                              max_pair_capacity=max_pair_capacity,
+    # what the loop carries besides the Run: the factor an overflow grows the lists by, and
+    # the lists' counters after the chunk before (the most they held over it)
+    policy = {"grow": grow_factor, "before": None}
+
+    def chunk(run, done, m):
+        run, rec, r = advance(run, params, m, record_every, batched=batched,
+                              particles=particles, grow_factor=policy["grow"],
+                              max_redo=max_redo, max_pair_capacity=max_pair_capacity,
                               compacting=done < settling, length=chunk_records,
                               devices=devices, observe=observe)
-        rec = jax.tree_util.tree_map(np.asarray, rec)
-        out.append(rec)
-        redone += r
         seen = run.nbrs
         left = n_records - done - m
         if any(done < at <= done + m for at in refits) or (
-                auto and left > 0 and done + m > settling and before is not None
-                and _auto_refit_due(run, before, refit_factor, members * left * record_every)):
+                auto and left > 0 and done + m > settling and policy["before"] is not None
+                and _auto_refit_due(run, policy["before"], refit_factor,
+                                    members * left * record_every)):
             run = refit(run, params, refit_factor, batched)
-            grow = refit_factor  # an overflow after it grows by as little (1.5x would undo it)
+            policy["grow"] = refit_factor  # an overflow after it grows by as little
         else:  # the counters start afresh: a refit sizes the lists by the last chunk's counts
             run = replace(run, nbrs=nb.census(run.spec.lists, run.nbrs, run.state.position,
                                               params.radius))
-        before = seen
+        policy["before"] = seen
+        return run, rec, r, (float(np.max(run.state.time)), int(np.max(run.nbrs.builds)))
+
+    return chunked(run, n_records, record_every, chunk_records, chunk, progress=progress,
+                   on_chunk=on_chunk, axis=1 if batched else 0)
+
+
+def chunked(carry, n_records: int, record_every: int, chunk_records: int, chunk, *,
+            progress=None, on_chunk=None, axis: int = 0):
+    """The one chunk loop of every way a run is driven (:func:`simulate` on one device or a
+    batch; :func:`diffdem.domains.simulate` over slabs): ``chunk(carry, done, m) -> (carry,
+    records, redos, (simulated time, list builds))`` runs the ``m`` records after the
+    ``done`` before; after each, ``progress(Progress)`` and ``on_chunk(carry, records)``
+    (NumPy records). Returns the carry at the end and every record, joined along ``axis``."""
+    out, done, t0, redone, k = [], 0, _time.perf_counter(), 0, 0
+    while done < n_records:
+        m = min(chunk_records, n_records - done)
+        carry, rec, r, (sim_time, builds) = chunk(carry, done, m)
+        rec = jax.tree_util.tree_map(np.asarray, rec)
+        out.append(rec)
+        redone += r
         done += m
         k += 1
         if progress is not None:
-            progress(Progress(k, done * record_every, n_records * record_every,
-                              float(np.max(run.state.time)), _time.perf_counter() - t0, redone,
-                              int(np.max(run.nbrs.builds))))
+            progress(Progress(k, done * record_every, n_records * record_every, sim_time,
+                              _time.perf_counter() - t0, redone, builds))
         if on_chunk is not None:
-            on_chunk(run, rec)
-    return run, concatenated(out, 1 if batched else 0)
+            on_chunk(carry, rec)
+    return carry, concatenated(out, axis)

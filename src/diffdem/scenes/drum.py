@@ -100,6 +100,10 @@ DRUM_TABLES = {
 
 #: simulated seconds per chunk (progress, checks, a resume save after each)
 CHUNK_SECONDS = 0.05
+#: keys a resume file need not match: the run's length and its window do not change the
+#: trajectory up to where the shorter run ends, so a finished run is continued by the same
+#: drum asked for more revolutions
+EXTENDABLE = (("run", "revolutions"), ("run", "window_start"), ("run", "window_end"))
 
 
 @dataclass(frozen=True)
@@ -317,7 +321,10 @@ def scene(cfg: DrumConfig):
     r0 = cfg["media"]["radius"]
     bins = max(3, int(half_chord / (2 * r0)))
     margin = 2.0 * float(r.max())
-    blob = json.dumps(cfg.values, sort_keys=True, default=str).encode()
+    kept = {t: dict(v) for t, v in cfg.values.items()}
+    for table, key in EXTENDABLE:
+        kept[table].pop(key, None)
+    blob = json.dumps(kept, sort_keys=True, default=str).encode()
     geometry = b"".join(np.asarray(a).tobytes() for a in jax.tree_util.tree_leaves(walls))
     identity = hashlib.sha256(blob + x.tobytes() + r.tobytes() + geometry
                               + __version__.encode()).hexdigest()
