@@ -66,6 +66,26 @@ def bowl_headline(root: Path = ROOT) -> str:
             f"{MEASURED_F_N[1]} N (the signal's spread).")
 
 
+def drum_headline(root: Path = ROOT) -> str:
+    """The README's line on the drum: diffdem against LIGGGHTS at each fill, and the angle's
+    slope in the particles' friction (calibration/drum/results.json)."""
+    r = json.loads((root / "calibration/drum/results.json").read_text())
+    c = r["cases"]
+    pairs = []
+    for name in sorted(c):
+        if name.endswith("_facets") and name.replace("_facets", "_liggghts") in c:
+            a, b = c[name], c[name.replace("_facets", "_liggghts")]
+            fill = name.split("_")[0].removeprefix("fill")
+            pairs.append(f"fill {fill}: {a['angle_mean_deg']:.2f} ± {a['angle_sem_deg']:.2f} "
+                         f"against {b['angle_mean_deg']:.2f} ± {b['angle_sem_deg']:.2f} degrees")
+    slope = r.get("slopes_deg_per_unit", {}).get("mu_cc")
+    tail = (f"; without rolling resistance the angle rises {slope[0]:.1f} ± {slope[1]:.1f} "
+            "degrees per unit of particle friction" if slope else "")
+    return ("- **Drum** (the default drum, Froude 0.01; `calibration/drum`): the dynamic angle "
+            "of repose, diffdem with facet walls against LIGGGHTS on the same meshes and "
+            "spheres, " + "; ".join(pairs) + tail + ".")
+
+
 def bowl_study(root: Path = ROOT) -> str:
     """diffdem's bowl cases beside the peers' runs of the same scene, and the speeds
     (calibration/bowl/results.json, benchmarks/results/peers_cpu.json)."""
@@ -206,7 +226,8 @@ def split_pairs(root: Path = ROOT) -> str:
 
 
 BLOCKS = {"drop_study": drop_study, "bowl_study": bowl_study, "friction_fit": friction_fit,
-          "ensemble": ensemble, "split_pairs": split_pairs, "bowl_headline": bowl_headline}
+          "ensemble": ensemble, "split_pairs": split_pairs, "bowl_headline": bowl_headline,
+          "drum_headline": drum_headline}
 #: the files whose results blocks are written here
 PAGES = ("README.md", "docs/results.md", "docs/engine.md", "benchmarks/README.md")
 #: a block may be empty (a new one), so the newline before its end marker is optional: the

@@ -17,7 +17,7 @@ from diffdem.io._atomic import replacing
 def write_json(path: Path, obj) -> Path:
     """``obj`` as indented JSON at ``path`` (whole or not at all)."""
     with replacing(path) as tmp:
-        Path(tmp).write_text(json.dumps(obj, indent=2, default=str) + "\n")
+        Path(tmp).write_text(json.dumps(obj, indent=2) + "\n")
     return Path(path)
 
 

@@ -48,11 +48,16 @@ def run(args) -> int:
         json.dump(s, sys.stdout, indent=2)
         print()
         return 0
-    print(f"drum: {cfg.source}, {s['particles']} spheres, Fr {plain(s['froude'])} "
+    reps = f" x {res['replicas']} replicas" if res["replicas"] > 1 else ""
+    print(f"drum: {cfg.source}, {s['particles']} spheres{reps}, Fr {plain(s['froude'])} "
           f"(omega {s['omega_rad_s']:.4g} rad/s), fill {plain(s['fill'])}, stiffness "
           f"x{plain(s['stiffness_scale'])}, dt {s['dt_s']:.4g} s, {s['steps']} steps")
     print(f"  dynamic angle of repose {s['angle_mean_deg']:.2f} deg (standard error "
           f"{s['angle_sem_deg']:.2f}; std {s['angle_std_deg']:.2f})")
+    if res["replicas"] > 1:
+        print(f"  {res['replicas']} replicas: standard error {s['angle_sem_block_deg']:.2f} "
+              f"from their block errors, {s['angle_sem_replicas_deg']:.2f} from their scatter; "
+              f"low-pass correlation {s['replica_correlation']:.2f}")
     print(f"  surface velocity {s['surface_velocity_mean_m_s']:.4f} m/s (standard error "
           f"{s['surface_velocity_sem_m_s']:.4f}); torque of the media on the drum "
           f"{s['torque_mean_Nm']:.4g} N m (standard error {s['torque_sem_Nm']:.2g})")

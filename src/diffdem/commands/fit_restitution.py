@@ -10,8 +10,6 @@ import json
 import sys
 from pathlib import Path
 
-import numpy as np
-
 from diffdem.errors import InputError
 
 HELP = ("fit the normal restitution e_n (with a 1-sigma) to drop-test force records; with no "
@@ -38,40 +36,6 @@ def add_arguments(p):
     p.add_argument("--compare-sequential", action="store_true",
                    help="with several CONFIGs, time them one after another and as one "
                         "vmapped batch and report the batch speed-up")
-
-
-def _atomic_write(path: Path, write) -> None:
-    tmp = path.with_name(path.name + ".partial")
-    write(tmp)
-    tmp.replace(path)
-
-
-def write_outputs(folder: Path, plan, out, report: dict) -> None:
-    """fit.json, fitted_force.csv (window samples: measured vs fitted) and fit.png."""
-    from diffdem.calibrate.drop.plots import plot_fit
-
-    folder.mkdir(parents=True, exist_ok=True)
-    prep = plan.prep
-    rows = []
-    fitted = np.asarray(out.sim_samples)
-    for k in range(prep.times.shape[0]):
-        n = int(prep.mask[k].sum())
-        t = prep.times[k, :n] + prep.t_ref
-        rows.append(np.column_stack([np.full(n, k + 1), t, prep.values[k, :n], fitted[k, :n]]))
-    table = np.concatenate(rows)
-    header = ("impact,time_s,force_measured_N,force_fitted_N\n# samples of the record in the "
-              f"fitted windows; fitted = simulation (e_n = {report['e_n_last_iterate']:.6g}, "
-              f"tension '{report['tension']}') + fitted offset")
-
-    def csv(tmp):
-        np.savetxt(tmp, table, delimiter=",", fmt=["%d", "%.9f", "%.6g", "%.6g"], header=header,
-                   comments="")
-
-    _atomic_write(folder / "fitted_force.csv", csv)
-    _atomic_write(folder / "fit.png", lambda tmp: plot_fit(plan, out, report, tmp))
-    # the JSON last: its presence marks a complete set
-    _atomic_write(folder / "fit.json",
-                  lambda tmp: tmp.write_text(json.dumps(report, indent=2) + "\n"))
 
 
 def _print_report(r: dict) -> None:
@@ -130,6 +94,7 @@ def _print_report(r: dict) -> None:
 def run(args) -> int:
     from dataclasses import replace
 
+    from diffdem.calibrate.drop.files import write_outputs
     from diffdem.calibrate.drop.plan import SAMPLE_CONFIG, batch_pays, plan, run_plans, summary
     from diffdem.compilation import enable_persistent_cache
     from diffdem.config import load_drop_config

@@ -91,17 +91,9 @@ def _out_dir(args):
 
 
 def run_bowl(args) -> int:
-
-    from diffdem import driver, engine
     from diffdem.config import load_bowl_config
     from diffdem.provenance import provenance
-    from diffdem.scenes import bowl
-    from diffdem.sensitivity.bowl import (
-        DEFAULT_PARAMETERS,
-        check_parameters,
-        parameter_values,
-        truncated_sensitivities,
-    )
+    from diffdem.sensitivity.bowl import DEFAULT_PARAMETERS, check_parameters, frozen_bed
 
     cfg = load_bowl_config(args.config)
     if args.segment_steps < 10:
@@ -109,50 +101,18 @@ def run_bowl(args) -> int:
     if args.segments < 2:
         raise InputError(f"--segments must be an integer >= 2 (the error needs two), got "
                          f"{args.segments}")
-    if cfg["run"]["replicas"] != 1:
-        raise InputError(f"{cfg.source}: run.replicas must be 1 for the sensitivities (their "
-                         "windows follow one trajectory)")
     names = check_parameters([n.strip() for n in args.params.split(",") if n.strip()]
                              if args.params else DEFAULT_PARAMETERS)
     if not names:
         raise InputError("--params: no parameter named")
     out_dir = _out_dir(args)
-    scene = bowl.scene(cfg)
-    dt, omega, w = scene.schedule.dt, scene.facts["omega"], cfg["run"]
-    start, end = scene.schedule.window
-    every = max(1, min(args.segment_steps, round(w["record_interval"] / dt)))
-    length = args.segment_steps // every * every
-    span = args.segments * length * dt
-    if start + span > end + 1e-12:
-        raise InputError(f"{args.segments} segments of {length} steps ({span:.4g} s) do not fit "
-                         f"in the averaging window [{start:.4g}, {end:.4g}] s; use fewer or "
-                         "shorter segments, or widen run.window_end")
-    res = driver.run(scene, until=start)
-    params, rod = scene.params, scene.facts["rod_wall"]
-    now, starts = res["run"], []
-    for _ in range(args.segments):
-        starts.append(now)
-        now, _, _ = engine.advance(now, params, length // every, every, particles=False)
-    rep = truncated_sensitivities(starts, params, parameter_values(cfg, names),
-                                  stiffness_scale=w["stiffness_scale"], omega=omega,
-                                  settle=w["settle_time"], rod=rod, length=length, every=every,
-                                  axis_distance=cfg["rod"]["axis_distance"])
-    per_segment = rep.pop("per_segment")
-    report = {"scene": "bowl", "config": cfg.source, "estimator": (
-        f"truncated windows: the derivative of each of {args.segments} consecutive "
-        f"{length}-step windows' mean with its start state held fixed (forward mode), "
-        "averaged; stderr = their scatter / sqrt(windows). It leaves out the response carried "
-        "by the bed over longer times, and is not the derivative of the long-time mean in "
-        "general (compare it with a long finite difference before fitting on it; "
-        "docs/cli.md)"), "segment_steps": length,
-        "segments": args.segments, "window_start_s": float(start), "dt_s": dt, **rep,
-        "per_segment": per_segment,
-        "units": "sensitivities in SI units of output per SI unit of parameter; "
-                 "normalised = (dy/dθ) θ / y", "provenance": provenance()}
+    report, rep = frozen_bed(cfg, names, args.segments, args.segment_steps)
+    report["provenance"] = provenance()
     return _finish(args, out_dir, report, rep, names, f"bowl sensitivities ({cfg.source})",
-                   f"bowl sensitivities: {cfg.source}, {args.segments} windows of {length} "
-                   f"steps from t = {start:.4f} s (truncated: the short-time response, not "
-                   "the long-time mean's derivative in general; docs/cli.md)")
+                   f"bowl sensitivities: {cfg.source}, {args.segments} windows of "
+                   f"{report['segment_steps']} steps from t = {report['window_start_s']:.4f} s "
+                   "(truncated: the short-time response, not the long-time mean's derivative "
+                   "in general; docs/cli.md)")
 
 
 def run_drop(args) -> int:

@@ -33,7 +33,7 @@ from diffdem.materials import Material, effective_modulus, sphere_mass
 from diffdem.observables import in_frame
 from diffdem.restitution import TENSION_VARIANTS
 from diffdem.scales import check_time_step, hertz_impact
-from diffdem.scenes.common import material_tables, time_step_keys
+from diffdem.scenes.common import material_tables, replica_keys, replicas_of, time_step_keys
 from diffdem.schema import INTEGER, NUMBER, STRING, Key
 from diffdem.walls import Cylinder, Moving, Plane, Rotation, SolidCylinder
 
@@ -105,18 +105,7 @@ BOWL_TABLES = {
                           "Butterworth, zero phase) for the sensor-like standard deviation",
                           **_POS),
         "gravity": Key(NUMBER, 9.81, "m/s²", "gravitational acceleration (along -z)", lo=0.0),
-        "replicas": Key(INTEGER, 1, "–", "independent replicas of the run, one vmapped batch: "
-                        "replica 0 starts at rest, the others with random velocities, so they "
-                        "settle into different beds; the mean's standard error then comes from "
-                        "their scatter too", lo=1),
-        "replica_speed": Key(NUMBER, 0.01, "m/s", "root-mean-square start speed of the "
-                             "spheres of replicas 1, 2, ... (a random direction each)", **_POS),
-        "seed": Key(INTEGER, 0, "–", "seed of the replicas' random start velocities", lo=0),
-        "first_replica": Key(INTEGER, 0, "–", "index of this run's first replica in the "
-                             "ensemble: the run holds replicas first_replica, ..., "
-                             "first_replica + replicas - 1, each with the start velocities it "
-                             "has in one batch, so an ensemble can be split over processes or "
-                             "machines", lo=0),
+        **replica_keys(),
     },
     "walls": {
         "model": Key(STRING, "analytic", "–", "`\"analytic\"`: floor plane, concave cylinder, "
@@ -541,7 +530,7 @@ def scene(cfg: BowlConfig):
     where the window starts), replicas, and the observables: the force on the rod in its own
     frame (F_n, F_t, F_z), the census of the bed."""
     from diffdem.integrate import Model
-    from diffdem.scene import Replicas, Scene, Schedule
+    from diffdem.scene import Scene, Schedule
 
     meshes = stl_walls(cfg) if cfg["walls"]["model"] == "stl" else None
     x, r = read_packing(cfg.packing or packaged_packing(), cfg["media"].get("count"))
@@ -585,8 +574,7 @@ def scene(cfg: BowlConfig):
         series=series, census=lambda pos, rad: bed_census(R, floor, pos, rad),
         escaped=lambda before, after: through_wall(R, rim, before, after),
         surfaces=surfaces, moving_surfaces=("rod",),
-        replicas=Replicas(run["replicas"], run["replica_speed"], run["seed"],
-                          run["first_replica"]),
+        replicas=replicas_of(run),
         facts={"omega": omega, "rod_wall": rod_wall}, series_group="force",
         summarised=(("F_n", "N"), ("F_t", "N"), ("F_z", "N")), census_means=("bed_height_m",),
         window_hint="lengthen run.revolutions or shorten run.record_interval",

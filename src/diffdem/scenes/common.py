@@ -4,7 +4,7 @@ and bounds are the same, so the docs of every scene state them the same way)."""
 
 from __future__ import annotations
 
-from diffdem.schema import NUMBER, Key
+from diffdem.schema import INTEGER, NUMBER, Key
 
 POSITIVE = dict(lo=0.0, open=(True, False))
 
@@ -36,3 +36,29 @@ def time_step_keys() -> dict:
                            "r_min √(ρ/(s E)) (Yade's PWaveTimeStep)", lo=0.0, hi=1.0,
                            open=(True, False)),
     }
+
+
+def replica_keys() -> dict:
+    """``run.replicas``, ``run.replica_speed``, ``run.seed``, ``run.first_replica``: the
+    independent replicas of a run (:class:`diffdem.scene.Replicas`)."""
+    return {
+        "replicas": Key(INTEGER, 1, "–", "independent replicas of the run, one vmapped batch: "
+                        "replica 0 starts at rest, the others with random velocities, so they "
+                        "settle into different beds; the mean's standard error then comes from "
+                        "their scatter too", lo=1),
+        "replica_speed": Key(NUMBER, 0.01, "m/s", "root-mean-square start speed of the "
+                             "spheres of replicas 1, 2, ... (a random direction each)", **POSITIVE),
+        "seed": Key(INTEGER, 0, "–", "seed of the replicas' random start velocities", lo=0),
+        "first_replica": Key(INTEGER, 0, "–", "index of this run's first replica in the "
+                             "ensemble: the run holds replicas first_replica, ..., "
+                             "first_replica + replicas - 1, each with the start velocities it "
+                             "has in one batch, so an ensemble can be split over processes or "
+                             "machines", lo=0),
+    }
+
+
+def replicas_of(run: dict):
+    """The :class:`diffdem.scene.Replicas` of a validated ``[run]`` table."""
+    from diffdem.scene import Replicas
+
+    return Replicas(run["replicas"], run["replica_speed"], run["seed"], run["first_replica"])

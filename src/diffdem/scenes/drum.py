@@ -28,7 +28,7 @@ from diffdem.errors import InputError, plain
 from diffdem.materials import Material
 from diffdem.restitution import TENSION_VARIANTS
 from diffdem.scales import check_time_step
-from diffdem.scenes.common import material_tables, time_step_keys
+from diffdem.scenes.common import material_tables, replica_keys, replicas_of, time_step_keys
 from diffdem.schema import INTEGER, NUMBER, STRING, Key
 
 _POS = dict(lo=0.0, open=(True, False))
@@ -88,6 +88,7 @@ DRUM_TABLES = {
                                "at the end of each interval, the torque its mean over it",
                                **_POS),
         "gravity": Key(NUMBER, 9.81, "m/s²", "gravitational acceleration (along -z)", **_POS),
+        **replica_keys(),
     },
     "walls": {
         "model": Key(STRING, "analytic", "–", "`\"analytic\"`: a concave cylinder and two "
@@ -379,7 +380,7 @@ def scene(cfg: DrumConfig):
         series=series, observe=_observe(-0.6 * half_chord, 0.6 * half_chord, bins, 1.0),
         census=census, escaped=escaped, surfaces=surfaces,
         moving_surfaces=tuple(triangles),
-        facts={"omega": w, "period_s": period},
+        replicas=replicas_of(run), facts={"omega": w, "period_s": period},
         summarised=(("angle", "deg"), ("surface_velocity", "m_s"), ("torque", "Nm")),
         window_hint="lengthen run.revolutions or shorten run.record_interval",
         lab_forces={"drum_N": 0},

@@ -154,3 +154,51 @@ def truncated_sensitivities(starts, params, theta: dict, *, stiffness_scale: flo
     return {"values": {o: float(v) for o, v in zip(OUTPUTS, mean_y, strict=True)},
             "parameters": dict(theta), "sensitivities": sens, "normalised": norm,
             "stderr": err, "per_segment": {"values": ys.tolist(), "jacobians": js.tolist()}}
+
+
+def frozen_bed(cfg, names, segments: int, segment_steps: int) -> tuple[dict, dict]:
+    """(report, estimate): the bowl of ``cfg`` built once and run to its window's start
+    (:func:`diffdem.driver.run`), then ``segments`` consecutive windows of ``segment_steps``
+    steps, each differentiated with its start state held fixed (:func:`truncated_sensitivities`,
+    forward mode in ``names``): the frozen-bed response. InputError when the windows do not
+    fit in the averaging window or the scene has replicas (the windows follow one
+    trajectory)."""
+    from diffdem import driver, engine
+    from diffdem.scenes import bowl
+
+    if cfg["run"]["replicas"] != 1:
+        raise InputError(f"{cfg.source}: run.replicas must be 1 for the sensitivities (their "
+                         "windows follow one trajectory)")
+    scene = bowl.scene(cfg)
+    dt, omega, w = scene.schedule.dt, scene.facts["omega"], cfg["run"]
+    start, end = scene.schedule.window
+    every = max(1, min(segment_steps, round(w["record_interval"] / dt)))
+    length = segment_steps // every * every
+    span = segments * length * dt
+    if start + span > end + 1e-12:
+        raise InputError(f"{segments} segments of {length} steps ({span:.4g} s) do not fit "
+                         f"in the averaging window [{start:.4g}, {end:.4g}] s; use fewer or "
+                         "shorter segments, or widen run.window_end")
+    res = driver.run(scene, until=start)
+    params, rod = scene.params, scene.facts["rod_wall"]
+    now, starts = res["run"], []
+    for _ in range(segments):
+        starts.append(now)
+        now, _, _ = engine.advance(now, params, length // every, every, particles=False)
+    rep = truncated_sensitivities(starts, params, parameter_values(cfg, names),
+                                  stiffness_scale=w["stiffness_scale"], omega=omega,
+                                  settle=w["settle_time"], rod=rod, length=length, every=every,
+                                  axis_distance=cfg["rod"]["axis_distance"])
+    per_segment = rep.pop("per_segment")
+    report = {"scene": "bowl", "config": cfg.source, "estimator": (
+        f"truncated windows: the derivative of each of {segments} consecutive "
+        f"{length}-step windows' mean with its start state held fixed (forward mode), "
+        "averaged; stderr = their scatter / sqrt(windows). It leaves out the response carried "
+        "by the bed over longer times, and is not the derivative of the long-time mean in "
+        "general (compare it with a long finite difference before fitting on it; "
+        "docs/cli.md)"), "segment_steps": length,
+        "segments": segments, "window_start_s": float(start), "dt_s": dt, **rep,
+        "per_segment": per_segment,
+        "units": "sensitivities in SI units of output per SI unit of parameter; "
+                 "normalised = (dy/dθ) θ / y"}
+    return report, rep
