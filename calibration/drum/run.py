@@ -16,8 +16,8 @@ resume file in runs/, a LIGGGHTS case is rerun whole):
 * ``mu_cc{M}`` and ``mu_end{M}``: diffdem (analytic walls) at three particle-particle and three
   end-wall frictions (the middle values are the default drum's, ``fill0.35_analytic``).
 
-Every case runs ``REVOLUTIONS`` revolutions after settling and averages over the last
-``REVOLUTIONS - WINDOW_START``. results.json holds every case's summary with its machine,
+The LIGGGHTS comparison runs ``REVOLUTIONS`` revolutions after settling, the friction runs
+``FRICTION_REVOLUTIONS``; each averages from ``WINDOW_START`` revolutions on. results.json holds every case's summary with its machine,
 versions and command; summary.md the comparison table (agreement within 1 degree, each angle's
 standard error at most 0.3 degree) and the friction table; friction.png the chart.
 
@@ -45,7 +45,8 @@ import numpy as np
 HERE = Path(__file__).resolve().parent
 RUNS = HERE / "runs"
 RESULTS = HERE / "results.json"
-REVOLUTIONS = 3.5
+REVOLUTIONS = 3.5  # the comparison with LIGGGHTS: errors of at most 0.3 degrees asked for
+FRICTION_REVOLUTIONS = 2.5  # the friction runs (their slope needs errors well below its change)
 WINDOW_START = 0.5
 FILLS = (0.25, 0.35)
 MU_CC = (0.2, 0.34, 0.5)
@@ -71,8 +72,9 @@ def cases() -> dict:
 def config(overrides: dict, engine: str):
     from diffdem.scenes import drum
 
-    over = {("run", "revolutions"): REVOLUTIONS, ("run", "window_start"): WINDOW_START,
-            ("run", "window_end"): REVOLUTIONS,
+    rev = FRICTION_REVOLUTIONS if engine == "analytic" else REVOLUTIONS
+    over = {("run", "revolutions"): rev, ("run", "window_start"): WINDOW_START,
+            ("run", "window_end"): rev,
             ("walls", "model"): "analytic" if engine == "analytic" else "facets", **overrides}
     return drum.load(None, over)
 
@@ -277,7 +279,8 @@ def child(name: str) -> None:
 
 
 def collect() -> dict:
-    out = {"cases": {}, "revolutions": REVOLUTIONS, "window_start_rev": WINDOW_START}
+    out = {"cases": {}, "revolutions": REVOLUTIONS, "friction_revolutions": FRICTION_REVOLUTIONS,
+           "window_start_rev": WINDOW_START}
     for name in cases():
         path = RUNS / f"{name}.json"
         if path.is_file():
@@ -294,10 +297,10 @@ def write_summary(results: dict) -> None:
     c = results["cases"]
     lines = ["# The rotating drum against LIGGGHTS, and its angle against friction",
              "", "Written by `calibration/drum/run.py` (do not edit). The default drum "
-             "(docs/drum.md) run "
-             f"{results['revolutions']:g} revolutions after settling, averaged from "
-             f"{results['window_start_rev']:g} revolutions on; standard errors by block "
-             "averaging.", "",
+             f"(docs/drum.md) run {results['revolutions']:g} revolutions after settling "
+             f"against LIGGGHTS, {results['friction_revolutions']:g} for the friction runs, "
+             f"averaged from {results['window_start_rev']:g} revolutions on; standard errors "
+             "by block averaging.", "",
              "## diffdem (facet walls) against LIGGGHTS (the same triangles as meshes)", "",
              "| fill | diffdem angle (deg) | LIGGGHTS angle (deg) | difference | within 1 deg "
              "| both SEM <= 0.3 deg |", "|---|---|---|---|---|---|"]
@@ -342,6 +345,18 @@ def write_summary(results: dict) -> None:
         lines += [""] + [f"- d(angle)/d({lab}) = {v:.1f} ± {e:.1f} degrees per unit of "
                          "friction (weighted line through the three runs)"
                          for lab, (v, e) in slope.items()]
+        v, e = slope.get("mu_cc", (0.0, math.inf))
+        if abs(v) > 2 * e:
+            lines += ["", f"Without rolling resistance the angle moves by {abs(v) * 0.1:.2f} "
+                      "degrees per 0.1 of mu_cc: a drum angle measured to within 1 degree "
+                      f"fixes mu_cc to within {1.0 / abs(v):.2f} (1 degree over the slope), if "
+                      "the end-wall friction is known (it moves the angle too, above), and if "
+                      "the real particles roll as freely as the model's spheres; rolling "
+                      "resistance, which this model leaves out, raises the angle by itself, so "
+                      "a mu_cc fitted to a real drum without it absorbs that too."]
+        else:
+            lines += ["", "Without rolling resistance the angle's dependence on mu_cc is not "
+                      "resolved from zero by these runs: the drum does not fix mu_cc here."]
     (HERE / "summary.md").write_text("\n".join(lines) + "\n")
     results["slopes_deg_per_unit"] = slope
     RESULTS.write_text(json.dumps(results, indent=2, default=str))
