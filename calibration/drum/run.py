@@ -18,8 +18,9 @@ resume file in runs/, a LIGGGHTS case is rerun whole):
 
 The LIGGGHTS comparison runs ``REVOLUTIONS`` revolutions after settling, the friction runs
 ``FRICTION_REVOLUTIONS``; each averages from ``WINDOW_START`` revolutions on. results.json
-holds every case's summary with its machine, versions and command; summary.md the comparison table (agreement within 1 degree, each angle's
-standard error at most 0.3 degree) and the friction table; friction.png the chart.
+holds every case's summary with its machine, versions and command; summary.md the comparison
+table (agreement within 1 degree, each angle's standard error at most 0.3 degree) and the
+friction table; friction.png the chart.
 
 How LIGGGHTS' model differs from diffdem's (as on the bowl, benchmarks/peers/run.py): normal
 damping from e through its own Hertz damping coefficient (not the Tsuji alpha of diffdem's
