@@ -30,10 +30,13 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from dataclasses import replace
 from pathlib import Path
+
+from harness import heading, saved
 
 RESULTS = Path(__file__).resolve().parent / "results"
 STATE = RESULTS / "facet_walls_state.npz"
@@ -45,7 +48,6 @@ VARIANTS = ("analytic", "facets", "facets_every_entry", "facets_rod96", "facets_
 def scene_key(cfg) -> str:
     """What the saved state was made from: the scene's config and the drag before it (a state
     of another scene or version of the config is made again)."""
-    import json
 
     return json.dumps({"config": cfg.values, "drag_s": DRAG}, sort_keys=True, default=str)
 
@@ -102,9 +104,9 @@ def main(argv=None):
     from diffdem import neighbors as nb
     from diffdem.config import load_bowl_config
     from diffdem.integrate import Model
-    from diffdem.provenance import provenance
     from diffdem.scenes import bowl
 
+    start = os.getloadavg()
     cfg = load_bowl_config(None)
     if not STATE.is_file() or str(np.load(STATE).get("scene", "")) != scene_key(cfg):
         print(f"making {STATE} (the paper's bowl settled and dragged {DRAG} s)", flush=True)
@@ -163,24 +165,28 @@ def main(argv=None):
     scale = float(np.max(np.abs(runs["facets_fine"]["rod_force"])))
     every = float(np.max(np.abs(runs["facets"]["rod_force"]
                                 - runs["facets_every_entry"]["rod_force"])))
-    doc = {"provenance": provenance(argv if argv is not None else sys.argv),
-           "particles": n, "steps": steps, "state_time_s": float(d["time"]),
+    doc = {"particles": n, "steps": steps, "state_time_s": float(d["time"]),
            "rounds": args.rounds, "variants": rows,
            "fine_vs_rod96_max_abs_diff_N": same, "rod_force_scale_N": scale,
            "near_vs_every_entry_max_abs_diff_N": every}
-    out = RESULTS / f"facet_walls_{jax.default_backend()}.json"
-    out.write_text(json.dumps(doc, indent=2) + "\n")
-    p = doc["provenance"]
-    lines = ["# Facet walls on the dragged bowl (written by benchmarks/facet_walls.py; do not "
-             "edit)", "",
-             f"`{p['command']}`, {p['utc']}, {p['machine']['cpu']}, jax "
-             f"{p['versions']['jax']}", "",
+    saved(doc, f"facet_walls_{jax.default_backend()}", write, start)
+    if not same <= 1e-6 * max(scale, 1e-12):
+        sys.exit("the same surfaces cut differently gave different forces")
+    if not every <= 1e-6 * max(scale, 1e-12):
+        sys.exit("the contact rules on the near entries gave other forces than on all")
+
+
+def write(doc: dict) -> str:
+    n, steps = doc["particles"], doc["steps"]
+    same, scale = doc["fine_vs_rod96_max_abs_diff_N"], doc["rod_force_scale_N"]
+    every = doc["near_vs_every_entry_max_abs_diff_N"]
+    lines = heading("Facet walls on the dragged bowl", "facet_walls.py", doc) + [
              f"{n} spheres, stiffness x0.01, from t = {doc['state_time_s']:.4f} s ({DRAG} s into "
-             f"the drag), {steps} steps per run, best of {args.rounds} interleaved rounds.", "",
+             f"the drag), {steps} steps per run, best of {doc['rounds']} interleaved rounds.", "",
              "| variant | triangles (floor, wall, rod) | list entries | us/step | "
              "particle-steps/s | time / analytic | mean rod force [N] |",
              "|---|---|---|---|---|---|---|"]
-    for row in rows:
+    for row in doc["variants"]:
         f = ", ".join(f"{c:.4f}" for c in row["rod_force_mean_N"])
         lines.append(f"| {row['variant']} | {row['triangles']} | {row['list_entries']} | "
                      f"{row['us_per_step']:.0f} | {row['particle_steps_per_s']:.3g} | "
@@ -189,12 +195,7 @@ def main(argv=None):
               f"difference of the rod force records {same:.3g} N (of {scale:.3g} N); "
               f"facets and facets_every_entry (the same walls, the contact rules run on the "
               f"near entries or on all): {every:.3g} N."]
-    out.with_suffix(".md").write_text("\n".join(lines) + "\n")
-    print(f"wrote {out}")
-    if not same <= 1e-6 * max(scale, 1e-12):
-        sys.exit("the same surfaces cut differently gave different forces")
-    if not every <= 1e-6 * max(scale, 1e-12):
-        sys.exit("the contact rules on the near entries gave other forces than on all")
+    return "\n".join(lines) + "\n"
 
 
 if __name__ == "__main__":

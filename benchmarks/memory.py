@@ -24,12 +24,13 @@ benchmarks/results/memory_<platform>.{json,md,png} with the machine and the comm
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import sys
 import time
 from dataclasses import replace
 from pathlib import Path
+
+from harness import heading, saved
 
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
@@ -50,7 +51,6 @@ def main(argv=None):
 
     from diffdem import engine
     from diffdem.integrate import Model
-    from diffdem.provenance import provenance
 
     n = args.particles
     x, v, params, domain = column(n)
@@ -95,12 +95,9 @@ def main(argv=None):
             g = jax.block_until_ready(compiled(*a))
             row["run_s"] = time.perf_counter() - t0
             row["gradient"] = [float(q) for q in g]
-    prov = provenance(argv if argv is not None else sys.argv)
-    doc = {"particles": n, "pair_capacity": sim.spec.lists.pair_capacity, "rows": rows,
-           "provenance": prov}
-    out = HERE / "results" / f"memory_{prov['machine']['jax_backend']}"
-    out.with_suffix(".json").write_text(json.dumps(doc, indent=2) + "\n")
-    write_report(doc, out)
+    doc = {"particles": n, "pair_capacity": sim.spec.lists.pair_capacity, "rows": rows}
+    name = f"memory_{jax.default_backend()}"
+    saved(doc, name, lambda d: write_report(d, HERE / "results" / name))
 
 
 def _slope(rows, layout):
@@ -118,7 +115,7 @@ def write_report(doc: dict, out: Path):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    rows, prov = doc["rows"], doc["provenance"]
+    rows = doc["rows"]
     fig, ax = plt.subplots(figsize=(5.5, 4))
     for layout, mark in (("stored", "o-"), ("checkpointed", "s-")):
         r = sorted((x for x in rows if x["layout"] == layout), key=lambda x: x["steps"])
@@ -131,9 +128,7 @@ def write_report(doc: dict, out: Path):
     fig.tight_layout()
     fig.savefig(out.with_suffix(".png"), dpi=120)
     plt.close(fig)
-    lines = ["# Gradient memory against steps (written by benchmarks/memory.py; do not edit)", "",
-             f"`{prov['command']}`, {prov['utc']}, {prov['machine']['cpu']}, "
-             f"{prov['machine']['cpu_count']} CPUs, jax {prov['versions']['jax']}", "",
+    lines = heading("Gradient memory against steps", "memory.py", doc) + [
              f"Reverse mode through the settling column ({doc['particles']} spheres, "
              f"{doc['pair_capacity']} pair slots); XLA's memory analysis of the compiled "
              "gradient program (temporary buffers):", "",
@@ -155,8 +150,7 @@ def write_report(doc: dict, out: Path):
                      f"{st['temp_bytes'] / ck['temp_bytes']:.0f}x less memory, "
                      f"{ck['run_s'] / st['run_s']:.2f}x the time; the gradients agree to "
                      f"{agree:.1e} relative.")
-    out.with_suffix(".md").write_text("\n".join(lines) + "\n")
-    print("\n".join(lines))
+    return "\n".join(lines) + "\n"
 
 
 if __name__ == "__main__":
