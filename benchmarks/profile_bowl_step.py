@@ -26,6 +26,8 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
+from harness import heading, saved
+
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 
@@ -53,7 +55,6 @@ def main(argv=None):
     from bowl_speed import STATE, _setup
 
     from diffdem import compilation, engine
-    from diffdem.provenance import provenance
 
     if not STATE.is_file():
         sys.exit(f"{STATE} is missing: run benchmarks/bowl_speed.py first")
@@ -86,30 +87,28 @@ def main(argv=None):
                      **hlo_ops(hlo, name)})
     total = sum(us for _, us in per.values()) / steps
     n_part = len(params.radius)
-    doc = {"provenance": provenance(argv if argv is not None else sys.argv), "steps": steps,
-           "particles": n_part, "pair_capacity": sim.spec.lists.pair_capacity,
+    doc = {"steps": steps, "particles": n_part, "pair_capacity": sim.spec.lists.pair_capacity,
            "wall_capacities": list(sim.spec.lists.facet_capacity),
            "us_per_step_unprofiled": plain_s / steps * 1e6,
            "us_per_step_in_thunks": total, "note": "the trace records a bounded number of "
            "events: calls < steps means the later steps were not recorded (per-step times "
            "divide by all steps, so they are then low by the same factor for every thunk)",
            "thunks": rows}
-    out = HERE / "results" / f"profile_bowl_step_{jax.default_backend()}.json"
-    out.write_text(json.dumps(doc, indent=2))
-    lines = ["# Bowl step profile (written by benchmarks/profile_bowl_step.py; do not edit)", "",
-             f"`{doc['provenance']['command']}`, {doc['provenance']['utc']}, "
-             f"{doc['provenance']['machine']['cpu']}, jax {doc['provenance']['versions']['jax']}",
-             "", f"{n_part} spheres, {sim.spec.lists.pair_capacity} pair slots, wall lists "
-             f"{list(sim.spec.lists.facet_capacity)}; {doc['us_per_step_unprofiled']:.0f} us/step "
+    saved(doc, f"profile_bowl_step_{jax.default_backend()}", write)
+
+
+def write(doc: dict) -> str:
+    lines = heading("Bowl step profile", "profile_bowl_step.py", doc) + [
+             f"{doc['particles']} spheres, {doc['pair_capacity']} pair slots, wall lists "
+             f"{doc['wall_capacities']}; {doc['us_per_step_unprofiled']:.0f} us/step "
              "without the profiler.", "",
              "| thunk | us/step | calls | shape | HLO ops | most frequent |",
              "|---|---|---|---|---|---|"]
-    for r in rows:
+    for r in doc["thunks"]:
         lines.append(f"| {r['thunk']} | {r['us_per_step']:.1f} | {r['calls']} | "
                      f"{r.get('shape', '')} | {r.get('operations', '')} | "
                      f"{r.get('most', '')} |")
-    out.with_suffix(".md").write_text("\n".join(lines) + "\n")
-    print(f"wrote {out}")
+    return "\n".join(lines) + "\n"
 
 
 if __name__ == "__main__":
