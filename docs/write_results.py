@@ -78,9 +78,10 @@ def drum_headline(root: Path = ROOT) -> str:
             fill = name.split("_")[0].removeprefix("fill")
             pairs.append(f"fill {fill}: {a['angle_mean_deg']:.2f} ± {a['angle_sem_deg']:.2f} "
                          f"against {b['angle_mean_deg']:.2f} ± {b['angle_sem_deg']:.2f} degrees")
-    slope = r.get("slopes_deg_per_unit", {}).get("mu_cc")
-    tail = (f"; without rolling resistance the angle rises {slope[0]:.1f} ± {slope[1]:.1f} "
-            "degrees per unit of particle friction" if slope else "")
+    local = r.get("neighbour_slopes_deg_per_unit", {}).get("mu_cc")
+    tail = ("; without rolling resistance the angle rises with the particles' friction by "
+            + " and ".join(f"{d:.1f} ± {e:.1f} degrees per unit from {lo:g} to {hi:g}"
+                           for lo, hi, d, e in local) if local else "")
     return ("- **Drum** (the default drum, Froude 0.01; `calibration/drum`): the dynamic angle "
             "of repose, diffdem with facet walls against LIGGGHTS on the same meshes and "
             "spheres, " + "; ".join(pairs) + tail + ".")

@@ -332,34 +332,50 @@ def write_summary(results: dict) -> None:
     lines += ["", "## The angle against friction (diffdem, analytic walls, fill 0.35)", "",
               "| friction | value | angle (deg) |", "|---|---|---|"]
     lines += [f"| {lab} | {m:g} | {a:.2f} ± {e:.2f} |" for lab, m, a, e in rows]
-    slope = {}
+    slope, local = {}, {}
     for lab in ("mu_cc", "mu_end"):
-        pts = [(m, a, e) for ll, m, a, e in rows if ll == lab]
+        pts = sorted((m, a, e) for ll, m, a, e in rows if ll == lab)
         if len(pts) >= 2:
             m, a, e = (np.array(v) for v in zip(*pts, strict=True))
             w = 1 / e ** 2
             A = np.column_stack([np.ones_like(m), m])
             cov = np.linalg.inv(A.T @ (w[:, None] * A))
             coef = cov @ A.T @ (w * a)
-            slope[lab] = (float(coef[1]), float(math.sqrt(cov[1, 1])))
+            chi2 = float(np.sum(w * (a - A @ coef) ** 2))
+            slope[lab] = (float(coef[1]), float(math.sqrt(cov[1, 1])), chi2, len(m) - 2)
+            # between neighbouring runs: the curve's own slope, where the line may hide it
+            step = np.diff(m)
+            local[lab] = [(float(m[k]), float(m[k + 1]), float((a[k + 1] - a[k]) / step[k]),
+                           float(math.hypot(e[k], e[k + 1]) / step[k]))
+                          for k in range(len(m) - 1)]
     if slope:
-        lines += [""] + [f"- d(angle)/d({lab}) = {v:.1f} ± {e:.1f} degrees per unit of "
-                         "friction (weighted line through the three runs)"
-                         for lab, (v, e) in slope.items()]
-        v, e = slope.get("mu_cc", (0.0, math.inf))
-        if abs(v) > 2 * e:
-            lines += ["", f"Without rolling resistance the angle moves by {abs(v) * 0.1:.2f} "
-                      "degrees per 0.1 of mu_cc: a drum angle measured to within 1 degree "
-                      f"fixes mu_cc to within {1.0 / abs(v):.2f} (1 degree over the slope), if "
-                      "the end-wall friction is known (it moves the angle too, above), and if "
-                      "the real particles roll as freely as the model's spheres; rolling "
+        lines += [""]
+        for lab, (v, e, chi2, dof) in slope.items():
+            lines.append(f"- d(angle)/d({lab}) = {v:.1f} ± {e:.1f} degrees per unit of friction "
+                         f"(weighted line through the runs; chi^2 {chi2:.1f} for {dof} degree(s) "
+                         "of freedom); between neighbouring runs: " + ", ".join(
+                             f"{lo:g} to {hi:g}: {d:.1f} ± {de:.1f}"
+                             for lo, hi, d, de in local[lab]))
+        steep = local.get("mu_cc", [])
+        resolved = [d for _, _, d, de in steep if abs(d) > 2 * de]
+        if steep and len(resolved) == len(steep):
+            flattest = min(abs(d) for d in resolved)
+            lines += ["", f"Without rolling resistance the angle rises with mu_cc between every "
+                      f"pair of neighbouring runs, by {flattest:.1f} degrees per unit where it "
+                      f"rises least: a drum angle measured to within 1 degree fixes mu_cc to "
+                      f"within {1.0 / flattest:.2f} there (1 degree over that slope), if the "
+                      "end-wall friction is known (it moves the angle as much, above) and if "
+                      "the real particles roll as freely as the model's spheres. Rolling "
                       "resistance, which this model leaves out, raises the angle by itself, so "
                       "a mu_cc fitted to a real drum without it absorbs that too."]
         else:
             lines += ["", "Without rolling resistance the angle's dependence on mu_cc is not "
-                      "resolved from zero by these runs: the drum does not fix mu_cc here."]
+                      "resolved from zero between every pair of neighbouring runs: the drum "
+                      "does not fix mu_cc over this range."]
     (HERE / "summary.md").write_text("\n".join(lines) + "\n")
-    results["slopes_deg_per_unit"] = slope
+    results["slopes_deg_per_unit"] = {k: v[:2] for k, v in slope.items()}
+    results["line_chi2_dof"] = {k: v[2:] for k, v in slope.items()}
+    results["neighbour_slopes_deg_per_unit"] = local
     RESULTS.write_text(json.dumps(results, indent=2, default=str))
     if rows:
         fig, ax = plt.subplots(figsize=(6, 4))
