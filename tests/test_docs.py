@@ -55,3 +55,18 @@ def test_the_readme_is_a_first_screen():
     long = [(k + 1, len(line)) for k, line in enumerate(lines)
             if len(line) > 100 and not line.startswith("|")]
     assert not long, long
+
+
+def test_docs_prose_is_at_most_100_characters_wide():
+    """The README and every docs page read in a terminal: prose lines of at most 100
+    characters (tables, code blocks and pictures as they are)."""
+    pages = [ROOT / "README.md", ROOT / "benchmarks" / "README.md", *ROOT.glob("docs/*.md")]
+    long = []
+    for page in pages:
+        fence = False
+        for k, line in enumerate(page.read_text().splitlines()):
+            if line.lstrip().startswith("```"):
+                fence = not fence
+            elif not fence and len(line) > 100 and not line.lstrip().startswith(("|", "![")):
+                long.append(f"{page.relative_to(ROOT)}:{k + 1} ({len(line)})")
+    assert not long, long
