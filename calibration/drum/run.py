@@ -67,6 +67,9 @@ def cases() -> dict:
     for m in MU_END:
         if m != 0.28:
             out[f"mu_end{m:g}"] = ({("contact", "friction_end"): m}, "analytic")
+    # the default stiffness x0.001 against x0.01 (ten times stiffer, 3.2 times the steps)
+    out["stiffness0.01"] = ({("drum", "fill"): 0.35, ("run", "stiffness_scale"): 0.01},
+                            "analytic")
     return out
 
 
@@ -372,6 +375,17 @@ def write_summary(results: dict) -> None:
             lines += ["", "Without rolling resistance the angle's dependence on mu_cc is not "
                       "resolved from zero between every pair of neighbouring runs: the drum "
                       "does not fix mu_cc over this range."]
+    soft, stiff = c.get("fill0.35_analytic"), c.get("stiffness0.01")
+    if soft and stiff:
+        d = stiff["angle_mean_deg"] - soft["angle_mean_deg"]
+        e = math.hypot(stiff["angle_sem_deg"], soft["angle_sem_deg"])
+        lines += ["", "## The default stiffness (x0.001) against x0.01", "",
+                  f"Fill 0.35, analytic walls: x0.01 {stiff['angle_mean_deg']:.2f} ± "
+                  f"{stiff['angle_sem_deg']:.2f} deg against x0.001 {soft['angle_mean_deg']:.2f} "
+                  f"± {soft['angle_sem_deg']:.2f}: {d:+.2f} ± {e:.2f} deg, "
+                  + ("within two combined standard errors." if abs(d) <= 2 * e else
+                     "more than two combined standard errors apart: the default stiffness "
+                     "changes the angle.")]
     (HERE / "summary.md").write_text("\n".join(lines) + "\n")
     results["slopes_deg_per_unit"] = {k: v[:2] for k, v in slope.items()}
     results["line_chi2_dof"] = {k: v[2:] for k, v in slope.items()}

@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from diffdem.errors import InputError, SimulationError
-from diffdem.observables import member, replica  # noqa: F401  (replica: part of the API)
+from diffdem.observables import member
 from diffdem.scene import Scene
 
 #: what a resume file holds (a file of another layout is ignored, as one of another scene);

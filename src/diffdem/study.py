@@ -68,11 +68,10 @@ def warnings(scene, summary: dict, res: dict) -> list[str]:
     return out
 
 
-def simulate(scene, *, out: Path | None = None, progress=None, vtk_dir: Path | None = None,
-             extra: dict | None = None) -> tuple[dict, dict]:
-    """Run the scene and summarise it: its summary (with ``warnings``; ``extra`` entries
-    added after the run's facts) and the run. With ``out`` (FILE.h5): resumable from
-    FILE.h5.resume, and FILE.h5, FILE.png and FILE_network.png written at its end
+def simulate(scene, *, out: Path | None = None, progress=None, vtk_dir: Path | None = None
+             ) -> tuple[dict, dict]:
+    """Run the scene and summarise it: its summary (with ``warnings``) and the run. With
+    ``out`` (FILE.h5): resumable from FILE.h5.resume, and FILE.h5, FILE.png and FILE_network.png written at its end
     (``summary["outputs"]``). The resume file is kept when the run ends: the same scene asked
     to run longer continues from it where the scene allows it."""
     resume = None if out is None else out.with_name(out.name + ".resume")
@@ -87,7 +86,6 @@ def simulate(scene, *, out: Path | None = None, progress=None, vtk_dir: Path | N
     series = summary.pop("series")
     summary.update(facts(scene, res))
     summary.update(scene.reported)
-    summary.update(extra or {})
     summary["warnings"] = warnings(scene, summary, res)
     if out is not None:
         summary["outputs"] = outputs.write_run(out, scene, res, summary, series)
