@@ -71,9 +71,10 @@ def warnings(scene, summary: dict, res: dict) -> list[str]:
 def simulate(scene, *, out: Path | None = None, progress=None, vtk_dir: Path | None = None
              ) -> tuple[dict, dict]:
     """Run the scene and summarise it: its summary (with ``warnings``) and the run. With
-    ``out`` (FILE.h5): resumable from FILE.h5.resume, and FILE.h5, FILE.png and FILE_network.png written at its end
-    (``summary["outputs"]``). The resume file is kept when the run ends: the same scene asked
-    to run longer continues from it where the scene allows it."""
+    ``out`` (FILE.h5): resumable from FILE.h5.resume, and FILE.h5, FILE.png and
+    FILE_network.png written at its end (``summary["outputs"]``). The resume file is kept
+    when the run ends: the same scene asked to run longer continues from it where the scene
+    allows it."""
     resume = None if out is None else out.with_name(out.name + ".resume")
     if out is not None:
         out.parent.mkdir(parents=True, exist_ok=True)
