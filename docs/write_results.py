@@ -82,8 +82,9 @@ def drum_headline(root: Path = ROOT) -> str:
     tail = ("; without rolling resistance the angle rises with the particles' friction by "
             + " and ".join(f"{d:.1f} ± {e:.1f} degrees per unit from {lo:g} to {hi:g}"
                            for lo, hi, d, e in local) if local else "")
-    return ("- **Drum** (the default drum, Froude 0.01; `calibration/drum`): the dynamic angle "
-            "of repose, diffdem with facet walls against LIGGGHTS on the same meshes and "
+    scale = next(v["stiffness_scale"] for k, v in c.items() if k.endswith("_facets"))
+    return (f"- **Drum** (Froude 0.01, stiffness x{scale:g}; `calibration/drum`): the dynamic "
+            "angle of repose, diffdem with facet walls against LIGGGHTS on the same meshes and "
             "spheres, " + "; ".join(pairs) + tail + ".")
 
 

@@ -18,7 +18,7 @@ from diffdem.scenes import drum
 SMALL = {("drum", "radius"): 0.025, ("drum", "length"): 0.01, ("media", "radius"): 0.002,
          ("drum", "fill"): 0.3, ("run", "settle_time"): 0.15, ("run", "revolutions"): 0.3,
          ("run", "window_start"): 0.1, ("run", "window_end"): 0.3,
-         ("run", "record_interval"): 2e-3}
+         ("run", "record_interval"): 2e-3, ("run", "stiffness_scale"): 0.001}
 
 
 def test_the_free_surface_of_a_tilted_layer_is_its_tilt():

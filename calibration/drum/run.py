@@ -52,6 +52,10 @@ WINDOW_START = 0.5
 FILLS = (0.25, 0.35)
 MU_CC = (0.2, 0.34, 0.5)
 MU_END = (0.1, 0.28, 0.5)
+STIFFER = (0.01, 0.1)
+#: the stiffness scale of the comparison and friction runs (the drum's default when they ran;
+#: the default is now x0.01, since x0.001 lowered the angle: the table of stiffnesses)
+STIFFNESS = 0.001
 
 
 def cases() -> dict:
@@ -67,9 +71,11 @@ def cases() -> dict:
     for m in MU_END:
         if m != 0.28:
             out[f"mu_end{m:g}"] = ({("contact", "friction_end"): m}, "analytic")
-    # the default stiffness x0.001 against x0.01 (ten times stiffer, 3.2 times the steps)
-    out["stiffness0.01"] = ({("drum", "fill"): 0.35, ("run", "stiffness_scale"): 0.01},
-                            "analytic")
+    # the stiffness: x0.001 (fill0.35_analytic) against x0.01 and x0.1 (each ten times
+    # stiffer, 3.2 times the steps)
+    for scale in STIFFER:
+        out[f"stiffness{scale:g}"] = ({("drum", "fill"): 0.35,
+                                       ("run", "stiffness_scale"): scale}, "analytic")
     return out
 
 
@@ -78,7 +84,7 @@ def config(overrides: dict, engine: str):
 
     rev = FRICTION_REVOLUTIONS if engine == "analytic" else REVOLUTIONS
     over = {("run", "revolutions"): rev, ("run", "window_start"): WINDOW_START,
-            ("run", "window_end"): rev,
+            ("run", "window_end"): rev, ("run", "stiffness_scale"): STIFFNESS,
             ("walls", "model"): "analytic" if engine == "analytic" else "facets", **overrides}
     return drum.load(None, over)
 
@@ -301,7 +307,8 @@ def write_summary(results: dict) -> None:
     c = results["cases"]
     lines = ["# The rotating drum against LIGGGHTS, and its angle against friction",
              "", "Written by `calibration/drum/run.py` (do not edit). The default drum "
-             f"(docs/drum.md) run {results['revolutions']:g} revolutions after settling "
+             f"(docs/drum.md) at stiffness x{STIFFNESS:g} (but in the stiffness table), run "
+             f"{results['revolutions']:g} revolutions after settling "
              f"against LIGGGHTS, {results['friction_revolutions']:g} for the friction runs, "
              f"averaged from {results['window_start_rev']:g} revolutions on; standard errors "
              "by block averaging.", "",
@@ -375,17 +382,24 @@ def write_summary(results: dict) -> None:
             lines += ["", "Without rolling resistance the angle's dependence on mu_cc is not "
                       "resolved from zero between every pair of neighbouring runs: the drum "
                       "does not fix mu_cc over this range."]
-    soft, stiff = c.get("fill0.35_analytic"), c.get("stiffness0.01")
-    if soft and stiff:
-        d = stiff["angle_mean_deg"] - soft["angle_mean_deg"]
-        e = math.hypot(stiff["angle_sem_deg"], soft["angle_sem_deg"])
-        lines += ["", "## The default stiffness (x0.001) against x0.01", "",
-                  f"Fill 0.35, analytic walls: x0.01 {stiff['angle_mean_deg']:.2f} ± "
-                  f"{stiff['angle_sem_deg']:.2f} deg against x0.001 {soft['angle_mean_deg']:.2f} "
-                  f"± {soft['angle_sem_deg']:.2f}: {d:+.2f} ± {e:.2f} deg, "
-                  + ("within two combined standard errors." if abs(d) <= 2 * e else
-                     "more than two combined standard errors apart: the default stiffness "
-                     "changes the angle.")]
+    ladder = [(STIFFNESS, c.get("fill0.35_analytic"))] + [(k, c.get(f"stiffness{k:g}"))
+                                                       for k in STIFFER]
+    ladder = [(k, v) for k, v in ladder if v]
+    if len(ladder) > 1:
+        lines += ["", "## The angle against the stiffness scale (fill 0.35, analytic walls)", "",
+                  "| stiffness | angle (deg) | against the next stiffer | within 2 SE |",
+                  "|---|---|---|---|"]
+        for (k, a), nxt in zip(ladder, ladder[1:] + [None], strict=True):
+            if nxt is None:
+                lines.append(f"| x{k:g} | {a['angle_mean_deg']:.2f} ± {a['angle_sem_deg']:.2f} "
+                             "| | |")
+                continue
+            b = nxt[1]
+            d = a["angle_mean_deg"] - b["angle_mean_deg"]
+            e = math.hypot(a["angle_sem_deg"], b["angle_sem_deg"])
+            lines.append(f"| x{k:g} | {a['angle_mean_deg']:.2f} ± {a['angle_sem_deg']:.2f} | "
+                         f"{d:+.2f} ± {e:.2f} (x{nxt[0]:g}) | "
+                         f"{'yes' if abs(d) <= 2 * e else 'no'} |")
     (HERE / "summary.md").write_text("\n".join(lines) + "\n")
     results["slopes_deg_per_unit"] = {k: v[:2] for k, v in slope.items()}
     results["line_chi2_dof"] = {k: v[2:] for k, v in slope.items()}

@@ -72,11 +72,10 @@ DRUM_TABLES = {
                        "restitution exactly)", choices=TENSION_VARIANTS),
     },
     "run": {
-        "stiffness_scale": Key(NUMBER, 0.001, "–", "factor on both Young's moduli (1: physical; "
-                               "the default time step grows as its -1/2 power). The drum's "
-                               "impacts are slow (about omega R), so a soft model holds; the "
-                               "largest overlap is reported (`max_overlap_fraction`) and a "
-                               "run is refused above 5 % of a radius", lo=0.0, hi=1.0,
+        "stiffness_scale": Key(NUMBER, 0.01, "–", "factor on both Young's moduli (1: physical; "
+                               "the default time step grows as its -1/2 power). "
+                               "calibration/drum compares the angle at x0.001, x0.01 and "
+                               "x0.1: x0.001 lowered it beyond its errors", lo=0.0, hi=1.0,
                                open=(True, False)),
         **time_step_keys(),
         "settle_time": Key(NUMBER, 0.3, "s", "settling under gravity with the drum at rest",
