@@ -52,7 +52,9 @@ WINDOW_START = 0.5
 FILLS = (0.25, 0.35)
 MU_CC = (0.2, 0.34, 0.5)
 MU_END = (0.1, 0.28, 0.5)
-STIFFER = (0.01, 0.1)
+#: (stiffness scale, revolutions) of the stiffer runs (x0.1 takes 10x the steps of x0.001:
+#: its window is shorter)
+STIFFER = ((0.01, 2.5), (0.1, 1.5))
 #: the stiffness scale of the comparison and friction runs (the drum's default when they ran;
 #: the default is now x0.01, since x0.001 lowered the angle: the table of stiffnesses)
 STIFFNESS = 0.001
@@ -73,9 +75,10 @@ def cases() -> dict:
             out[f"mu_end{m:g}"] = ({("contact", "friction_end"): m}, "analytic")
     # the stiffness: x0.001 (fill0.35_analytic) against x0.01 and x0.1 (each ten times
     # stiffer, 3.2 times the steps)
-    for scale in STIFFER:
-        out[f"stiffness{scale:g}"] = ({("drum", "fill"): 0.35,
-                                       ("run", "stiffness_scale"): scale}, "analytic")
+    for scale, rev in STIFFER:
+        out[f"stiffness{scale:g}"] = ({("drum", "fill"): 0.35, ("run", "stiffness_scale"): scale,
+                                       ("run", "revolutions"): rev, ("run", "window_end"): rev},
+                                      "analytic")
     return out
 
 
@@ -383,22 +386,23 @@ def write_summary(results: dict) -> None:
                       "resolved from zero between every pair of neighbouring runs: the drum "
                       "does not fix mu_cc over this range."]
     ladder = [(STIFFNESS, c.get("fill0.35_analytic"))] + [(k, c.get(f"stiffness{k:g}"))
-                                                       for k in STIFFER]
+                                                       for k, _ in STIFFER]
     ladder = [(k, v) for k, v in ladder if v]
     if len(ladder) > 1:
         lines += ["", "## The angle against the stiffness scale (fill 0.35, analytic walls)", "",
-                  "| stiffness | angle (deg) | against the next stiffer | within 2 SE |",
-                  "|---|---|---|---|"]
+                  "| stiffness | window (s) | angle (deg) | against the next stiffer "
+                  "| within 2 SE |",
+                  "|---|---|---|---|---|"]
         for (k, a), nxt in zip(ladder, ladder[1:] + [None], strict=True):
             if nxt is None:
-                lines.append(f"| x{k:g} | {a['angle_mean_deg']:.2f} ± {a['angle_sem_deg']:.2f} "
-                             "| | |")
+                lines.append(f"| x{k:g} | {_span(a)} | {a['angle_mean_deg']:.2f} ± "
+                             f"{a['angle_sem_deg']:.2f} | | |")
                 continue
             b = nxt[1]
             d = a["angle_mean_deg"] - b["angle_mean_deg"]
             e = math.hypot(a["angle_sem_deg"], b["angle_sem_deg"])
-            lines.append(f"| x{k:g} | {a['angle_mean_deg']:.2f} ± {a['angle_sem_deg']:.2f} | "
-                         f"{d:+.2f} ± {e:.2f} (x{nxt[0]:g}) | "
+            lines.append(f"| x{k:g} | {_span(a)} | {a['angle_mean_deg']:.2f} ± "
+                         f"{a['angle_sem_deg']:.2f} | {d:+.2f} ± {e:.2f} (x{nxt[0]:g}) | "
                          f"{'yes' if abs(d) <= 2 * e else 'no'} |")
     (HERE / "summary.md").write_text("\n".join(lines) + "\n")
     results["slopes_deg_per_unit"] = {k: v[:2] for k, v in slope.items()}
@@ -422,6 +426,11 @@ def write_summary(results: dict) -> None:
         fig.tight_layout()
         fig.savefig(HERE / "friction.png", dpi=120)
         plt.close(fig)
+
+
+def _span(case: dict) -> str:
+    lo, hi = case["window_s"]
+    return f"{lo:.2f} to {hi:.2f}"
 
 
 def main(argv=None) -> int:
