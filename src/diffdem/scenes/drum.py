@@ -75,7 +75,8 @@ DRUM_TABLES = {
         "stiffness_scale": Key(NUMBER, 0.01, "–", "factor on both Young's moduli (1: physical; "
                                "the default time step grows as its -1/2 power). "
                                "calibration/drum compares the angle at x0.001, x0.01 and "
-                               "x0.1: x0.001 lowered it beyond its errors", lo=0.0, hi=1.0,
+                               "x0.1: x0.001 lowered it beyond its errors, x0.01 and x0.1 "
+                               "agreed within theirs", lo=0.0, hi=1.0,
                                open=(True, False)),
         **time_step_keys(),
         "settle_time": Key(NUMBER, 0.3, "s", "settling under gravity with the drum at rest",
