@@ -31,7 +31,7 @@ def test_the_free_surface_of_a_tilted_layer_is_its_tilt():
     pos = np.concatenate([top, buried])
     vel = np.concatenate([np.tile([0.1, 0.0, -0.05], (9, 1)), np.tile([5.0, 0.0, 5.0], (9, 1))])
     angle, vx, vz, used = free_surface(jnp.asarray(pos), jnp.asarray(vel),
-                                       jnp.asarray(np.concatenate([r, r])), axis=1, across=0,
+                                       jnp.asarray(np.concatenate([r, r])), across=0,
                                        up=2, bins=9, lo=-0.0225, hi=0.0225)
     assert math.degrees(float(angle)) == pytest.approx(30.0, abs=1e-9)
     assert float(vx) == pytest.approx(0.1) and float(vz) == pytest.approx(-0.05)

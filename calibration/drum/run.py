@@ -309,8 +309,9 @@ def write_summary(results: dict) -> None:
 
     c = results["cases"]
     lines = ["# The rotating drum against LIGGGHTS, and its angle against friction",
-             "", "Written by `calibration/drum/run.py` (do not edit). The default drum "
-             f"(docs/drum.md) at stiffness x{STIFFNESS:g} (but in the stiffness table), run "
+             "", "Written by `calibration/drum/run.py` (do not edit). The drum of docs/drum.md "
+             f"at stiffness x{STIFFNESS:g} (the default is now x0.01; the stiffness table "
+             "runs others), run "
              f"{results['revolutions']:g} revolutions after settling "
              f"against LIGGGHTS, {results['friction_revolutions']:g} for the friction runs, "
              f"averaged from {results['window_start_rev']:g} revolutions on; standard errors "

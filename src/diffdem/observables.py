@@ -184,9 +184,10 @@ def replica(res: dict, k: int) -> dict:
     return one
 
 
-def free_surface(position, velocity, radius, axis: int, across: int, up: int, bins: int,
-                 lo: float, hi: float):
-    """The free surface of a bed, seen along the horizontal ``axis`` (0, 1, 2): the highest
+def free_surface(position, velocity, radius, across: int, up: int, bins: int, lo: float,
+                 hi: float):
+    """The free surface of a bed, seen along the horizontal axis that is neither ``across``
+    nor ``up`` (coordinate indices 0, 1, 2): the highest
     sphere top in each of ``bins`` equal bins of the ``across`` coordinate over [lo, hi] m,
     and the least-squares line through those tops (each bin that holds a sphere counted
     once). Returns (slope angle (rad, positive where the surface rises towards +across), the

@@ -254,7 +254,7 @@ def walls_of(cfg: DrumConfig, turn):
             Moving(Plane.make(point=(0.0, L / 2, 0.0), normal=(0.0, -1.0, 0.0)), turn))
 
 
-def _observe(lo: float, hi: float, bins: int, sign: float):
+def _observe(lo: float, hi: float, bins: int):
     """The in-scan observable: angle (deg, positive as the bed climbs) and downhill surface
     velocity (m/s) of the free surface seen along the drum's axis."""
     import jax.numpy as jnp
@@ -263,10 +263,10 @@ def _observe(lo: float, hi: float, bins: int, sign: float):
 
     def observe(state, params):
         slope, v_across, v_up, used = free_surface(state.position, state.velocity,
-                                                   params.radius, axis=1, across=0, up=2,
-                                                   bins=bins, lo=lo, hi=hi)
-        angle = -sign * slope  # the bed climbs on the -x side for a turn about +y
-        downhill = sign * (v_across * jnp.cos(angle) - sign * v_up * jnp.sin(angle))
+                                                   params.radius, across=0, up=2, bins=bins,
+                                                   lo=lo, hi=hi)
+        angle = -slope  # the bed climbs on the -x side for a turn about +y
+        downhill = v_across * jnp.cos(angle) - v_up * jnp.sin(angle)  # towards +x, down
         return {"angle_deg": jnp.degrees(angle), "surface_velocity_m_s": downhill,
                 "surface_bins": used}
 
@@ -379,7 +379,7 @@ def scene(cfg: DrumConfig):
         schedule=schedule, steps_per_contact=steps, wall_speed=w * R, identity=identity,
         parameters={f"{t}.{key}": v for t, keys in cfg.values.items()
                     for key, v in keys.items() if v is not None},
-        series=series, observe=_observe(-0.6 * half_chord, 0.6 * half_chord, bins, 1.0),
+        series=series, observe=_observe(-0.6 * half_chord, 0.6 * half_chord, bins),
         census=census, escaped=escaped, surfaces=surfaces,
         moving_surfaces=tuple(triangles),
         replicas=replicas_of(run), facts={"omega": w, "period_s": period},
