@@ -425,3 +425,94 @@ def test_mesh_contacts_on_the_near_entries_only_equal_those_on_every_entry():
             np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-12, atol=1e-15)
         np.testing.assert_allclose(np.asarray(got_grad), np.asarray(grad), rtol=1e-9,
                                    atol=1e-12)
+
+
+# --- walls end where their surfaces end: the far side of each analytic wall -----------------
+
+
+def _delta_normal(wall, points, r=2e-3):
+    wc = wall.contact(jnp.asarray(np.atleast_2d(points), dtype=float), jnp.full(len(points), r),
+                      0.0)
+    return np.asarray(wc.delta), np.asarray(wc.normal), np.asarray(wc.wall_radius)
+
+
+def test_a_bowl_wall_does_not_hold_a_sphere_outside_it_as_deep_inside():
+    # the issue's flaw: a sphere thrown over the rim, coming down outside the bowl's cylinder
+    # below the rim, was counted in contact as deep as its distance from the wall (a kick of
+    # metres per second at the next step)
+    R, r = 0.05, 2e-3
+    bowl = Cylinder.make(R, lower=0.0, upper=0.1, inside=True)
+    far, graze, inner = [R + 3 * r, 0, 0.05], [R + 0.5 * r, 0, 0.05], [R - 0.5 * r, 0, 0.05]
+    d, n, rw = _delta_normal(bowl, [far, graze, inner], r)
+    assert d[0] < 0  # well outside: no contact
+    assert d[1] == pytest.approx(0.5 * r, rel=1e-12) and d[2] == pytest.approx(0.5 * r, rel=1e-12)
+    np.testing.assert_allclose(n[1], [1, 0, 0], atol=1e-12)  # the outer face pushes out
+    np.testing.assert_allclose(n[2], [-1, 0, 0], atol=1e-12)  # the inner face pushes in
+    assert rw[1] == pytest.approx(R) and rw[2] == pytest.approx(-R)  # convex / concave
+    # over the rim: the rim circle, a sharp edge, at any azimuth
+    g = 1e-3
+    rim = [R + g / np.sqrt(2), 0, 0.1 + g / np.sqrt(2)]
+    above = [R, 0, 0.1 + 3 * r]
+    d, n, rw = _delta_normal(bowl, [rim, above], r)
+    assert d[0] == pytest.approx(r - g, rel=1e-12) and d[1] < 0
+    np.testing.assert_allclose(n[0], [1 / np.sqrt(2), 0, 1 / np.sqrt(2)], atol=1e-12)
+    assert np.isinf(rw[0])
+
+
+def test_the_analytic_bowl_wall_agrees_with_its_facets_on_both_sides_and_at_the_rim():
+    # the triangulated shell (what the facet model and both peers use) is the reference: on
+    # both faces and off the rim the analytic wall gives the same contact, up to the facets'
+    # flats (sagitta R (1 - cos(pi/n)), 1.5e-8 m at 4096 segments)
+    R, r, top = 0.05, 2e-3, 0.1
+    shell = cylinder_mesh(R, 0.0, top, 4096, 1, inside=True)
+    wall = Cylinder.make(R, lower=0.0, upper=top, inside=True, hertz_curvature=False)
+    rng = np.random.default_rng(5)
+    phi = rng.uniform(0, 2 * np.pi, 40)
+    rho = R + rng.uniform(-1.5 * r, 1.5 * r, 40)
+    z = np.where(np.arange(40) % 2 == 0, rng.uniform(0.01, 0.09, 40),
+                 top + rng.uniform(-0.5 * r, 1.5 * r, 40))
+    pts = np.stack([rho * np.cos(phi), rho * np.sin(phi), z], axis=1)
+    f_an = np.asarray(_forces(pts, np.zeros_like(pts), np.zeros_like(pts), (wall,),
+                              radius=r).force)
+    f_mesh = np.asarray(_forces(pts, np.zeros_like(pts), np.zeros_like(pts), (shell,),
+                                radius=r).force)
+    touching = np.linalg.norm(f_mesh, axis=1) > 0
+    assert touching.sum() > 10 and (~touching).sum() > 3
+    np.testing.assert_array_equal(np.linalg.norm(f_an, axis=1) > 0, touching)
+    np.testing.assert_allclose(f_an, f_mesh, rtol=2e-2, atol=1e-3 * np.abs(f_mesh).max())
+
+
+def test_an_open_tube_is_entered_through_its_end_without_a_kick():
+    # a Cylinder with the spheres outside (inside=False) is an open tube: a sphere coming in
+    # through the end touches the rim, then the inner face, never the deep far side
+    R, r = 0.01, 2e-3
+    tube = Cylinder.make(R, lower=0.0, upper=0.1, inside=False)
+    d, n, _ = _delta_normal(tube, [[0.0, 0.0, 0.05], [R - 0.5 * r, 0.0, 0.05],
+                                   [0.0, 0.0, 0.1 + 0.5 * r]], r)
+    assert d[0] < 0 and d[2] < 0  # on the axis, inside or just past the end: free
+    assert d[1] == pytest.approx(0.5 * r, rel=1e-12)
+    np.testing.assert_allclose(n[1], [-1, 0, 0], atol=1e-12)
+
+
+def test_a_disc_and_a_solid_rod_are_touched_from_every_side_at_their_nearest_point():
+    # a disc is two-sided (a sphere under a floor disc is pushed down, not up through it) and
+    # ends at its rim; a solid rod pushes a sphere whose centre got inside it out through the
+    # nearest face, and beyond its ends only its rim and caps touch
+    r = 2e-3
+    disc = Disc.make(0.01)
+    d, n, _ = _delta_normal(disc, [[0, 0, -0.5 * r], [0.01 + 3 * r, 0, 0]], r)
+    assert d[0] == pytest.approx(0.5 * r, rel=1e-12) and d[1] < 0
+    np.testing.assert_allclose(n[0], [0, 0, -1], atol=1e-12)
+    rod = SolidCylinder.make(5e-3, 0.0, 0.1)
+    d, n, _ = _delta_normal(rod, [[0, 0, 0.1 + 3 * r], [5e-3 + 3 * r, 0, 0.05],
+                                  [0, 0, 0.1 - 0.5 * r]], r)
+    assert d[0] < 0 and d[1] < 0
+    assert d[2] == pytest.approx(1.5 * r, rel=1e-12)  # out through the top cap, the nearest
+    np.testing.assert_allclose(n[2], [0, 0, 1], atol=1e-12)
+
+
+def test_a_plane_is_a_half_space():
+    # an infinite plane has no edge to go round: a sphere behind it is inside the solid and
+    # is pushed back (the bowl's floor); documented, not a flaw
+    d, n, _ = _delta_normal(Plane.make(), [[0.0, 0.0, -1e-3]], 2e-3)
+    assert d[0] == pytest.approx(3e-3) and n[0][2] == 1.0

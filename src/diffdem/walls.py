@@ -138,9 +138,14 @@ class Cylinder(AnalyticWall):
     """The curved surface of a circular cylinder, axis through ``center`` along unit ``axis``,
     for axial coordinates (measured from ``center``) in [``lower``, ``upper``].
 
-    ``inside=True``: spheres are inside (a bowl wall, concave, normal towards the axis);
-    ``inside=False``: spheres are outside (a rod, convex). Outside the axial range there is no
-    contact: close an outer cylinder with :class:`SolidCylinder` instead when its end rim matters.
+    The surface is a thin shell that ends where it ends, as a triangulated one does: a sphere
+    touches the side its centre is on (inside: concave, normal towards the axis; outside:
+    convex, normal away from it) and, beyond the axial range, the rim (the circle at ``lower``
+    or ``upper``, a sharp edge). A sphere thrown over a bowl's rim that comes down outside it
+    touches the wall's outer face when it grazes it and nothing when it is farther away; it is
+    never taken as deep inside the wall. ``inside`` names the side the spheres start on (a bowl
+    wall: True; a tube around which they flow: False); both sides are in contact the same way.
+    Close an outer cylinder with :class:`SolidCylinder` when it is a solid rod.
     ``hertz_curvature`` (static): use the surface's radius of curvature (+R convex, -R concave)
     in R_eq; ``False`` treats it as locally flat (R_eq = r, what a facet model sees).
     """
@@ -163,13 +168,21 @@ class Cylinder(AnalyticWall):
 
     def contact(self, x, radius, t) -> WallContact:
         h, rho, e_r = _axial_frame(x, self.center, self.axis)
-        if self.inside:
-            delta, n, curv = radius - (self.radius - rho), -e_r, -self.radius
-        else:
-            delta, n, curv = radius - (rho - self.radius), e_r, self.radius
+        within = rho <= self.radius  # the side of the shell the centre is on
+        face_delta = jnp.where(within, radius - (self.radius - rho),
+                               radius - (rho - self.radius))
+        face_n = jnp.where(within[:, None], -e_r, e_r)
+        # beyond the axial range: the nearest point of the rim circle
+        hc = jnp.clip(h, self.lower, self.upper)
+        gap_vec = x - (self.center + hc[:, None] * self.axis + self.radius * e_r)
+        rim_n = _safe_unit(gap_vec, face_n)
         in_range = (h >= self.lower) & (h <= self.upper)
-        delta = jnp.where(in_range, delta, -1.0)
-        r_w = jnp.full(h.shape, curv) if self.hertz_curvature else _flat(h.shape)
+        delta = jnp.where(in_range, face_delta, radius - safe_norm(gap_vec))
+        n = jnp.where(in_range[:, None], face_n, rim_n)
+        if self.hertz_curvature:
+            r_w = jnp.where(in_range, jnp.where(within, -self.radius, self.radius), jnp.inf)
+        else:
+            r_w = _flat(h.shape)
         return WallContact(delta, n, jnp.zeros_like(x), r_w)
 
 
