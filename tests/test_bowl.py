@@ -12,6 +12,7 @@ from conftest import forbid_config_readers
 from diffdem import driver
 from diffdem.cli import main
 from diffdem.config import load_bowl_config
+from diffdem.errors import InputError
 from diffdem.io.checkpoint import load_checkpoint
 from diffdem.observables import replica, summarise
 from diffdem.scenes import bowl
@@ -353,7 +354,8 @@ def test_bad_stl_is_one_line_and_exit_2(tmp_path, capsys, walls, files, needle):
 def test_a_finished_run_is_extended_to_the_longer_runs_result(tmp_path):
     """A finished run's resume file carries it on when the same scene is asked for more
     revolutions (and a later window end): the records are those of a run that long from the
-    start, and a run asked for fewer revolutions than the file holds starts again."""
+    start. A run asked for fewer revolutions than the file holds is refused, naming the file,
+    and the file is left as it was (a run started afresh would overwrite it)."""
     short = {**SMALL, ("run", "revolutions"): 0.05, ("run", "window_end"): 0.05}
     resume = tmp_path / "run.h5.resume"
     first = run_scene(load_bowl_config(None, short), resume_file=resume)
@@ -367,10 +369,10 @@ def test_a_finished_run_is_extended_to_the_longer_runs_result(tmp_path):
         np.testing.assert_array_equal(getattr(longer["records"], field),
                                       getattr(straight["records"], field))
     assert longer["invocations"] == 2
-    again = run_scene(load_bowl_config(None, short), resume_file=resume)
-    assert again["invocations"] == 1
-    np.testing.assert_array_equal(again["records"].wall_force_mean,
-                                  first["records"].wall_force_mean)
+    kept = resume.read_bytes()
+    with pytest.raises(InputError, match="more than the .* this run asks for") as err:
+        run_scene(load_bowl_config(None, short), resume_file=resume)
+    assert str(resume) in str(err.value) and resume.read_bytes() == kept
 
 
 def test_the_fast_preset_is_the_cheapest_stiffness_shown_within_5_percent_of_physical():

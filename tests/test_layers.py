@@ -26,7 +26,7 @@ LAYERS = [
     ("diffdem.domains",),
     ("diffdem.driver", "diffdem.outputs", "diffdem.study"),
     ("diffdem.calibrate", "diffdem.sensitivity"),
-    ("diffdem.commands", "diffdem.cli"),
+    ("diffdem.commands", "diffdem.cli", "diffdem.__main__"),
 ]
 
 

@@ -1,7 +1,8 @@
 """The ``diffdem`` command line: one subcommand per module in diffdem.commands.
 
-Every InputError (bad config, bad value, missing file) becomes one line on stderr and exit
-code 2; a simulation that cannot be trusted exits 3. No traceback reaches the user.
+Every InputError (bad config, bad value, missing file) and every OSError (a full disk, a folder
+that cannot be written) becomes one line on stderr and exit code 2; a simulation that cannot be
+trusted exits 3. No traceback reaches the user.
 """
 
 from __future__ import annotations
@@ -61,6 +62,12 @@ def main(argv: list[str] | None = None) -> int:
     except SimulationError as err:
         print(f"diffdem {args.command}: simulation failed: {err}", file=sys.stderr)
         return 3
+    except OSError as err:  # a full disk, a folder without write permission, ...
+        where = f"{err.filename}: " if err.filename else ""
+        print(f"diffdem {args.command}: error: {where}{err.strerror or err} (the files "
+              "written before are kept whole: every output is written to a temporary name "
+              "and renamed)", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         print(f"diffdem {args.command}: interrupted", file=sys.stderr)
         return 130

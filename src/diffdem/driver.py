@@ -23,13 +23,14 @@ from pathlib import Path
 
 import numpy as np
 
-from diffdem.errors import InputError, SimulationError
+from diffdem import __version__
+from diffdem.errors import InputError, SimulationError, Unstable
 from diffdem.observables import member
 from diffdem.scene import Scene
 
-#: what a resume file holds (a file of another layout is ignored, as one of another scene);
-#: format 4 is format 5 without the wall clock, and is continued with the time before unknown
-RESUME_FORMAT = 5
+#: what a resume file holds; a file of another layout, another diffdem version, another scene
+#: or a longer run is refused (InputError, the file left in place), never overwritten
+RESUME_FORMAT = 6
 #: the lists are cut to size (engine.refit) at a scene's refit times (the bowl: when the bed
 #: has settled, once the rod has stirred it and where the averaging window starts: a stirred
 #: bed has far fewer touching pairs than a bed at rest, and the contact law runs on slots
@@ -108,9 +109,69 @@ def _view(scene: Scene, whole):
                         overlap_tolerance=math.inf)
 
 
+def _resumed(path: Path, scene: Scene, strategy: str, n_records: int) -> dict | None:
+    """The resume file at ``path`` when it continues this run; None when there is none. A file
+    that cannot be read, or was written by another diffdem, for another scene, by another
+    strategy or for a longer run, is an InputError naming it; it is left as it is (a run
+    that started afresh would overwrite it after its first chunk)."""
+    from diffdem.io.checkpoint import load_checkpoint
+
+    saved = load_checkpoint(path)
+    if saved is None:
+        return None
+    keep = ("it is left in place: remove it to start the run afresh, or give the run another "
+            "output")
+    if not isinstance(saved, dict) or "format" not in saved:
+        raise InputError(f"{path}: not a diffdem resume file; {keep}")
+    if saved["format"] != RESUME_FORMAT or saved.get("version") != __version__:
+        raise InputError(f"{path}: written by another version of diffdem (resume format "
+                         f"{saved['format']}, diffdem {saved.get('version', 'unrecorded')}; "
+                         f"this is format {RESUME_FORMAT}, diffdem {__version__}); {keep}")
+    if saved.get("fingerprint") != scene.identity:
+        raise InputError(f"{path}: written for another scene (its config, packing or walls "
+                         f"differ from {scene.source}'s); {keep}")
+    if saved.get("strategy") != strategy:
+        raise InputError(f"{path}: written by a run on {saved.get('strategy')}, and this one "
+                         f"runs on {strategy}; {keep}")
+    if saved["done"] > n_records:
+        raise InputError(f"{path}: holds {saved['done']} records, more than the {n_records} "
+                         "this run asks for (a shorter run cannot be cut from a longer one); "
+                         f"{keep}")
+    return saved
+
+
+def _recovered(err: Unstable, good, events: list, retries: int, partition, done: int,
+               every: int, sched):
+    """The Run to redo a refused chunk from: the last state the checks passed, at half the
+    step (:func:`diffdem.engine.with_dt`); the event is appended to ``events`` and said on
+    stderr. Raises ``err`` again, with what was tried, when the retries are spent, the run is
+    partitioned (its slabs are not redone) or a smaller step is not the cure."""
+    import sys
+
+    from diffdem import engine
+
+    dt = float(good.spec.model.dt)
+    tried = (f" (redone {len(events)} time(s), down to dt = {dt:.4g} s, from "
+             f"{sched.dt:.4g} s)" if events else "")
+    if retries <= len(events) or partition is not None or err.cure_dt is None:
+        why = ("" if err.cure_dt is not None or not events else
+               "; a smaller step was not the cure")
+        off = (" (the recovery by a smaller step is off: run.unstable_retries = 0)"
+               if retries == 0 and not events else "")
+        raise Unstable(f"{err}{tried}{why}{off}", err.cause, err.cure_dt) from None
+    t = float(np.max(np.asarray(good.state.time)))
+    event = {"time_s": t, "record": done, "cause": err.cause, "dt_before_s": dt,
+             "dt_after_s": dt / 2, "message": str(err)}
+    events.append(event)
+    print(f"diffdem: unstable chunk after t = {t:.6g} s ({err.cause}): redone from there at "
+          f"dt = {dt / 2:.4g} s (was {dt:.4g} s); retry {len(events)} of {retries}",
+          file=sys.stderr, flush=True)
+    return engine.with_dt(good, dt / 2)
+
+
 def run(scene: Scene, *, progress=None, resume_file: Path | None = None, stop_after=None,
         particles: bool = False, on_frame=None, until: float | None = None,
-        partition: Partition | None = None) -> dict:
+        partition: Partition | None = None, retries: int | None = None) -> dict:
     """Run ``scene``'s schedule; returns a dict of the records (NumPy ``engine.Recorded``;
     with replicas a leading replica axis, ``res["replicas"]`` says how many), the final
     ``state`` and ``run``, the ``params`` and the run's facts (``dt``, ``steps``,
@@ -135,7 +196,7 @@ def run(scene: Scene, *, progress=None, resume_file: Path | None = None, stop_af
 
     from diffdem import engine, health
     from diffdem.compilation import compile_clock
-    from diffdem.io.checkpoint import load_checkpoint, save_checkpoint
+    from diffdem.io.checkpoint import save_checkpoint
 
     sched = scene.schedule
     params = scene.params
@@ -155,12 +216,12 @@ def run(scene: Scene, *, progress=None, resume_file: Path | None = None, stop_af
     done, parts, tunnelled = 0, [], [set() for _ in range(replicas)]
     enlarged = 0  # list enlargements (each redoes a chunk and compiles the step again)
     worst = 0.0  # largest overlap (fraction of a radius) any chunk's end showed
+    steps = 0  # steps run (a chunk redone at a smaller dt runs more of them per record)
+    events = []  # the chunks redone at a smaller dt: (time, cause, dt before and after)
     clock = {"t0": time.perf_counter(), "compiling": compile_clock(), "before": 0.0,
              "compiled_before": 0.0, "invocations": 1}
-    saved = None if resume_file is None else load_checkpoint(resume_file)
-    if (saved is not None and saved.get("fingerprint") == scene.identity
-            and saved.get("format") in (4, RESUME_FORMAT) and saved["done"] <= n_records
-            and saved.get("strategy", "one device") == strategy):
+    saved = None if resume_file is None else _resumed(resume_file, scene, strategy, n_records)
+    if saved is not None:
         if partition is None:
             run = jax.tree_util.tree_map(jax.numpy.asarray, saved["run"])
         else:
@@ -169,13 +230,16 @@ def run(scene: Scene, *, progress=None, resume_file: Path | None = None, stop_af
         done, parts = saved["done"], saved["parts"]
         tunnelled = [set(t) for t in saved["tunnelled"]]
         enlarged, worst = saved["enlarged"], saved["max_overlap"]
-        clock.update(before=saved.get("wall_s", math.nan),
-                     compiled_before=saved.get("compile_s", math.nan),
-                     invocations=saved.get("invocations", 1) + 1)
+        steps, events = saved["steps"], list(saved["dt_events"])
+        clock.update(before=saved["wall_s"], compiled_before=saved["compile_s"],
+                     invocations=saved["invocations"] + 1)
+    # a run whose chunks were redone at a smaller step records every 2^k steps as many
+    every = record_every * 2 ** len(events)
     members = [member(run, k) for k in range(replicas)] if batched else [run]
     first = {"done": done, "position": [np.asarray(m.state.position) for m in members],
              "health": [health.health(m, params) for m in members],
-             "caps": _capacities(run.spec.lists), "chunks": 0, "ulps": math.inf}
+             "caps": _capacities(run.spec.lists), "chunks": 0, "ulps": math.inf,
+             "good": run}  # the last state the checks passed: where a refused chunk restarts
 
     if on_frame is not None and done == 0:
         on_frame(0, members[0])
@@ -187,29 +251,34 @@ def run(scene: Scene, *, progress=None, resume_file: Path | None = None, stop_af
         return clock["compiled_before"] + clock["compiling"]()
 
     def on_chunk(now, rec, kept=None):  # census, health, resume file, a test's interruption
-        nonlocal done, enlarged, worst
+        nonlocal done, enlarged, worst, steps
         now_members = [member(now, k) for k in range(replicas)] if batched else [now]
-        for k, m in enumerate(now_members):
-            h = health.check(m, params, reference=first["health"][k],
-                             wall_speed=scene.wall_speed)
+        checked = [health.check(m, params, reference=first["health"][k],
+                                wall_speed=scene.wall_speed)
+                   for k, m in enumerate(now_members)]  # all replicas, before anything counts
+        for k, (m, h) in enumerate(zip(now_members, checked, strict=True)):
             worst = max(worst, h.max_overlap)
             first["ulps"] = min(first["ulps"], h.overlap_ulps)
             after = np.asarray(m.state.position)
             tunnelled[k].update(scene.escaped(first["position"][k], after).tolist())
             first["position"][k] = after
+        first["good"] = now
         parts.append(rec)
         done += rec.time.shape[-1]
+        steps += rec.time.shape[-1] * every
         if on_frame is not None:
             on_frame(math.ceil(done / chunk), now_members[0])
         caps = _capacities(now.spec.lists)
         enlarged += kept is None and caps != first["caps"]  # (slabs are cut every chunk)
         first.update(caps=caps, chunks=first["chunks"] + 1)
         if resume_file is not None:
-            save_checkpoint(resume_file, {"format": RESUME_FORMAT, "fingerprint": scene.identity,
+            save_checkpoint(resume_file, {"format": RESUME_FORMAT, "version": __version__,
+                                          "fingerprint": scene.identity,
                                           "strategy": strategy,
                                           "run": (jax.tree_util.tree_map(np.asarray, now)
                                                   if kept is None else kept),
-                                          "done": done, "parts": parts,
+                                          "done": done, "parts": parts, "steps": steps,
+                                          "dt_events": events,
                                           "tunnelled": [sorted(t) for t in tunnelled],
                                           "enlarged": enlarged, "max_overlap": worst,
                                           "wall_s": elapsed(), "compile_s": compiled(),
@@ -217,37 +286,47 @@ def run(scene: Scene, *, progress=None, resume_file: Path | None = None, stop_af
         if stop_after is not None and first["chunks"] >= stop_after and done < n_records:
             raise KeyboardInterrupt
 
-    def report(p):  # the whole run's steps, not only those since a resume
-        progress(p._replace(steps_done=p.steps_done + first["done"] * record_every,
-                            steps_total=n_records * record_every))
+    def report(p):  # the whole run's steps, not only those since a resume or a redo
+        progress(p._replace(steps_done=first["steps0"] + p.steps_done,
+                            steps_total=first["steps0"] + first["left"]))
 
     settled = sched.records(sched.settle_time)
-    refit, grow = refit_plan(tuple(sched.records(t) for t in sched.refit_times), done,
-                             n_records, record_every)
-    if done < n_records and partition is not None:
-        from diffdem import domains
+    retries = scene.retries if retries is None else retries
+    while done < n_records:
+        first.update(steps0=steps, left=(n_records - done) * every)
+        refit, grow = refit_plan(tuple(sched.records(t) for t in sched.refit_times), done,
+                                 n_records, every)
+        try:
+            if partition is not None:
+                from diffdem import domains
 
-        whole, _, _ = domains.simulate(
-            base, params, n_records - done, record_every, chunk_records=chunk,
-            devices=tuple(partition.devices), axis=partition.axis, margin=partition.margin,
-            particles=particles, progress=None if progress is None else report,
-            on_chunk=lambda w, rec: on_chunk(_view(scene, w), rec, w), start=whole)
-        run = _view(scene, whole)
-    elif done < n_records:
-        run, _ = engine.simulate(run, run_params, n_records - done, record_every,
-                                 chunk_records=chunk, on_chunk=on_chunk, particles=particles,
-                                 batched=batched,
-                                 progress=None if progress is None else report,
-                                 refit_at=refit or None, settling=settled - done,
-                                 grow_factor=grow, refit_factor=REFIT_FACTOR,
-                                 observe=scene.observe)
+                whole, _, _ = domains.simulate(
+                    base, params, n_records - done, every, chunk_records=chunk,
+                    devices=tuple(partition.devices), axis=partition.axis,
+                    margin=partition.margin, particles=particles,
+                    progress=None if progress is None else report,
+                    on_chunk=lambda w, rec: on_chunk(_view(scene, w), rec, w), start=whole)
+                run = _view(scene, whole)
+            else:
+                run, _ = engine.simulate(run, run_params, n_records - done, every,
+                                         chunk_records=chunk, on_chunk=on_chunk,
+                                         particles=particles, batched=batched,
+                                         progress=None if progress is None else report,
+                                         refit_at=refit or None, settling=settled - done,
+                                         grow_factor=grow, refit_factor=REFIT_FACTOR,
+                                         observe=scene.observe)
+        except Unstable as err:
+            run = first["good"] = _recovered(err, first["good"], events, retries, partition,
+                                             done, every, sched)
+            every *= 2
     recs = engine.concatenated(parts, 1 if batched else 0)
     if not np.all(np.isfinite(recs.wall_force_mean)):
         raise SimulationError("the force on the walls became non-finite (unstable time step?)")
     return {"records": recs, "state": run.state, "run": run, "params": params,
-            "x": scene.position, "r": scene.radius, "dt": sched.dt, "replicas": replicas,
-            "steps": n_records * record_every, "record_every": record_every,
-            "steps_per_contact": scene.steps_per_contact,
+            "x": scene.position, "r": scene.radius, "dt": sched.dt / 2 ** len(events),
+            "replicas": replicas, "steps": steps, "record_every": every,
+            "steps_per_contact": scene.steps_per_contact * 2 ** len(events),
+            "dt_events": events,
             "tunnelled": [sorted(t) for t in tunnelled] if batched else sorted(tunnelled[0]),
             "wall_material": scene.wall_material, "list_enlargements": enlarged,
             "list_builds": int(np.max(run.nbrs.builds)), "max_overlap": worst,

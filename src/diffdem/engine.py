@@ -277,6 +277,22 @@ def broadcast(tree, size: int):
     return jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (size,) + jnp.shape(a)), tree)
 
 
+def with_dt(run: Run, dt: float) -> Run:
+    """``run`` continued at time step ``dt`` (s): its Spec's model at ``dt``, and the stored
+    (half-step) velocities and spins moved to what the new step needs: the velocity at the
+    positions' instant is v + a dt_old / 2 (the last step's accelerations), and the next
+    symplectic-Euler step of ``dt`` starts from that minus a dt / 2, so the restart is second
+    order as the scheme is. The springs and the lists are unchanged. A state without stored
+    accelerations keeps its velocities. Works on a vmapped batch alike."""
+    s = run.state
+    old = run.spec.model.dt
+    if s.acceleration is not None:
+        shift = 0.5 * (old - dt)
+        s = replace(s, velocity=s.velocity + shift * s.acceleration,
+                    spin=s.spin + shift * s.angular_acceleration)
+    return replace(run, state=s, spec=replace(run.spec, model=replace(run.spec.model, dt=dt)))
+
+
 def _map(fun, batched: bool):
     return jax.vmap(fun) if batched else fun
 

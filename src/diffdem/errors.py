@@ -21,6 +21,17 @@ class SimulationError(RuntimeError):
     """A simulation could not deliver a trustworthy result (e.g. a contact not resolved)."""
 
 
+class Unstable(SimulationError):
+    """A chunk of a run that the health checks refused: ``cause`` names the check
+    (``"non-finite"``, ``"overlap"``, ``"energy"``, ``"speed"``, ``"contact steps"``) and
+    ``cure_dt`` is a time step that resolves the run's contacts at its own speed scale (s), or
+    None where a smaller step is not the likely cure."""
+
+    def __init__(self, message: str, cause: str, cure_dt: float | None = None):
+        super().__init__(message)
+        self.cause, self.cure_dt = cause, cure_dt
+
+
 def plain(value) -> str:
     """``value`` as a message shows it: numbers as plain numbers (shortest round-trip form),
     arrays and sequences as ``[a, b, c]``, strings quoted, anything else by ``repr``.

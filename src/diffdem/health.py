@@ -23,14 +23,16 @@ A DEM integrator fails in a few known ways, and none of them may pass silently:
 
 :func:`health` measures a Run on the host (finite state, the largest overlap as a fraction
 of the smaller radius and where it is, the kinetic and the mechanical energy, the largest
-speed); :func:`check` raises a SimulationError (exit 3 from the command line) naming what
-failed, the time and the likely cause. Given the health of an earlier state (``reference``),
-it also refuses energy the run cannot have: with only static walls the mechanical energy
-(kinetic plus gravitational) cannot grow beyond the elastic energy a start state can hold
-(ENERGY_SLACK of it); with moving walls, no sphere may move faster than SPEED_FACTOR times the
-fastest of its start speed, the wall speed the caller states and the free fall across the
-packing. Mesh walls are not measured (their contacts live in the lists; the analytic walls and
-the sphere pairs are).
+speed); :func:`check` raises :class:`diffdem.errors.Unstable` (a SimulationError: exit 3
+from the command line) naming what failed, the time, the likely cause and, where a smaller
+time step is the cure, one that resolves the run's contacts (:func:`cure_dt`); the driver
+redoes such a chunk at a smaller step (:func:`diffdem.driver.run`). Given the health of an
+earlier state (``reference``), it also refuses energy the run cannot have: with only static
+walls the mechanical energy (kinetic plus gravitational) cannot grow beyond the elastic energy
+a start state can hold (ENERGY_SLACK of it); with moving walls, no sphere may move faster than
+SPEED_FACTOR times the fastest of its start speed, the wall speed the caller states and the
+free fall across the packing. Mesh walls are not measured (their contacts live in the lists;
+the analytic walls and the sphere pairs are).
 """
 
 from __future__ import annotations
@@ -41,7 +43,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from diffdem.errors import SimulationError
+from diffdem.errors import Unstable
 from diffdem.walls import Moving
 
 #: the default largest overlap accepted, as a fraction of the smaller radius: Hertz contacts of
@@ -159,50 +161,87 @@ def contact_steps(run, params, speed: float, wall_speed: float = 0.0) -> float:
     return shortest / float(run.spec.model.dt)
 
 
+#: steps per contact a suggested cure resolves (at the run's speed scale): where the input checks
+#: stop warning (``scales.check_time_step``)
+CURE_STEPS = 40
+
+
+def speed_scale(params, reference: Health | None, wall_speed: float = 0.0,
+                h: Health | None = None) -> float:
+    """The speed a run can make (m/s): the fastest of the reference state's spheres, the walls
+    and the free fall across the packing (without a reference: ``h``'s top speed, if finite)."""
+    g = float(np.linalg.norm(np.asarray(params.gravity, float)))
+    if reference is not None and reference.finite:
+        return max(reference.max_speed, wall_speed, np.sqrt(2 * g * reference.extent))
+    own = h.max_speed if h is not None and h.finite else 0.0
+    extent = h.extent if h is not None and h.finite else 0.0
+    return max(own, wall_speed, np.sqrt(2 * g * extent))
+
+
+def cure_dt(run, params, scale: float, wall_speed: float = 0.0) -> float | None:
+    """A time step that resolves the run's shortest contact at ``scale`` m/s with
+    :data:`CURE_STEPS` steps, and is at most half the run's (s); None when nothing moves."""
+    dt = float(run.spec.model.dt)
+    steps = contact_steps(run, params, scale, wall_speed)
+    if not np.isfinite(steps):
+        return None
+    return min(dt * steps / CURE_STEPS, dt / 2)
+
+
 def check(run, params, max_overlap: float = MAX_OVERLAP, reference: Health | None = None,
           wall_speed: float = 0.0, min_contact_steps: float = MIN_CONTACT_STEPS) -> Health:
-    """:func:`health`, raising SimulationError when the run cannot be trusted (``reference``:
-    the health of an earlier state of the same run; ``wall_speed``: the fastest wall surface,
-    m/s; ``min_contact_steps``: the fewest steps per contact accepted at the run's top speed,
-    :func:`contact_steps`)."""
+    """:func:`health`, raising :class:`diffdem.errors.Unstable` (a SimulationError) when the
+    run cannot be trusted (``reference``: the health of an earlier state of the same run;
+    ``wall_speed``: the fastest wall surface, m/s; ``min_contact_steps``: the fewest steps per
+    contact accepted at the run's top speed, :func:`contact_steps`). The error names the check
+    that failed (``cause``) and, where a smaller time step is the likely cure, a dt that
+    resolves the contacts at the run's speed scale (``cure_dt``, :func:`cure_dt`)."""
     h = health(run, params)
     dt = run.spec.model.dt
+    scale = speed_scale(params, reference, wall_speed, h)
+    cure = cure_dt(run, params, scale, wall_speed)
+    steps_at_scale = contact_steps(run, params, scale, wall_speed)
+    advice = ("" if cure is None else
+              f"; dt <= {cure:.3g} s resolves the contacts at this run's speeds (up to "
+              f"{scale:.3g} m/s) with {CURE_STEPS} steps")
     if not h.finite:
-        raise SimulationError(f"the state became non-finite by t = {h.time:.6g} s: the time "
-                              f"step dt = {dt:.4g} s is above the critical one (unstable); "
-                              "choose a smaller dt (a tenth of the contact time or less)")
+        raise Unstable(f"the state became non-finite by t = {h.time:.6g} s: the time "
+                       f"step dt = {dt:.4g} s is above the critical one (unstable){advice}",
+                       "non-finite", cure)
     if h.max_overlap > max_overlap:
-        raise SimulationError(f"an overlap of {100 * h.max_overlap:.3g} % of a radius "
-                              f"({h.where}) at t = {h.time:.6g} s exceeds "
-                              f"{100 * max_overlap:.3g} %: the contacts are too soft for "
-                              f"these speeds, or dt = {dt:.4g} s too long to resolve them "
-                              "(spheres may pass through walls or each other)")
+        resolved = steps_at_scale >= CURE_STEPS
+        raise Unstable(f"an overlap of {100 * h.max_overlap:.3g} % of a radius "
+                       f"({h.where}) at t = {h.time:.6g} s exceeds "
+                       f"{100 * max_overlap:.3g} %: "
+                       + ("the contacts are too soft for these speeds (dt = "
+                          f"{dt:.4g} s already resolves them with {steps_at_scale:.0f} steps): "
+                          "raise the stiffness" if resolved else
+                          f"dt = {dt:.4g} s is too long to resolve the contacts{advice}")
+                       + " (spheres may pass through walls or each other)",
+                       "overlap", None if resolved else cure)
     if reference is not None and reference.finite:
         blow_up = (f"dt = {dt:.4g} s is above the critical time step (a contact taken in a "
-                   "step or two throws the spheres off): choose a tenth of the contact time "
-                   "or less")
+                   f"step or two throws the spheres off){advice}")
         moving = any(isinstance(w, Moving) for w in params.walls)
         if not moving:
             allowed = reference.mechanical_energy + ENERGY_SLACK * max(
                 abs(reference.mechanical_energy), reference.kinetic_energy, 1e-300)
             if h.mechanical_energy > allowed:
-                raise SimulationError(f"the energy grew from {reference.mechanical_energy:.4g} J "
-                                      f"to {h.mechanical_energy:.4g} J by t = {h.time:.6g} s with "
-                                      f"no moving wall to supply it: {blow_up}")
-        g = float(np.linalg.norm(np.asarray(params.gravity, float)))
-        scale = max(reference.max_speed, wall_speed, np.sqrt(2 * g * reference.extent))
+                raise Unstable(f"the energy grew from {reference.mechanical_energy:.4g} J "
+                               f"to {h.mechanical_energy:.4g} J by t = {h.time:.6g} s with "
+                               f"no moving wall to supply it: {blow_up}", "energy", cure)
         if scale > 0 and h.max_speed > SPEED_FACTOR * scale:
-            raise SimulationError(f"a sphere moves at {h.max_speed:.4g} m/s at t = {h.time:.6g} s,"
-                                  f" more than {SPEED_FACTOR:g} x the run's speed scale "
-                                  f"({scale:.3g} m/s): {blow_up}")
+            raise Unstable(f"a sphere moves at {h.max_speed:.4g} m/s at t = {h.time:.6g} s, "
+                           f"more than {SPEED_FACTOR:g} x the run's speed scale "
+                           f"({scale:.3g} m/s): {blow_up}", "speed", cure)
     top = max(h.max_speed, reference.max_speed if reference is not None
               and reference.finite else 0.0)
     steps = contact_steps(run, params, top, wall_speed)
     if steps < min_contact_steps:
-        raise SimulationError(f"dt = {dt:.4g} s resolves the shortest contact (spheres at up "
-                              f"to {top:.3g} m/s, walls at {wall_speed:.3g} m/s) with "
-                              f"{steps:.3g} steps, fewer than {min_contact_steps:g}: the "
-                              "restitution and the peak forces are then off by per cents to "
-                              "tens of per cents; choose dt <= "
-                              f"{dt * steps / min_contact_steps:.3g} s")
+        fix = dt * steps / CURE_STEPS
+        raise Unstable(f"dt = {dt:.4g} s resolves the shortest contact (spheres at up "
+                       f"to {top:.3g} m/s, walls at {wall_speed:.3g} m/s) with "
+                       f"{steps:.3g} steps, fewer than {min_contact_steps:g}: the "
+                       "restitution and the peak forces are then off by per cents to "
+                       f"tens of per cents; choose dt <= {fix:.3g} s", "contact steps", fix)
     return h

@@ -132,6 +132,9 @@ class Scene:
     census_warnings: Callable | None = None
     reported: dict = field(default_factory=dict)  # entries every summary of the scene carries
     particle_material: np.ndarray | None = None  # (N,) material index (None: all 0)
+    #: a chunk the health checks refuse is redone from the last good state at half the step,
+    #: at most this many times (0: exit 3 at once; :func:`diffdem.driver.run`)
+    retries: int = 3
 
     @property
     def materials(self) -> np.ndarray:

@@ -13,6 +13,7 @@ from pathlib import Path
 
 from diffdem import driver, outputs
 from diffdem.health import MIN_OVERLAP_ULPS
+from diffdem.io.lock import holding
 from diffdem.observables import MAX_REPLICA_CORRELATION, summarise
 
 
@@ -74,10 +75,17 @@ def simulate(scene, *, out: Path | None = None, progress=None, vtk_dir: Path | N
     ``out`` (FILE.h5): resumable from FILE.h5.resume, and FILE.h5, FILE.png and
     FILE_network.png written at its end (``summary["outputs"]``). The resume file is kept
     when the run ends: the same scene asked to run longer continues from it where the scene
-    allows it."""
+    allows it. While it runs, a second process given the same ``out`` is refused
+    (:func:`diffdem.io.lock.holding`)."""
+    if out is None:
+        return _simulate(scene, None, progress, vtk_dir)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    with holding(out):  # one process writes an output and its resume file
+        return _simulate(scene, out, progress, vtk_dir)
+
+
+def _simulate(scene, out, progress, vtk_dir):
     resume = None if out is None else out.with_name(out.name + ".resume")
-    if out is not None:
-        out.parent.mkdir(parents=True, exist_ok=True)
     frame = None
     if vtk_dir is not None:
         def frame(index, run1):

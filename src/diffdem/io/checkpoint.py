@@ -11,6 +11,7 @@ from __future__ import annotations
 import pickle
 from pathlib import Path
 
+from diffdem.errors import InputError
 from diffdem.io._atomic import replacing
 
 
@@ -21,13 +22,17 @@ def save_checkpoint(path, payload: dict):
 
 
 def load_checkpoint(path) -> dict | None:
-    """The payload saved at ``path``, or None when there is none or it cannot be read back by
-    this version (a class it names has moved or gone, a truncated file)."""
+    """The payload saved at ``path``, or None when there is none. A file that cannot be read
+    back (truncated, corrupt, not a checkpoint, or naming a class this version does not
+    have) is an InputError naming it; the file is left as it is."""
     path = Path(path)
     if not path.is_file():
         return None
     try:
         with open(path, "rb") as fh:
             return pickle.load(fh)
-    except (pickle.UnpicklingError, EOFError, AttributeError, ImportError):
-        return None
+    except (pickle.UnpicklingError, EOFError, AttributeError, ImportError, ValueError,
+            TypeError, IndexError, KeyError, MemoryError, OverflowError) as err:
+        raise InputError(f"{path}: the resume file cannot be read ({type(err).__name__}: "
+                         f"{err}; truncated or corrupt?); it is left in place: remove it to "
+                         "start the run afresh, or give the run another output") from None

@@ -462,8 +462,10 @@ CHUNK_SECONDS = 0.005
 STIR_SECONDS = 2 * CHUNK_SECONDS
 #: config keys a resume file need not match: the run's length and the averaging window do not
 #: change the trajectory up to where the shorter run ends, so a finished run's resume file is
-#: continued by the same scene asked for more revolutions
-EXTENDABLE = (("run", "revolutions"), ("run", "window_start"), ("run", "window_end"))
+#: continued by the same scene asked for more revolutions; the retries of a refused chunk
+#: steer only a run that has not yet been refused, and its resume file keeps what happened
+EXTENDABLE = (("run", "revolutions"), ("run", "window_start"), ("run", "window_end"),
+              ("run", "unstable_retries"))
 
 
 def fingerprint(cfg: BowlConfig, x, r, walls) -> str:
@@ -584,7 +586,8 @@ def scene(cfg: BowlConfig):
         outline=_outline(cfg, R, rim, omega), census_warnings=census_warnings,
         reported={"walls": cfg["walls"]["model"],
                   "stiffness_scale": cfg["run"]["stiffness_scale"],
-                  "rod_speed_m_s": cfg["rod"]["speed"]})
+                  "rod_speed_m_s": cfg["rod"]["speed"]},
+        retries=cfg["run"]["unstable_retries"])
 
 
 def census_warnings(summary: dict) -> list[str]:

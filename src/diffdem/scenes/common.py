@@ -35,6 +35,12 @@ def time_step_keys() -> dict:
         "dt_fraction": Key(NUMBER, 0.25, "–", "the default time step as a fraction of "
                            "r_min √(ρ/(s E)) (Yade's PWaveTimeStep)", lo=0.0, hi=1.0,
                            open=(True, False)),
+        "unstable_retries": Key(INTEGER, 3, "–", "a chunk the health checks refuse (a state "
+                                "gone non-finite, energy or speed the run cannot make, deep "
+                                "overlaps, too few steps per contact) is redone from the last "
+                                "good state at half the time step, and the run goes on at "
+                                "that step, at most this many times; every such event is "
+                                "reported; 0: exit 3 at once", lo=0),
     }
 
 

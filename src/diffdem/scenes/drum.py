@@ -106,7 +106,8 @@ CHUNK_SECONDS = 0.05
 #: keys a resume file need not match: the run's length and its window do not change the
 #: trajectory up to where the shorter run ends, so a finished run is continued by the same
 #: drum asked for more revolutions
-EXTENDABLE = (("run", "revolutions"), ("run", "window_start"), ("run", "window_end"))
+EXTENDABLE = (("run", "revolutions"), ("run", "window_start"), ("run", "window_end"),
+              ("run", "unstable_retries"))
 
 
 @dataclass(frozen=True)
@@ -390,7 +391,8 @@ def scene(cfg: DrumConfig):
                (1, 2, "from the side")),
         outline=outline, census_warnings=warn,
         reported={"walls": cfg["walls"]["model"], "stiffness_scale": s,
-                  "froude": d["froude"], "omega_rad_s": w, "fill": d["fill"]})
+                  "froude": d["froude"], "omega_rad_s": w, "fill": d["fill"]},
+        retries=cfg["run"]["unstable_retries"])
 
 
 def _segment_angle(fill: float) -> float:
