@@ -102,6 +102,30 @@ def test_drift_and_hum_at_250_khz_are_removed():
     assert bm["hum_amplitudes_N"][0] == pytest.approx(0.1, rel=0.1)
 
 
+def test_a_refused_fit_holds_no_confident_number():
+    """A record whose e depends on the impact speed, refused by the constant-e fit: every
+    derived value of its report is null or has a 2-sigma interval that holds the truth (each
+    impact's own e, its approach speed, the last iterate against the impacts' range); the
+    fitted nuisances carry no error bar of the refused model."""
+    syn = SyntheticDrop(restitution=0.6, restitution_slope=0.2)
+    r, truth = _fit(syn, 15)
+    assert not r["converged"] and r["e_n"] is None and r["e_n_std"] is None
+    e_true = np.asarray(truth["restitution_material"], float)
+    for imp, e in zip(r["impacts"], e_true, strict=False):
+        assert abs(imp["restitution"] - e) <= 2 * imp["restitution_std"], (imp, e)
+        assert "refused" in imp
+    v_true = np.asarray(truth["v_in"], float)
+    for imp, v in zip(r["impacts"], v_true, strict=False):
+        assert abs(imp["v_in_m_s"] - v) <= 2 * imp["v_in_std_m_s"], (imp, v)
+    k = len(r["impacts"])
+    lo, hi = e_true[:k].min(), e_true[:k].max()
+    e, s = r["e_n_last_iterate"], r["e_n_last_iterate_std"]
+    assert e - 2 * s <= lo and hi <= e + 2 * s  # covers every impact's e, not just one
+    for name, entry in r["nuisance"].items():
+        if entry["fitted"]:
+            assert entry["std"] is None and "refused" in entry, name
+
+
 @pytest.mark.slow  # two fits, two compilations (~90 s)
 def test_speed_dependent_e_is_refused_by_one_e_n_and_fitted_by_the_linear_law():
     syn = SyntheticDrop(restitution=0.6, restitution_slope=0.2)

@@ -294,13 +294,16 @@ def calibrate(spec: dict, progress: bool = True) -> dict:
         report["bowl"]["predicted_F_n_N"] = pred
         report["bowl"]["predicted_F_n_std_N"] = pred_std
     ok = {k: not reasons[k] for k in physical}
+    if resp is not None and not ok[resp.parameter]:  # no prediction from a refused value
+        report["bowl"].update(predicted_F_n_N=None, predicted_F_n_std_N=None)
     report.update({
         "converged": all(ok.values()),
         "reasons": list(dict.fromkeys(w for k in physical for w in reasons[k])),
         "parameters": {k: {"value": r.values[k] if ok[k] else None,
                            "std": r.std[k] if ok[k] else None, "last_iterate": r.values[k],
                            "reasons": reasons[k]} for k in physical},
-        "nuisances": {k: {"value": r.values[k], "std": r.std[k]}
+        # a refused fit's nuisances are the last iterate's, with no error bar of its own
+        "nuisances": {k: {"value": r.values[k], "std": r.std[k] if all(ok.values()) else None}
                       for k in r.names if k not in physical},
         "chi2": r.chi2, "dof": r.dof, "chi2_red": r.chi2_red})
     return report

@@ -53,7 +53,7 @@ def _print(rep: dict) -> None:
             print(f"  {k} = {p['value']:.6g} +/- {p['std']:.2g} (1 sigma)")
         else:
             print(f"  {k}: no value (last iterate {p['last_iterate']:.6g}, not a result)")
-    if b and "predicted_F_n_N" in b:
+    if b and b.get("predicted_F_n_N") is not None:
         print(f"  bowl F_n at the fit: {b['predicted_F_n_N']:.3f} +/- "
               f"{b['predicted_F_n_std_N']:.3f} N (on the line)")
     print(f"  chi^2 {rep['chi2']:.3g} for {rep['dof']:g} degrees of freedom")

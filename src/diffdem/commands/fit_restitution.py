@@ -38,6 +38,13 @@ def add_arguments(p):
                         "vmapped batch and report the batch speed-up")
 
 
+def _pm(entry: dict, scale: float = 1.0) -> str:
+    """'+/- std' of a fitted value, or what a refused fit says instead."""
+    if entry["std"] is None:
+        return "(last iterate of a refused fit, no error)"
+    return f"+/- {entry['std'] * scale:.2g}"
+
+
 def _print_report(r: dict) -> None:
     print(f"fit-restitution: {r['data']} (config {r['config']})")
     print(f"  variant: {r['tension_variant']}")
@@ -48,7 +55,8 @@ def _print_report(r: dict) -> None:
         print(f"  e_n = {r['e_n']:.6f} +/- {r['e_n_std']:.2g} (1 sigma; noise "
               f"{r['e_n_std_statistical']:.2g}, numerical {r['e_n_std_numerical']:.2g})")
     else:
-        print(f"  e_n: not converged (last iterate {r['e_n_last_iterate']:.6f}, not a result)")
+        print(f"  e_n: not converged (last iterate {r['e_n_last_iterate']:.6f} +/- "
+              f"{r['e_n_last_iterate_std']:.2g}, covering the impacts' spread; not a result)")
     n = r["nuisance"]
     print(f"  release height {n['drop_height']['value'] * 1e3:.4f} mm "
           f"(config {n['drop_height']['config'] * 1e3:g} +/- "
@@ -64,9 +72,9 @@ def _print_report(r: dict) -> None:
     print(f"  sensor: {sensor['model']} ({sensor['why']})")
     if sensor["model"] == "mass-spring":
         m, k, z = (sensor[n] for n in ("plate_mass", "sensor_stiffness", "sensor_damping_ratio"))
-        print(f"    plate mass {m['value'] * 1e3:.4g} +/- {m['std'] * 1e3:.2g} g, stiffness "
-              f"{k['value']:.4g} +/- {k['std']:.2g} N/m, damping ratio {z['value']:.4g} +/- "
-              f"{z['std']:.2g}: resonance {sensor['resonance_Hz'] / 1e3:.4g} kHz")
+        print(f"    plate mass {m['value'] * 1e3:.4g} {_pm(m, 1e3)} g, stiffness "
+              f"{k['value']:.4g} {_pm(k)} N/m, damping ratio {z['value']:.4g} {_pm(z)}: "
+              f"resonance {sensor['resonance_Hz'] / 1e3:.4g} kHz")
     bm = r["baseline_model"]
     if bm and bm["removed"]:
         hum = (f", hum {bm['hum_frequency_Hz']:.4g} Hz "

@@ -317,6 +317,31 @@ def per_impact_restitution(p: Plan, out: FitOutput, sd: dict) -> list[dict]:
     return rows
 
 
+def refused_errors(rows: list[dict], law_e: np.ndarray, e_std: float
+                   ) -> tuple[list[dict], float]:
+    """The per-impact rows of a refused fit, with errors that cover what its model cannot
+    resolve, and that spread: the range of the impacts' own restitutions (from flight times)
+    and the fitted law's values at them. A refused constant e_n makes every value that
+    leans on the fit (the first impact's approach speed comes from the fitted release height,
+    each value carries the fitted model's plate ratio) wrong by up to about that much; each
+    restitution's error is at least the spread, and the first approach speed's at least its
+    relative share."""
+    own = [r["restitution"] for r in rows if r["source"] == "flight times"]
+    values = np.concatenate([np.asarray(own, float), np.asarray(law_e, float)])
+    spread = float(np.ptp(values)) if values.size else 0.0
+    spread = max(spread, e_std)
+    e_mid = float(np.mean(values)) if values.size else 1.0
+    out = []
+    for k, r in enumerate(rows):
+        r = dict(r, restitution_std=max(r["restitution_std"], spread),
+                 refused="from a fit the record refuses: its error covers the spread of the "
+                         "impacts' own values")
+        if k == 0:
+            r["v_in_std_m_s"] = max(r["v_in_std_m_s"], r["v_in_m_s"] * spread / max(e_mid, 1e-9))
+        out.append(r)
+    return out, spread
+
+
 def _inconsistent_impacts(rows: list[dict], law_e: np.ndarray) -> list[str]:
     """Impacts whose own restitution is further than PER_IMPACT_SIGMAS from the fitted law."""
     bad = []
@@ -366,6 +391,11 @@ def summary(p: Plan, out: FitOutput) -> dict:
                 "\"ideal\" cannot describe; use \"auto\" or \"mass-spring\"" if ring_ignored
                 else "ringing"): ring_ignored and sd["chi2_red"] > 2.0})
     converged = not why
+    refused_spread = None
+    if not converged:  # the fitted model does not describe the record: nothing it derives is
+        # known better than the record's own impacts disagree with each other and with it
+        per_impact, refused_spread = refused_errors(per_impact, np.asarray(
+            out.sim_material_restitution, float), float(sd["total"][0]))
     free = np.asarray(out.free) > 0
     sim_samples = np.asarray(out.sim_samples)
     impacts = []
@@ -392,6 +422,9 @@ def summary(p: Plan, out: FitOutput) -> dict:
     for i, name in enumerate(keys[1:], 1):
         nuisance[name] = {"value": float(theta[i]), "std": float(sd["total"][i]),
                           "fitted": bool(free[i])}
+        if not converged and free[i]:  # fitted under a model the record refuses
+            nuisance[name].update(std=None, refused="fitted under a model the record refuses: "
+                                  "its value is the last iterate's, not a measurement")
     nuisance["drop_height"]["tolerance"] = p.height_tolerance
     nuisance["drop_height"]["config"] = p.config.params.drop_height
     nuisance["first_impact_time"]["value"] += prep.t_ref
@@ -441,6 +474,9 @@ def summary(p: Plan, out: FitOutput) -> dict:
         "e_n_std_statistical": float(sd["stat"][0]),
         "e_n_std_numerical": float(sd["numerical"][0]),
         "e_n_last_iterate": e,
+        # a refused fit's last iterate, with an error that covers the impacts' disagreement
+        "e_n_last_iterate_std": (float(sd["total"][0]) if converged
+                                 else math.hypot(float(sd["total"][0]), refused_spread)),
         "converged": converged,
         "iterations": _iterations(np.asarray(out.losses), p.opts),
         "iteration_budget": p.opts.iterations,
