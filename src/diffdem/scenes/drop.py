@@ -23,6 +23,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from diffdem.contact import hertz_stiffness, normal_force
 from diffdem.errors import InputError, SimulationError, plain
@@ -85,7 +86,37 @@ class DropParams:
                     closed=(True, False))
         check_range(self.restitution_slope, "contact.restitution_slope", -float("inf"),
                     float("inf"), closed=False)
+        self._check_scales()
         return self
+
+    def _check_scales(self):
+        """Each value in range, the first impact they make must still be a number that
+        arithmetic on it cannot overflow: a radius or a height with its unit wrong by
+        powers of ten makes the mass, the speed or the Hertz peak absurd."""
+        import math
+
+        from diffdem.scales import hertz_impact
+
+        with np.errstate(all="ignore"):
+            try:
+                m = float(sphere_mass(self.radius, self.density))
+                v = math.sqrt(2.0 * self.gravity * self.drop_height)
+                e_eq = float(effective_modulus(self.youngs_modulus, self.poisson_ratio,
+                                               self.plate_youngs_modulus,
+                                               self.plate_poisson_ratio))
+                kn = float(hertz_stiffness(e_eq, self.radius))
+                hit = hertz_impact(m, kn, v)
+                scales = (m, v, float(hit.force_max), float(hit.duration))
+            except (OverflowError, ZeroDivisionError, ValueError):
+                scales = (math.nan,)
+        if not all(math.isfinite(x) and 1e-100 < x < 1e100 for x in scales):
+            given = ", ".join(f"{k} = {plain(getattr(self, f))}" for k, f in (
+                ("ball.radius", "radius"), ("ball.density", "density"),
+                ("ball.youngs_modulus", "youngs_modulus"), ("test.drop_height", "drop_height"),
+                ("test.gravity", "gravity")))
+            raise InputError(f"{given} give a first impact whose mass, speed, peak force or "
+                             "contact time is beyond 1e100 (or below 1e-100) in SI units: check "
+                             "their units (m, kg/m³, Pa, m, m/s²)")
 
     def replace(self, **kw) -> DropParams:
         return DropParams(**{**self.__dict__, **kw})
