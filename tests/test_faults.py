@@ -162,15 +162,28 @@ def test_a_full_disk_is_a_clear_error_and_keeps_the_last_good_file(started, tmp_
     resume = tmp_path / "run.h5.resume"
     resume.write_bytes((folder / "run.h5.resume").read_bytes())
     before = resume.read_bytes()
+    import builtins
+
     import diffdem.io.checkpoint as ck
 
-    def full(payload, fh):  # half a file, then the disk is full
-        fh.write(b"\x80\x05 half a pickle")
-        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(fh.name))
+    class Full:  # the file a full disk gives: half of what is written, then ENOSPC
+        def __init__(self, path, mode):
+            self.fh = builtins.open(path, mode)
 
-    monkeypatch.setattr(ck.pickle, "dump", full)
+        def write(self, data):
+            self.fh.write(data[: len(data) // 2])
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *exc):
+            self.fh.close()
+
+    monkeypatch.setattr(ck, "open", Full, raising=False)
     code, err = _command(tmp_path, tmp_path / "run.h5", capsys)
     assert code == 2 and "No space left on device" in err and "Traceback" not in err
+    assert str(resume) in err and len(err.strip().splitlines()) == 1
     assert resume.read_bytes() == before  # the last good resume file, whole
     assert not list(tmp_path.glob(".*.partial"))
     monkeypatch.undo()
@@ -207,3 +220,31 @@ def test_a_run_killed_with_sigkill_resumes_to_the_uninterrupted_series(tmp_path)
     with h5py.File(straight) as a, h5py.File(out) as b:
         for name in ("time_s", "F_n_N", "F_t_N", "F_z_N"):
             np.testing.assert_array_equal(b[f"force/{name}"][()], a[f"force/{name}"][()])
+
+
+# --- spheres that leave the scene ----------------------------------------------------------
+
+
+def test_a_sphere_out_of_the_bowl_is_taken_out_of_the_run_where_it_is(scene):
+    """A sphere outside the bowl's wall (as one thrown over the rim lands) is counted, held
+    where the chunk left it and taken out of every list; the checks no longer measure it."""
+    R = 0.05
+    x = np.array(scene.position)
+    k = int(np.argmax(x[:, 2]))
+    x[k] = (R + 3 * scene.radius[k], 0.0, 0.03)  # outside the wall, in the air
+    out = replace(scene, position=x)
+    res = driver.run(out, until=UNTIL)
+    assert res["taken_out"] == 1
+    run = res["run"]
+    live = np.asarray(run.layout.live)
+    assert not live[k] and live.sum() == len(x) - 1
+    end = np.asarray(run.state.position)[k]
+    assert np.all(np.asarray(run.state.velocity)[k] == 0)
+    assert 0.0 < x[k, 2] - end[2] < 0.5 * 9.81 * 0.0051**2 + 1e-12  # it fell for one chunk only
+    i, j = np.asarray(run.nbrs.pair_i), np.asarray(run.nbrs.pair_j)
+    assert k not in set(i[i != j]) | set(j[i != j])
+    for wp in run.nbrs.wall_pairs:
+        if wp is not None:
+            particle, triangle = (np.asarray(a) for a in wp)
+            assert k not in set(particle[triangle >= 0])
+    assert out.census(np.asarray(run.state.position), out.radius)["out_of_bowl"] == 1

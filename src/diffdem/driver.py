@@ -239,7 +239,9 @@ def run(scene: Scene, *, progress=None, resume_file: Path | None = None, stop_af
     first = {"done": done, "position": [np.asarray(m.state.position) for m in members],
              "health": [health.health(m, params) for m in members],
              "caps": _capacities(run.spec.lists), "chunks": 0, "ulps": math.inf,
-             "good": run}  # the last state the checks passed: where a refused chunk restarts
+             "good": run,  # the last state the checks passed: where a refused chunk restarts
+             "taken_out": [0 if m.layout.live is None else int((~np.asarray(m.layout.live)).sum())
+                           for m in members]}  # spheres that left the scene, per replica
 
     if on_frame is not None and done == 0:
         on_frame(0, members[0])
@@ -262,6 +264,16 @@ def run(scene: Scene, *, progress=None, resume_file: Path | None = None, stop_af
             after = np.asarray(m.state.position)
             tunnelled[k].update(scene.escaped(first["position"][k], after).tolist())
             first["position"][k] = after
+        changed = None
+        if scene.lost is not None and kept is None:  # spheres that left: out of the run
+            gone = [np.asarray(scene.lost(np.asarray(m.state.position), scene.radius), bool)
+                    & (np.ones(len(scene.radius), bool) if m.layout.live is None
+                       else np.asarray(m.layout.live, bool)) for m in now_members]
+            if any(g.any() for g in gone):
+                now = changed = engine.parked(now, run_params,
+                                              np.stack(gone) if batched else gone[0], batched)
+                first["taken_out"] = [a + int(g.sum()) for a, g in
+                                      zip(first["taken_out"], gone, strict=True)]
         first["good"] = now
         parts.append(rec)
         done += rec.time.shape[-1]
@@ -279,12 +291,14 @@ def run(scene: Scene, *, progress=None, resume_file: Path | None = None, stop_af
                                                   if kept is None else kept),
                                           "done": done, "parts": parts, "steps": steps,
                                           "dt_events": events,
+            "taken_out": first["taken_out"] if batched else first["taken_out"][0],
                                           "tunnelled": [sorted(t) for t in tunnelled],
                                           "enlarged": enlarged, "max_overlap": worst,
                                           "wall_s": elapsed(), "compile_s": compiled(),
                                           "invocations": clock["invocations"]})
         if stop_after is not None and first["chunks"] >= stop_after and done < n_records:
             raise KeyboardInterrupt
+        return changed
 
     def report(p):  # the whole run's steps, not only those since a resume or a redo
         progress(p._replace(steps_done=first["steps0"] + p.steps_done,
@@ -327,6 +341,7 @@ def run(scene: Scene, *, progress=None, resume_file: Path | None = None, stop_af
             "replicas": replicas, "steps": steps, "record_every": every,
             "steps_per_contact": scene.steps_per_contact * 2 ** len(events),
             "dt_events": events,
+            "taken_out": first["taken_out"] if batched else first["taken_out"][0],
             "tunnelled": [sorted(t) for t in tunnelled] if batched else sorted(tunnelled[0]),
             "wall_material": scene.wall_material, "list_enlargements": enlarged,
             "list_builds": int(np.max(run.nbrs.builds)), "max_overlap": worst,

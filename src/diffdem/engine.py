@@ -293,6 +293,25 @@ def with_dt(run: Run, dt: float) -> Run:
     return replace(run, state=s, spec=replace(run.spec, model=replace(run.spec.model, dt=dt)))
 
 
+def parked(run: Run, params: Params, gone, batched: bool = False) -> Run:
+    """``run`` with the spheres ``gone`` ((N,) bool, (B, N) for a batch) taken out of it
+    where they are: out of every list (the layout's ``live``, and the lists rebuilt at once),
+    at rest and no longer moved (:func:`diffdem.integrate.step` holds rows that are not live).
+    What the driver does with spheres a scene says have left it (thrown out of the bowl)."""
+    gone = jnp.asarray(gone, bool)
+    live = ~gone if run.layout.live is None else run.layout.live & ~gone
+    s = run.state
+    still = live[..., None]
+    s = replace(s, velocity=jnp.where(still, s.velocity, 0.0),
+                spin=jnp.where(still, s.spin, 0.0),
+                acceleration=(None if s.acceleration is None
+                              else jnp.where(still, s.acceleration, 0.0)),
+                angular_acceleration=(None if s.angular_acceleration is None
+                                      else jnp.where(still, s.angular_acceleration, 0.0)))
+    run = replace(run, state=s, layout=replace(run.layout, live=live))
+    return _rebuilt(run, params, run.spec.lists, batched)
+
+
 def _map(fun, batched: bool):
     return jax.vmap(fun) if batched else fun
 
@@ -311,12 +330,14 @@ def _resized(run: Run, seen: nb.Neighbors, lists: nb.NeighborSpec, batched: bool
     return Run(state, nbrs, run.layout, replace(run.spec, lists=lists))
 
 
-def _rebuild_states(state, nbrs, params, lists: nb.NeighborSpec, batched: bool):
-    def one(state, nbrs, p):
-        nbrs, state = nb.rebuild_into(lists, nbrs, state, p)
+def _rebuild_states(state, nbrs, params, live, lists: nb.NeighborSpec, batched: bool):
+    def one(state, nbrs, p, ok):
+        nbrs, state = nb.rebuild_into(lists, nbrs, state, p, ok)
         return state, nbrs
 
-    return _map(one, batched)(state, nbrs, params)
+    if live is None:
+        return _map(lambda s, n, p: one(s, n, p, None), batched)(state, nbrs, params)
+    return _map(one, batched)(state, nbrs, params, live)
 
 
 #: one compiled program (op by op, carrying the springs over took a bowl 25 s)
@@ -325,7 +346,8 @@ _rebuild_jit = compilation.jit(_rebuild_states, static_argnames=("lists", "batch
 
 def _rebuilt(run: Run, params: Params, lists: nb.NeighborSpec, batched: bool) -> Run:
     """Fresh lists sized ``lists`` at ``run``'s positions, springs carried over."""
-    state, nbrs = _rebuild_jit(run.state, run.nbrs, params, lists=lists, batched=batched)
+    state, nbrs = _rebuild_jit(run.state, run.nbrs, params, run.layout.live, lists=lists,
+                               batched=batched)
     return Run(state, nbrs, run.layout, replace(run.spec, lists=lists))
 
 
@@ -600,7 +622,8 @@ def chunked(carry, n_records: int, record_every: int, chunk_records: int, chunk,
     batch; :func:`diffdem.domains.simulate` over slabs): ``chunk(carry, done, m) -> (carry,
     records, redos, (simulated time, list builds))`` runs the ``m`` records after the
     ``done`` before; after each, ``progress(Progress)`` and ``on_chunk(carry, records)``
-    (NumPy records). Returns the carry at the end and every record, joined along ``axis``."""
+    (NumPy records), which may return the carry to go on from (None: unchanged). Returns the
+    carry at the end and every record, joined along ``axis``."""
     out, done, t0, redone, k = [], 0, _time.perf_counter(), 0, 0
     while done < n_records:
         m = min(chunk_records, n_records - done)
@@ -613,6 +636,7 @@ def chunked(carry, n_records: int, record_every: int, chunk_records: int, chunk,
         if progress is not None:
             progress(Progress(k, done * record_every, n_records * record_every, sim_time,
                               _time.perf_counter() - t0, redone, builds))
-        if on_chunk is not None:
-            on_chunk(carry, rec)
+        if on_chunk is not None:  # it may hand back the carry changed (spheres taken out)
+            changed = on_chunk(carry, rec)
+            carry = carry if changed is None else changed
     return carry, concatenated(out, axis)

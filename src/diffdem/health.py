@@ -88,10 +88,12 @@ def _wall_overlaps(walls, position, radius, t):
 
 
 def health(run, params) -> Health:
-    """Measure a Run (host side)."""
+    """Measure a Run (host side): the spheres still in it (rows the layout's ``live`` takes
+    out, spheres that left the scene and are held where they went, are not measured)."""
     s = run.state
     x, v = np.asarray(s.position), np.asarray(s.velocity)
     r = np.asarray(params.radius, float) * np.ones(len(x))
+    live = None if run.layout.live is None else np.asarray(run.layout.live, bool)
     finite = bool(np.all(np.isfinite(x)) and np.all(np.isfinite(v))
                   and np.all(np.isfinite(np.asarray(s.spin))))
     worst, where = 0.0, "none"
@@ -114,6 +116,8 @@ def health(run, params) -> Health:
             if delta is None:
                 continue
             delta = np.asarray(delta)
+            if live is not None:
+                delta = np.where(live, delta, -np.inf)
             resolved.append(delta[delta > 0] / ulp[delta > 0])
             frac = delta / r
             k = int(np.argmax(frac))
@@ -124,6 +128,8 @@ def health(run, params) -> Health:
         return Health(float(np.asarray(s.time)), False, worst, where, nan, nan, nan, nan)
     mass = np.asarray(params.density)[np.asarray(run.layout.particle_material)] * (
         4.0 / 3.0 * np.pi * r**3)
+    if live is not None:  # what is left of the scene
+        mass, x, v, r = mass[live], x[live], v[live], r[live]
     ke = float(0.5 * np.sum(mass * np.sum(v**2, axis=1)))
     pe = float(-np.sum(mass * (x @ np.asarray(params.gravity, float))))
     speed = float(np.max(np.linalg.norm(v, axis=1))) if len(v) else 0.0

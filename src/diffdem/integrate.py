@@ -110,8 +110,9 @@ class Layout:
     #: static: the pair law's geometry and result computed by compilation.computed_apart (see
     #: diffdem.forces.pair_forces; the engine turns it off in a vmapped batch)
     fusion_barriers: bool = field(default=True, metadata=dict(static=True))
-    #: (N,) bool or None: the rows the pair lists may hold (None: all); a domain's padding
-    #: rows are False (diffdem.domains)
+    #: (N,) bool or None: the rows the lists may hold and the step moves (None: all); a
+    #: domain's padding rows are False (diffdem.domains), as are spheres that left a scene
+    #: (diffdem.engine.parked)
     live: jnp.ndarray | None = None
     #: (N,) or None: each row's share in the walls' force and torque (None: 1); a domain's
     #: halo and padding rows are 0, as their owners count them (diffdem.domains)
@@ -343,6 +344,9 @@ def step(state: State, params: Params, layout: Layout, model: Model) -> tuple[St
     dt = model.dt
     acc = f.force / mass[:, None] + params.gravity
     ang = f.torque / inertia[:, None]
+    if layout.live is not None:  # rows taken out of the run (padding, spheres that left it)
+        acc = jnp.where(layout.live[:, None], acc, 0.0)
+        ang = jnp.where(layout.live[:, None], ang, 0.0)
     v = state.velocity + acc * dt
     w = state.spin + ang * dt
     new = State(state.time + dt, state.position + v * dt, v, w, f.pair_spring, f.wall_spring,

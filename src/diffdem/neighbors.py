@@ -151,7 +151,8 @@ def _flat_cell(grid: Grid, ijk):
     return ijk[..., 0] + nx * (ijk[..., 1] + ny * ijk[..., 2])
 
 
-def _build_facets(mesh_grid: MeshGrid, capacity: int, skin: float, wall, x, radius, t):
+def _build_facets(mesh_grid: MeshGrid, capacity: int, skin: float, wall, x, radius, t,
+                  live=None):
     mesh = wall.mesh
     xb = wall.to_body(x, t)
     cid = _flat_cell(mesh_grid.grid, _cell_ijk(mesh_grid.grid, xb))
@@ -161,7 +162,10 @@ def _build_facets(mesh_grid: MeshGrid, capacity: int, skin: float, wall, x, radi
     n = x.shape[0]
     xr = jnp.repeat(xb, kt, axis=0)
     dist = mesh.distance_listed(xr, cand.reshape(-1)).reshape(n, kt)
-    ok = ((cand >= 0) & (dist < (radius + skin)[:, None])).reshape(-1)
+    ok = (cand >= 0) & (dist < (radius + skin)[:, None])
+    if live is not None:
+        ok = ok & live[:, None]
+    ok = ok.reshape(-1)
     count = jnp.sum(ok, dtype=jnp.int32)
     flat = jnp.flatnonzero(ok, size=capacity, fill_value=-1)
     valid = flat >= 0
@@ -171,10 +175,12 @@ def _build_facets(mesh_grid: MeshGrid, capacity: int, skin: float, wall, x, radi
     return (particle, triangle), xb, count, count > capacity
 
 
-def _build_wall_list(capacity: int, skin: float, wall, x, radius, t):
+def _build_wall_list(capacity: int, skin: float, wall, x, radius, t, live=None):
     """The spheres within ``skin`` of an analytic wall (lab frame), and for a moving wall the
     body-frame positions that tell when the list is stale."""
     ok = wall.contact(x, radius, t).delta > -skin
+    if live is not None:
+        ok = ok & live
     count = jnp.sum(ok, dtype=jnp.int32)
     flat = jnp.flatnonzero(ok, size=capacity, fill_value=-1)
     valid = flat >= 0
@@ -186,7 +192,7 @@ def _build_wall_list(capacity: int, skin: float, wall, x, radius, t):
 
 def build(spec: NeighborSpec, position, radius, walls=(), t=0.0, live=None) -> Neighbors:
     """Fresh lists at ``position`` (jittable; ``spec`` static). ``live`` ((N,) bool or None):
-    the rows the pair list may hold (the others are in no cell and no pair)."""
+    the rows the lists may hold (the others are in no cell, no pair and no wall's list)."""
     x = jax.lax.stop_gradient(position)
     radius = jax.lax.stop_gradient(radius)
     pair_i, pair_j, occ, n_pairs, overflow = _build_pairs(spec, x, radius, live)
@@ -201,10 +207,10 @@ def build(spec: NeighborSpec, position, radius, walls=(), t=0.0, live=None) -> N
             continue
         if mg is None:
             wp, xb, cnt, ovf = _build_wall_list(cap, spec.skin, wall, x, radius,
-                                                jax.lax.stop_gradient(t))
+                                                jax.lax.stop_gradient(t), live)
         else:
             wp, xb, cnt, ovf = _build_facets(mg, cap, spec.skin, wall, x, radius,
-                                             jax.lax.stop_gradient(t))
+                                             jax.lax.stop_gradient(t), live)
         wall_pairs.append(wp)
         ref_body.append(xb)
         max_f.append(cnt)
@@ -662,7 +668,10 @@ def _count_near(wall, points, radius, half_width, t):
     """How many ``points`` lie within ``half_width`` of the surface where a sphere of
     ``radius`` centred there would just touch ``wall``."""
     delta = wall.contact(points, jnp.full(points.shape[0], radius), t).delta
-    return jnp.count_nonzero(jnp.abs(delta) <= half_width)
+    near = jnp.abs(delta) <= half_width
+    if hasattr(wall, "sphere_side"):  # a shell touched from both sides: the spheres' side
+        near = near & wall.sphere_side(points)
+    return jnp.count_nonzero(near)
 
 
 # one program per wall type and box (op by op, the rod's contact took 2.4 s to dispatch)
@@ -871,11 +880,12 @@ def cut(spec: NeighborSpec, nbrs: Neighbors, state):
     return _fit_lists(spec, nbrs, state, take)
 
 
-def rebuild_into(spec: NeighborSpec, nbrs: Neighbors, state, params):
+def rebuild_into(spec: NeighborSpec, nbrs: Neighbors, state, params, live=None):
     """Fresh lists with ``spec``'s capacities at the state's positions, springs carried over
-    (for a start list that itself overflowed, so that re-padding it would not be enough).
-    Jittable (``spec`` static); jit it, as diffdem.engine does: op by op it is slow."""
-    new = build(spec, state.position, params.radius, tuple(params.walls), state.time)
+    (for a start list that itself overflowed, so that re-padding it would not be enough;
+    ``live``: see :func:`build`). Jittable (``spec`` static); jit it, as diffdem.engine does:
+    op by op it is slow."""
+    new = build(spec, state.position, params.radius, tuple(params.walls), state.time, live)
     ps, ms = _remap_state(nbrs, new, state.pair_spring, state.listed_spring)
     new = replace(new, builds=nbrs.builds + 1)
     return new, replace(state, pair_spring=ps, listed_spring=ms)

@@ -110,6 +110,10 @@ class Scene:
     census: Callable = _no_census
     #: host: (positions before, after a chunk) -> indices of spheres that left through a wall
     escaped: Callable = _none_escaped
+    #: host: (positions, radii) -> (N,) bool, the spheres that have left the scene for good
+    #: (thrown out of a bowl): the driver takes them out of the run where they are (None:
+    #: none can leave)
+    lost: Callable | None = None
     #: host: time -> {name: (T, 3, 3) triangles} of the walls, for pictures and VTK
     surfaces: Callable | None = None
     moving_surfaces: tuple = ()  # names in ``surfaces`` written at every VTK frame

@@ -28,15 +28,28 @@ def facts(scene, res) -> dict:
             "max_overlap_fraction": res["max_overlap"],
             "overlap_float_steps": (res["overlap_ulps"] if math.isfinite(res["overlap_ulps"])
                                     else None),
-            "particle_steps_per_s": outputs.speed(res)}
+            "particle_steps_per_s": outputs.speed(res),
+            # chunks the health checks refused, redone at half the step (driver.run)
+            "dt_events": res.get("dt_events", []),
+            # spheres that left the scene, held where they went and out of the lists
+            "spheres_taken_out": res.get("taken_out", 0)}
 
 
 def warnings(scene, summary: dict, res: dict) -> list[str]:
-    """Everything that limits what the summary means: an unknown wall time, the census (the
+    """Everything that limits what the summary means: chunks redone at a smaller step, an
+    unknown wall time, the census (the
     scene's own), a standard error of the headline series (the scene's first) that had not
     levelled off or a window over which it is not stationary, overlaps below float
     resolution, replicas that are not independent."""
     out = []
+    events = summary.get("dt_events") or []
+    if events:
+        first = events[0]
+        out.append(f"the run was unstable at dt = {first['dt_before_s']:.4g} s after t = "
+                   f"{first['time_s']:.4g} s ({first['cause']}) and was redone from there at "
+                   f"a smaller step ({len(events)} time(s), on to dt = "
+                   f"{events[-1]['dt_after_s']:.4g} s; dt_events): give run.dt that small, "
+                   "and compare it only with runs at the same dt")
     if summary["wall_time_s"] is None:
         out.append("the run was resumed from a file of an earlier diffdem that kept no wall "
                    "clock: its wall time and speed are unknown")

@@ -185,6 +185,13 @@ class Cylinder(AnalyticWall):
             r_w = _flat(h.shape)
         return WallContact(delta, n, jnp.zeros_like(x), r_w)
 
+    def sphere_side(self, x):
+        """(N,) bool: ``x`` on the side the spheres start on (``inside``); what a bound on
+        how many spheres lie along the wall counts (diffdem.neighbors.monolayer): a sphere
+        that gets to the other side has left the scene."""
+        _, rho, _ = _axial_frame(x, self.center, self.axis)
+        return rho <= self.radius if self.inside else rho >= self.radius
+
 
 @jax.tree_util.register_dataclass
 @dataclass(frozen=True)

@@ -15,6 +15,11 @@ def replacing(path):
     tmp = path.with_name(f".{path.name}.partial")
     try:
         yield tmp
+    except OSError as err:  # a full disk: the message names the file it could not write
+        tmp.unlink(missing_ok=True)
+        if err.filename is None:
+            raise OSError(err.errno, err.strerror or str(err), str(path)) from None
+        raise
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise

@@ -435,6 +435,15 @@ def bed_census(R: float, floor: float, x: np.ndarray, r: np.ndarray) -> dict:
             "bed_height_m": float(np.percentile(tops, 95)) if tops.size else 0.0}
 
 
+def left_bowl(R: float, floor: float, x: np.ndarray, r: np.ndarray) -> np.ndarray:
+    """(N,) bool: the spheres that have left a bowl of radius ``R`` for good: wholly outside
+    its wall (thrown over the rim, or through it) or wholly under its floor. The driver takes
+    them out of the run where they are (diffdem.engine.parked), as LIGGGHTS deletes what
+    leaves its box: they would otherwise roll about the floor outside or, beside a facet floor,
+    fall without end; the census still counts them."""
+    return (np.hypot(x[:, 0], x[:, 1]) > R + r) | (x[:, 2] < floor - r)
+
+
 def escaped_through_wall(cfg: BowlConfig, x_before: np.ndarray, x_after: np.ndarray,
                          meshes=None):
     """Spheres that went from inside the bowl to outside it between two states while staying
@@ -575,6 +584,7 @@ def scene(cfg: BowlConfig):
         identity=fingerprint(cfg, x, r, params.walls), parameters=stored_parameters(cfg),
         series=series, census=lambda pos, rad: bed_census(R, floor, pos, rad),
         escaped=lambda before, after: through_wall(R, rim, before, after),
+        lost=lambda pos, rad: left_bowl(R, floor, pos, rad),
         surfaces=surfaces, moving_surfaces=("rod",),
         replicas=replicas_of(run),
         facts={"omega": omega, "rod_wall": rod_wall}, series_group="force",
