@@ -33,7 +33,9 @@ def add_arguments(p):
                    help="bowl: windows averaged, one after another from the averaging "
                         "window's start (default 20)")
     p.add_argument("--json", action="store_true", help="print one JSON object to stdout")
-    p.add_argument("--out", metavar="DIR", help="write sensitivity.json and tornado.png here")
+    p.add_argument("--out", metavar="DIR", help="write sensitivity.json and tornado.png "
+                   "here (the bowl also keeps bowl_to_window.resume: a killed estimate given "
+                   "again resumes its run to the window)")
 
 
 def run(args) -> int:
@@ -106,7 +108,15 @@ def run_bowl(args) -> int:
     if not names:
         raise InputError("--params: no parameter named")
     out_dir = _out_dir(args)
-    report, rep = frozen_bed(cfg, names, args.segments, args.segment_steps)
+    if out_dir is None:
+        report, rep = frozen_bed(cfg, names, args.segments, args.segment_steps)
+    else:  # the run to the window resumes from the output folder; one process writes it
+        from diffdem.io.lock import holding
+
+        out_dir.mkdir(parents=True, exist_ok=True)
+        with holding(out_dir / "sensitivity.json"):
+            report, rep = frozen_bed(cfg, names, args.segments, args.segment_steps,
+                                     resume_file=out_dir / "bowl_to_window.resume")
     report["provenance"] = provenance()
     return _finish(args, out_dir, report, rep, names, f"bowl sensitivities ({cfg.source})",
                    f"bowl sensitivities: {cfg.source}, {args.segments} windows of "

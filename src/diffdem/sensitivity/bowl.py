@@ -156,13 +156,15 @@ def truncated_sensitivities(starts, params, theta: dict, *, stiffness_scale: flo
             "stderr": err, "per_segment": {"values": ys.tolist(), "jacobians": js.tolist()}}
 
 
-def frozen_bed(cfg, names, segments: int, segment_steps: int) -> tuple[dict, dict]:
+def frozen_bed(cfg, names, segments: int, segment_steps: int, resume_file=None
+               ) -> tuple[dict, dict]:
     """(report, estimate): the bowl of ``cfg`` built once and run to its window's start
-    (:func:`diffdem.driver.run`), then ``segments`` consecutive windows of ``segment_steps``
-    steps, each differentiated with its start state held fixed (:func:`truncated_sensitivities`,
-    forward mode in ``names``): the frozen-bed response. InputError when the windows do not
-    fit in the averaging window or the scene has replicas (the windows follow one
-    trajectory)."""
+    (:func:`diffdem.driver.run`; resumable from ``resume_file``: a killed estimate keeps the
+    run to the window, the long part of its cost), then ``segments`` consecutive windows of
+    ``segment_steps`` steps, each differentiated with its start state held fixed
+    (:func:`truncated_sensitivities`, forward mode in ``names``): the frozen-bed response.
+    InputError when the windows do not fit in the averaging window or the scene has replicas
+    (the windows follow one trajectory)."""
     from diffdem import driver, engine
     from diffdem.scenes import bowl
 
@@ -179,7 +181,7 @@ def frozen_bed(cfg, names, segments: int, segment_steps: int) -> tuple[dict, dic
         raise InputError(f"{segments} segments of {length} steps ({span:.4g} s) do not fit "
                          f"in the averaging window [{start:.4g}, {end:.4g}] s; use fewer or "
                          "shorter segments, or widen run.window_end")
-    res = driver.run(scene, until=start)
+    res = driver.run(scene, until=start, resume_file=resume_file)
     params, rod = scene.params, scene.facts["rod_wall"]
     now, starts = res["run"], []
     for _ in range(segments):
