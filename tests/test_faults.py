@@ -18,6 +18,7 @@ from diffdem import driver
 from diffdem.cli import main
 from diffdem.config import load_bowl_config
 from diffdem.errors import InputError, Unstable
+from diffdem.health import MIN_CONTACT_STEPS
 from diffdem.io.checkpoint import load_checkpoint, save_checkpoint
 from diffdem.io.lock import holding
 from diffdem.scenes import bowl
@@ -49,9 +50,11 @@ def at_dt(scene, dt_wanted):
 
 @pytest.fixture(scope="module")
 def unstable(scene):
-    """The small bowl at 23x its time step: about 3.5 steps per contact at the rod's speed
-    (the checks want 10), recovered by halving."""
-    bad = at_dt(scene, 23 * scene.schedule.dt)
+    """The small bowl at four times the largest time step the checks accept (10 steps per
+    contact at the scene's speeds: 2.5 here), recovered by halving."""
+    largest = scene.schedule.dt * scene.steps_per_contact / MIN_CONTACT_STEPS
+    bad = at_dt(scene, 4 * largest)
+    assert bad.steps_per_contact < 0.3 * MIN_CONTACT_STEPS
     return bad, driver.run(bad, until=UNTIL)
 
 
