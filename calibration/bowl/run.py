@@ -123,6 +123,8 @@ def write_summary(results: dict):
     lines += ["", "The standard error is by block averaging (diffdem.statistics.block_sem); "
               "where it had not levelled off the window is short against the force's "
               "correlation time and the error is a lower bound.", ""]
+    for name, why in WITHDRAWN.items():
+        lines.append(f"- **{name} is withdrawn**: {why}.")
     for name, c in results["cases"].items():  # what makes a case's mean untrustworthy
         flags = _flags(c)
         if flags:
@@ -235,18 +237,32 @@ def _window(c: dict) -> float:
 
 
 def _flags(c: dict) -> list[str]:
-    """What makes a case's mean untrustworthy: spheres lost, a mean carried by spikes."""
-    lost = c["out_of_bowl"] + c["under_floor"] + c["through_wall"]
+    """What makes a case's mean untrustworthy: spheres through a wall or the floor (the walls
+    did not hold them), a mean carried by spikes, a window that is not stationary. Spheres
+    thrown over the rim are the scene's own (both peers lose as many at 1 m/s): the table
+    counts them, and they do not flag a case."""
+    tunnelled = c["under_floor"] + c["through_wall"]
     flags = []
-    if lost:
-        flags.append(f"{lost} sphere(s) left the bowl ({c['out_of_bowl']} over the rim, "
-                     f"{c['under_floor']} under the floor, {c['through_wall']} through the "
-                     "wall)")
+    if tunnelled:
+        flags.append(f"{tunnelled} sphere(s) went through a wall ({c['under_floor']} under the "
+                     f"floor, {c['through_wall']} through the bowl's wall)")
+    if not c.get("F_n_stationary", True):
+        flags.append(f"F_n is not stationary over the window (halves "
+                     f"{c['F_n_halves_z']:.1f} standard errors apart)")
     if c["F_n_std_N"] > 5 * c["F_n_std_lowpass_N"]:
         flags.append(f"the raw std is {c['F_n_std_N'] / c['F_n_std_lowpass_N']:.0f}x the "
                      "low-pass one: the mean is carried by rare force spikes")
     return flags
 
+
+#: cases taken out of results.json, and why (their numbers were wrong, not just uncertain)
+WITHDRAWN = {
+    "s0.01_v1_rev1.25": "run (2026-12-15) when the analytic bowl wall held a sphere that came "
+                        "down outside it, below the rim, as in contact as deep as its distance "
+                        "from the wall: the kicks gave -5.795 ± 1.905 N with 22 spheres lost "
+                        "and a raw std 6x the low-pass one; the wall is now a shell that ends "
+                        "at its rim (diffdem.walls.Cylinder), and s0.01_v1_rev6.25 replaces it",
+}
 
 #: the validation's criteria (the bowl issue): means within 5 % of each peer and within the
 #: combined 2 sigma, each standard error below 2.5 % of its mean
@@ -264,8 +280,9 @@ def peer_comparison(results: dict) -> list[str]:
     peers = json.loads(path.read_text())["runs"]
     rows, missing = [], []
     codes = sorted({p.get("code", pname.split("_")[0]) for pname, p in peers.items()})
+    means = []  # each case against the mean of the peers' runs of its scene
     for name, c in results["cases"].items():
-        seen = set()
+        seen, same = set(), []
         for pname, p in peers.items():
             if (p.get("F_n_mean_N") is None or p.get("speed_only")
                     or p.get("rod_speed_m_s") != c.get("rod_speed_m_s")
@@ -273,6 +290,7 @@ def peer_comparison(results: dict) -> list[str]:
                     or p.get("steps") != c.get("steps")):  # the same revolutions
                 continue
             seen.add(p.get("code", pname.split("_")[0]))
+            same.append(p)
             diff = c["F_n_mean_N"] - p["F_n_mean_N"]
             sigma = math.hypot(c["F_n_sem_N"], p["F_n_sem_N"])
             rel = abs(diff) / abs(p["F_n_mean_N"])
@@ -284,6 +302,13 @@ def peer_comparison(results: dict) -> list[str]:
                         f"{'yes' if rel < CRITERIA['relative'] else 'no'} / "
                         f"{'yes' if abs(diff) < CRITERIA['sigmas'] * sigma else 'no'} / "
                         f"{'yes' if sem_ok else 'no'} |")
+        if len(same) > 1:
+            mean = sum(p["F_n_mean_N"] for p in same) / len(same)
+            se = math.sqrt(sum(p["F_n_sem_N"] ** 2 for p in same)) / len(same)
+            rel = (c["F_n_mean_N"] - mean) / abs(mean)
+            means.append(f"| {name} | {c['F_n_mean_N']:.3f} ± {c['F_n_sem_N']:.3f} | "
+                         f"{mean:.3f} ± {se:.3f} ({len(same)} peers) | {100 * rel:+.1f} % | "
+                         f"{'yes' if abs(rel) < CRITERIA['relative'] else 'no'} |")
         if set(codes) - seen:
             missing.append(f"- {name}: no run of this scene by "
                            + ", ".join(sorted(set(codes) - seen)) + " yet.")
@@ -304,7 +329,11 @@ def peer_comparison(results: dict) -> list[str]:
             f"error below {100 * CRITERIA['sem_relative']:g} % of its mean.", "",
             "| case | peer run | diffdem F_n [N] | peer F_n [N] | difference | in combined "
             "SE | within 5 % / 2 SE / both SE < 2.5 % |", "|---|---|---|---|---|---|---|",
-            *rows, "", *missing, *need, ""]
+            *rows, "", *missing, *need, "",
+            *(["Against the peers' mean (the mean of their runs of the scene; its error "
+               "from theirs):", "", "| case | diffdem F_n [N] | peers' mean F_n [N] | "
+               "difference | within 5 % |", "|---|---|---|---|---|", *means, ""]
+              if means else [])]
 
 
 if __name__ == "__main__":

@@ -5,10 +5,13 @@ It sets the run up (:func:`diffdem.engine.setup`, replicas as one vmapped batch)
 chunks (:func:`diffdem.engine.simulate`: lists grown and the chunk redone on an overflow, the
 scene's observables evaluated inside the scan), cuts the lists to size at the scene's refit
 times (:func:`refit_plan`, one rule for every scene), checks each replica's health after every
-chunk (:func:`diffdem.health.check`: SimulationError, the resume file kept), follows the
-spheres that leave through a wall (the scene's ``escaped``), saves a resume file after every
-chunk and continues from it when the same scene is run again (the scene's ``identity`` must
-match), and times the run and its compilation over all its invocations. One chunk loop
+chunk (:func:`diffdem.health.check`) and redoes a refused chunk from the last good state at
+half the step (:func:`_recovered`; SimulationError once the scene's retries are spent, the
+resume file kept), follows the spheres that leave through a wall (the scene's ``escaped``)
+and takes those that left the scene out of the run (its ``lost``,
+:func:`diffdem.engine.parked`), saves a resume file after every chunk and continues from it
+when the same scene is run again (a file that does not belong is refused,
+:func:`_resumed`), and times the run and its compilation over all its invocations. One chunk loop
 (:func:`diffdem.engine.chunked`) serves both strategies: one device (or a vmapped batch of
 replicas) and the spheres partitioned by space over several devices (:class:`Partition`,
 :mod:`diffdem.domains`), as diffrax's ``diffeqsolve`` takes its solver as an object.
@@ -109,6 +112,12 @@ def _view(scene: Scene, whole):
                         overlap_tolerance=math.inf)
 
 
+def _taken_out(run) -> int:
+    """How many spheres have left ``run``'s scene (rows its layout no longer holds live)."""
+    live = run.layout.live
+    return 0 if live is None else int((~np.asarray(live, bool)).sum())
+
+
 def _resumed(path: Path, scene: Scene, strategy: str, n_records: int) -> dict | None:
     """The resume file at ``path`` when it continues this run; None when there is none. A file
     that cannot be read, or was written by another diffdem, for another scene, by another
@@ -185,8 +194,12 @@ def run(scene: Scene, *, progress=None, resume_file: Path | None = None, stop_af
     at this simulated time (s) rather than at the schedule's end; ``on_frame(index, run)``:
     called with replica 0 at the start (index 0) and after every chunk (a VTK series). After
     every chunk the health of each replica is checked (a non-finite state, an overlap above
-    5 % of a radius, a sphere faster than the run can make it): SimulationError, the resume
-    file kept. ``res["wall_s"]`` and ``res["compile_s"]``: the wall time of the run and the
+    5 % of a radius, a sphere faster than the run can make it, too few steps per contact); a
+    chunk that fails is redone from the last chunk that passed at half the step, and the run
+    goes on at that step, at most ``retries`` times (None: the scene's; 0: none), each event in
+    ``res["dt_events"]`` and on stderr; then Unstable (a SimulationError), the resume file
+    kept. Spheres the scene says have left it are taken out of the run after the chunk
+    (``res["taken_out"]``). ``res["wall_s"]`` and ``res["compile_s"]``: the wall time of the run and the
     part of it spent compiling, over all its invocations (NaN when a resume file of format 4
     did not keep them), ``res["invocations"]``. ``partition``: the spheres partitioned by
     space (:class:`Partition`; one replica, no in-scan observables: the slabs do not evaluate
@@ -240,8 +253,7 @@ def run(scene: Scene, *, progress=None, resume_file: Path | None = None, stop_af
              "health": [health.health(m, params) for m in members],
              "caps": _capacities(run.spec.lists), "chunks": 0, "ulps": math.inf,
              "good": run,  # the last state the checks passed: where a refused chunk restarts
-             "taken_out": [0 if m.layout.live is None else int((~np.asarray(m.layout.live)).sum())
-                           for m in members]}  # spheres that left the scene, per replica
+             "taken_out": [_taken_out(m) for m in members]}  # per replica
 
     if on_frame is not None and done == 0:
         on_frame(0, members[0])
@@ -291,7 +303,6 @@ def run(scene: Scene, *, progress=None, resume_file: Path | None = None, stop_af
                                                   if kept is None else kept),
                                           "done": done, "parts": parts, "steps": steps,
                                           "dt_events": events,
-            "taken_out": first["taken_out"] if batched else first["taken_out"][0],
                                           "tunnelled": [sorted(t) for t in tunnelled],
                                           "enlarged": enlarged, "max_overlap": worst,
                                           "wall_s": elapsed(), "compile_s": compiled(),
