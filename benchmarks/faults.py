@@ -107,7 +107,7 @@ def killed_until_done(argv, out: Path, kills: int, rng) -> tuple[int, int]:
         while proc.poll() is None and time.monotonic() < deadline:
             now = {p: p.stat().st_mtime_ns for p in resume_files(out)}
             if now != seen:  # a new save: kill at a random moment in the next chunk
-                time.sleep(rng.uniform(0.0, 2.0))
+                time.sleep(rng.uniform(0.0, 0.6))
                 break
             time.sleep(0.05)
         if proc.poll() is not None:
@@ -250,8 +250,12 @@ def generated_inputs(examples: int) -> dict:
                         str(ROOT / "tests" / "test_generated_input.py")],
                        env={**env(), "DIFFDEM_FAULT_EXAMPLES": str(examples)}, cwd=ROOT,
                        capture_output=True, text=True)
-    tail = r.stdout.strip().splitlines()[-1] if r.stdout.strip() else r.stderr[-300:]
-    return {"examples_per_test": examples, "tests": 4, "exit": r.returncode, "summary": tail}
+    lines = [ln for ln in r.stdout.splitlines() if " passed" in ln or " failed" in ln]
+    tail = lines[-1].strip() if lines else (r.stdout + r.stderr)[-300:]
+    tests = sum(int(w) for w, n in zip(tail.split(), tail.split()[1:])
+                if w.isdigit() and n.rstrip(",") in ("passed", "failed"))
+    return {"examples_per_test": examples, "tests": tests, "exit": r.returncode,
+            "summary": tail}
 
 
 def write_markdown(r: dict) -> str:

@@ -21,6 +21,7 @@ hypothesis = pytest.importorskip("hypothesis")
 from hypothesis import HealthCheck, given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 
+from diffdem.calibrate.joint import TABLES as CALIBRATE_TABLES  # noqa: E402
 from diffdem.cli import main  # noqa: E402
 from diffdem.scenes.bowl import BOWL_TABLES  # noqa: E402
 from diffdem.scenes.drop import DROP_TABLES  # noqa: E402
@@ -29,7 +30,8 @@ from diffdem.schema import INTEGER, NUMBER, NUMBERS, STRING  # noqa: E402
 
 #: examples per command in CI (the campaign script runs more: DIFFDEM_FAULT_EXAMPLES)
 EXAMPLES = int(os.environ.get("DIFFDEM_FAULT_EXAMPLES", "25"))
-SCENES = {"bowl": BOWL_TABLES, "drum": DRUM_TABLES, "fit-restitution": DROP_TABLES}
+SCENES = {"bowl": BOWL_TABLES, "drum": DRUM_TABLES, "fit-restitution": DROP_TABLES,
+          "drop": DROP_TABLES, "calibrate": CALIBRATE_TABLES}
 
 
 class Ran(Exception):
@@ -46,8 +48,10 @@ def stop_at_the_run(monkeypatch):
     plan = importlib.import_module("diffdem.calibrate.drop.plan")  # (the package shadows it)
     driver = importlib.import_module("diffdem.driver")
 
+    drop = importlib.import_module("diffdem.scenes.drop")
     monkeypatch.setattr(driver, "run", ran)
     monkeypatch.setattr(plan, "run_plans", ran)
+    monkeypatch.setattr(drop, "simulate_drop_jit", ran)
 
 
 def toml_value(v) -> str:
@@ -117,7 +121,9 @@ def _check(code, err, path, what, out_dir):
     assert "Traceback" not in err
     assert code == 2, (code, err)
     assert len(lines) == 1, err
-    named = [str(path), path.name] + ([what] if what else [])
+    # the file, the key, or the record the config names (a value that makes the record
+    # impossible for this ball is named by the record's check: "... or wrong config?")
+    named = [str(path), path.name, "sample_drop_record"] + ([what] if what else [])
     assert any(n in lines[0] for n in named) or "toml" in lines[0].lower(), (what, lines[0])
     assert not any(out_dir.iterdir()), list(out_dir.iterdir())  # no output, not half of one
 
@@ -126,6 +132,8 @@ def _run(command, cfg, out_dir, capsys):
     argv = [command, str(cfg)]
     if command in ("bowl", "drum"):
         argv += ["--quiet", "--out", str(out_dir / "run.h5")]
+    elif command == "calibrate":
+        argv += ["--quiet", "--out", str(out_dir / "cal.json")]
     else:
         argv += ["--out", str(out_dir / "fit")]
     try:
@@ -135,7 +143,7 @@ def _run(command, cfg, out_dir, capsys):
     return code, capsys.readouterr().err
 
 
-@pytest.mark.parametrize("command", ["bowl", "drum", "fit-restitution"])
+@pytest.mark.parametrize("command", list(SCENES))
 def test_generated_configs_end_in_exit_2_by_name_or_are_valid(command, tmp_path_factory,
                                                              capsys, stop_at_the_run):
     from importlib.resources import files
@@ -150,7 +158,7 @@ def test_generated_configs_end_in_exit_2_by_name_or_are_valid(command, tmp_path_
         folder = tmp_path_factory.mktemp("cfg")
         out_dir = folder / "out"
         out_dir.mkdir()
-        if command == "fit-restitution":  # the packaged sample, edited: its record alongside
+        if command in ("fit-restitution", "drop"):  # the packaged sample, edited
             record = sample.parent / "sample_drop_record.csv.gz"
             base = sample.read_text().replace('file = "sample_drop_record.csv.gz"',
                                               f'file = "{record}"')

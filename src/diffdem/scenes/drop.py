@@ -107,13 +107,18 @@ class DropParams:
                 kn = float(hertz_stiffness(e_eq, self.radius))
                 hit = hertz_impact(m, kn, v)
                 scales = (m, v, float(hit.force_max), float(hit.duration))
+                depth = float(hit.delta_max) / self.radius
             except (OverflowError, ZeroDivisionError, ValueError):
-                scales = (math.nan,)
+                scales, depth = (math.nan,), math.nan
+        given = ", ".join(f"{k} = {plain(getattr(self, f))}" for k, f in (
+            ("ball.radius", "radius"), ("ball.density", "density"),
+            ("ball.youngs_modulus", "youngs_modulus"), ("test.drop_height", "drop_height"),
+            ("test.gravity", "gravity")))
+        if all(math.isfinite(x) and 1e-100 < x < 1e100 for x in scales) and not depth < 0.5:
+            raise InputError(f"{given} give a first impact that overlaps by {depth:.3g} of the "
+                             "ball's radius (Hertz contact holds for small overlaps): check "
+                             "their units (m, kg/m³, Pa, m, m/s²)")
         if not all(math.isfinite(x) and 1e-100 < x < 1e100 for x in scales):
-            given = ", ".join(f"{k} = {plain(getattr(self, f))}" for k, f in (
-                ("ball.radius", "radius"), ("ball.density", "density"),
-                ("ball.youngs_modulus", "youngs_modulus"), ("test.drop_height", "drop_height"),
-                ("test.gravity", "gravity")))
             raise InputError(f"{given} give a first impact whose mass, speed, peak force or "
                              "contact time is beyond 1e100 (or below 1e-100) in SI units: check "
                              "their units (m, kg/m³, Pa, m, m/s²)")
