@@ -102,8 +102,9 @@ def bowl_study(root: Path = ROOT) -> str:
                 and p.get("rod_speed_m_s") == c.get("rod_speed_m_s")
                 and p.get("stiffness_scale") == c.get("stiffness_scale")
                 and p.get("steps") == c.get("steps")]
-        lost = c["out_of_bowl"] + c["under_floor"] + c["through_wall"]
-        flag = f" ({lost} spheres left the bowl: not trustworthy)" if lost else ""
+        tunnelled = c["under_floor"] + c["through_wall"]
+        flag = (f" ({tunnelled} spheres through a wall: not trustworthy)" if tunnelled else
+                f" ({c['out_of_bowl']} spheres over the rim)" if c["out_of_bowl"] else "")
         rev = re.search(r"rev([0-9.]+)(_r[0-9]+)?$", name)
         rev = rev.group(1) if rev else "?"
         cores = c.get("cores_available")  # recorded since the x1 case; unknown before
