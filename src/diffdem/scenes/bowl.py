@@ -609,5 +609,7 @@ def census_warnings(summary: dict) -> list[str]:
                    f"{summary['through_wall']} through the bowl's wall: the time step or "
                    "the stiffness does not hold the walls")
     if summary["out_of_bowl"]:
-        out.append(f"{summary['out_of_bowl']} sphere(s) left the bowl")
+        out.append(f"{summary['out_of_bowl']} sphere(s) left the bowl (over the rim: taken out "
+                   "of the run where they went; the mean is that of the bed left, compare it "
+                   "with runs over the same window)")
     return out
