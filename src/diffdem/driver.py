@@ -199,9 +199,9 @@ def run(scene: Scene, *, progress=None, resume_file: Path | None = None, stop_af
     goes on at that step, at most ``retries`` times (None: the scene's; 0: none), each event in
     ``res["dt_events"]`` and on stderr; then Unstable (a SimulationError), the resume file
     kept. Spheres the scene says have left it are taken out of the run after the chunk
-    (``res["taken_out"]``). ``res["wall_s"]`` and ``res["compile_s"]``: the wall time of the run and the
-    part of it spent compiling, over all its invocations (NaN when a resume file of format 4
-    did not keep them), ``res["invocations"]``. ``partition``: the spheres partitioned by
+    (``res["taken_out"]``). ``res["wall_s"]`` and ``res["compile_s"]``: the wall time of the
+    run and the part of it spent compiling, over all its invocations,
+    ``res["invocations"]``. ``partition``: the spheres partitioned by
     space (:class:`Partition`; one replica, no in-scan observables: the slabs do not evaluate
     them); the chunks then run on the slabs, and ``res["run"]`` is a one-device Run at the
     final state (lists built afresh, no springs)."""
