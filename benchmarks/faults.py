@@ -252,7 +252,7 @@ def generated_inputs(examples: int) -> dict:
                        capture_output=True, text=True)
     lines = [ln for ln in r.stdout.splitlines() if " passed" in ln or " failed" in ln]
     tail = lines[-1].strip() if lines else (r.stdout + r.stderr)[-300:]
-    tests = sum(int(w) for w, n in zip(tail.split(), tail.split()[1:])
+    tests = sum(int(w) for w, n in zip(tail.split(), tail.split()[1:], strict=False)
                 if w.isdigit() and n.rstrip(",") in ("passed", "failed"))
     return {"examples_per_test": examples, "tests": tests, "exit": r.returncode,
             "summary": tail}
