@@ -550,9 +550,12 @@ def simulate(run: engine.Run, params: Params, n_records: int, record_every: int 
                         dom.run.spec.lists)
         return (dom, whole), rec, r, (whole.time, int(np.max(np.asarray(dom.run.nbrs.builds))))
 
+    def seen(carry, rec):  # the caller sees the Whole; the slabs go on unchanged
+        on_chunk(carry[1], rec)
+
     (dom, whole), recs = engine.chunked(
         (dom, whole), n_records, record_every, chunk_records, chunk, progress=progress,
-        on_chunk=None if on_chunk is None else (lambda carry, rec: on_chunk(carry[1], rec)))
+        on_chunk=None if on_chunk is None else seen)
     return whole, recs, tries["redone"]
 
 
