@@ -79,8 +79,9 @@ def response(parameter: str, centre: float, runs) -> Response:
     runs = tuple(runs)
     values = np.array([r.value for r in runs], float)
     if len(set(values.tolist())) < 2:
+        got = ", ".join(plain(v) for v in values) or "none"
         raise InputError(f"the bowl response in {parameter} needs runs at two or more "
-                         f"distinct values, got {', '.join(plain(v) for v in values)}")
+                         f"distinct values (bowl.values and bowl.extra_runs), got {got}")
     for r in runs:
         if not (r.sem > 0 and math.isfinite(r.F_n)):
             raise InputError(f"{r.source}: its mean F_n ({plain(r.F_n)} N) or standard error "

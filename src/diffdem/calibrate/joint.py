@@ -201,6 +201,8 @@ def bowl_runs(spec: dict, progress: bool):
 
     b = spec["values"]["bowl"]
     config = None if b.get("config") is None else _path(spec["base"], b["config"])
+    if config is not None and not config.is_file():
+        raise InputError(f"bowl.config = {plain(b['config'])}: {config} is not a file")
     cfg = load_bowl_config(config)
     parameter = b["parameter"]
     table, key = parameter.split(".")

@@ -33,7 +33,13 @@ from diffdem.materials import Material, effective_modulus, sphere_mass
 from diffdem.observables import in_frame
 from diffdem.restitution import TENSION_VARIANTS
 from diffdem.scales import check_time_step, hertz_impact
-from diffdem.scenes.common import material_tables, replica_keys, replicas_of, time_step_keys
+from diffdem.scenes.common import (
+    dt_name,
+    material_tables,
+    replica_keys,
+    replicas_of,
+    time_step_keys,
+)
 from diffdem.schema import INTEGER, NUMBER, STRING, Key
 from diffdem.walls import Cylinder, Moving, Plane, Rotation, SolidCylinder
 
@@ -61,7 +67,8 @@ BOWL_TABLES = {
         "top": Key(NUMBER, 0.115, "m", "height of the rod's top", **_POS),
         "axis_distance": Key(NUMBER, 0.025, "m", "distance of the rod's axis from the bowl's "
                              "axis", **_POS),
-        "speed": Key(NUMBER, 0.5, "m/s", "speed of the rod's axis during the drag", **_POS),
+        "speed": Key(NUMBER, 0.5, "m/s", "speed of the rod's axis during the drag (drag "
+                     "finishing: 0.1 to a few m/s)", lo=0.0, hi=100.0, open=(True, False)),
     },
     "media": {
         "packing": Key(STRING, None, "–", "CSV of the initial packing, columns x_m, y_m, z_m, "
@@ -176,7 +183,8 @@ def read_packing(path: Path, count: int | None = None) -> tuple[np.ndarray, np.n
                     raise InputError(f"{path}: line {line_no}: a non-finite value "
                                      f"({', '.join(plain(v) for v in rows[-1])})")
     except OSError as err:
-        raise InputError(f"{path}: cannot read the packing ({err.strerror})") from None
+        raise InputError(f"media.packing {path}: cannot read the packing ({err.strerror})"
+                         ) from None
     if not rows:
         raise InputError(f"{path}: the packing has no spheres")
     data = np.asarray(rows)
@@ -311,7 +319,13 @@ def time_step(cfg: BowlConfig, r: np.ndarray) -> tuple[float, float]:
     r_min = float(np.min(r))
     dt = cfg["run"].get("dt") or default_dt(cfg, r_min)
     speed = max(2.0 * cfg["rod"]["speed"], 0.5)
-    steps = check_time_step(dt, shortest_contact(cfg, r_min, speed), what="run.dt")
+    try:
+        steps = check_time_step(dt, shortest_contact(cfg, r_min, speed),
+                                what=dt_name(cfg["run"]))
+    except InputError as err:
+        raise InputError(f"{err} (the shortest contact: a ceramic sphere against the steel at "
+                         f"{plain(speed)} m/s, twice rod.speed = "
+                         f"{plain(cfg['rod']['speed'])} m/s)") from None
     return dt, steps
 
 
@@ -333,6 +347,23 @@ def walls_of(cfg: BowlConfig, meshes=None):
                    turn)), 2
 
 
+def check_size(cfg: BowlConfig, r: np.ndarray, meshes=None):
+    """InputError, naming the keys, for a bowl whose cell grid (cells 2.3 largest radii wide,
+    the neighbour lists' own) would exceed diffdem.neighbors.MAX_CELLS: a size in mm typed as m
+    is the usual cause, and the walls' triangles, the grid and the pictures would all be built
+    before the lists refused it."""
+    from diffdem.neighbors import MAX_CELLS
+
+    lo, hi = (np.asarray(c, float) for c in domain(cfg, r, meshes))
+    cells = float(np.prod(np.ceil((hi - lo) / (2.3 * float(np.max(r))))))
+    if not cells <= MAX_CELLS:
+        raise InputError(f"bowl.radius = {plain(cfg['bowl']['radius'])} m, bowl.height = "
+                         f"{plain(cfg['bowl']['height'])} m, rod.top = "
+                         f"{plain(cfg['rod']['top'])} m make a grid of {cells:.3g} cells "
+                         f"around spheres of {plain(float(np.max(r)))} m (at most {MAX_CELLS}):"
+                         " check the units (m)")
+
+
 def rod_segments(cfg: BowlConfig) -> int:
     """Facets around the rod: ``walls.rod_segments``, or as many as make the rod's flats lie as
     deep inside its circle as the bowl's flats inside the bowl's (equal sagitta,
@@ -341,7 +372,10 @@ def rod_segments(cfg: BowlConfig) -> int:
     if walls.get("rod_segments"):
         return walls["rod_segments"]
     depth = cfg["bowl"]["radius"] * (1.0 - math.cos(math.pi / walls["segments"]))
-    return max(8, math.ceil(math.pi / math.acos(1.0 - depth / cfg["rod"]["radius"])))
+    ratio = 1.0 - depth / cfg["rod"]["radius"]
+    if ratio <= -1.0:  # a rod thinner than half the bowl's sagitta: any flats are as deep
+        return 8
+    return max(8, math.ceil(math.pi / math.acos(ratio)))
 
 
 def facet_walls(cfg: BowlConfig, turn):
@@ -546,6 +580,7 @@ def scene(cfg: BowlConfig):
     meshes = stl_walls(cfg) if cfg["walls"]["model"] == "stl" else None
     x, r = read_packing(cfg.packing or packaged_packing(), cfg["media"].get("count"))
     check_geometry(cfg, x, r, meshes)
+    check_size(cfg, r, meshes)
     dt, steps_per_contact = time_step(cfg, r)
     params, wall_material, omega, rod_wall = build(cfg, x, r, meshes)
     run = cfg["run"]

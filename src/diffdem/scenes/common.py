@@ -6,6 +6,20 @@ from __future__ import annotations
 
 from diffdem.schema import INTEGER, NUMBER, Key
 
+#: what the input check of the time step calls a dt the config did not give
+DEFAULT_DT = ("the default run.dt (run.dt_fraction r_min √(ρ/(s E)) of ceramic.density, "
+              "ceramic.youngs_modulus and run.stiffness_scale)")
+
+
+def dt_name(run: dict) -> str:
+    """How a message names the run's time step: ``run.dt``, or where it comes from."""
+    return "run.dt" if run.get("dt") else DEFAULT_DT
+
+
+#: the most spheres a scene is built with: a config beyond it is a unit mistake far more often
+#: than a run anyone has memory for (each sphere's lists take a few kB)
+MAX_SPHERES = 5_000_000
+
 POSITIVE = dict(lo=0.0, open=(True, False))
 
 

@@ -118,6 +118,12 @@ class DropParams:
             raise InputError(f"{given} give a first impact that overlaps by {depth:.3g} of the "
                              "ball's radius (Hertz contact holds for small overlaps): check "
                              "their units (m, kg/m³, Pa, m, m/s²)")
+        flight = math.sqrt(2.0 * self.drop_height / self.gravity) if self.gravity > 0 else 0.0
+        if (all(math.isfinite(x) and 1e-100 < x < 1e100 for x in scales)
+                and not scales[3] < flight):
+            raise InputError(f"{given} give a first contact of {scales[3]:.3g} s, longer than "
+                             f"the {flight:.3g} s fall before it (an impact lasts microseconds "
+                             "to milliseconds): check their units (m, kg/m³, Pa, m, m/s²)")
         if not all(math.isfinite(x) and 1e-100 < x < 1e100 for x in scales):
             raise InputError(f"{given} give a first impact whose mass, speed, peak force or "
                              "contact time is beyond 1e100 (or below 1e-100) in SI units: check "

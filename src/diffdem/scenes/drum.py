@@ -28,7 +28,14 @@ from diffdem.errors import InputError, plain
 from diffdem.materials import Material
 from diffdem.restitution import TENSION_VARIANTS
 from diffdem.scales import check_time_step
-from diffdem.scenes.common import material_tables, replica_keys, replicas_of, time_step_keys
+from diffdem.scenes.common import (
+    MAX_SPHERES,
+    dt_name,
+    material_tables,
+    replica_keys,
+    replicas_of,
+    time_step_keys,
+)
 from diffdem.schema import INTEGER, NUMBER, STRING, Key
 
 _POS = dict(lo=0.0, open=(True, False))
@@ -44,7 +51,8 @@ DRUM_TABLES = {
                     "(at a solid fraction of `media.solid_fraction`)", lo=0.0, hi=0.8,
                     open=(True, False)),
         "froude": Key(NUMBER, 0.01, "–", "Froude number omega² R / g of the rotation (1e-4 to "
-                      "1e-2: rolling; above ~0.1 cascading and cataracting)", **_POS),
+                      "1e-2: rolling; above ~0.1 cascading and cataracting, above 1 "
+                      "centrifuging)", lo=0.0, hi=100.0, open=(True, False)),
     },
     "media": {
         "radius": Key(NUMBER, 0.003, "m", "mean sphere radius", **_POS),
@@ -145,9 +153,16 @@ def packing(cfg: DrumConfig) -> tuple[np.ndarray, np.ndarray]:
     R, L, r0 = d["radius"], d["length"], m["radius"]
     rng = np.random.default_rng(m["seed"])
     n = m.get("count")
+    sites = (2 * R / (2.2 * r0)) ** 2 * max(L / (2.2 * r0), 1.0)
     if n is None:
         volume = d["fill"] * math.pi * R ** 2 * L * m["solid_fraction"]
-        n = max(1, round(volume / (4 / 3 * math.pi * r0 ** 3)))
+        n = volume / (4 / 3 * math.pi * r0 ** 3)
+    if not (n <= MAX_SPHERES and sites <= 4 * MAX_SPHERES):
+        raise InputError(f"drum.radius = {plain(R)} m, drum.length = {plain(L)} m, "
+                         f"media.radius = {plain(r0)} m give a drum of about {n:.3g} spheres "
+                         f"({sites:.3g} lattice sites); diffdem builds at most {MAX_SPHERES} "
+                         "(check the units: m)")
+    n = max(1, round(n))
     radius = r0 * (1 + m["spread"] * rng.uniform(-1.0, 1.0, n))
     r_max = float(radius.max())
     if L < 2.2 * r_max:
@@ -190,7 +205,7 @@ def time_step(cfg: DrumConfig, r: np.ndarray) -> tuple[float, float]:
     speed = max(2.0 * omega(cfg) * cfg["drum"]["radius"], 0.5)
     t_c = hertz_impact(float(sphere_mass(r_min, c["density"])),
                        float(hertz_stiffness(e_eq, r_min)), speed).duration
-    return dt, check_time_step(dt, t_c, what="run.dt")
+    return dt, check_time_step(dt, t_c, what=dt_name(cfg["run"]))
 
 
 def _to_drum_axis(corners: np.ndarray) -> np.ndarray:
