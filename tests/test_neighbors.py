@@ -243,15 +243,12 @@ def test_monolayer_bounds_a_close_packed_layer_on_a_wall_and_matches_its_area():
     for spacing in (2 * r, np.sqrt(4 * r**2 - skin**2)):  # touching; as close as the skin allows
         layer = _hex_layer(r, side - r, spacing, r + 0.5 * skin)  # spheres within the square
         assert len(layer) <= bound
-    # the inside of a bowl wall: centres on a cylinder of radius R - r - skin/2, and above
-    # the rim on the inner quarter of the torus around the rim circle (Pappus: its arc
-    # pi/2 rho about an axis R - 2 rho / pi away); the outer face is the other side, where a
-    # sphere has left the scene
-    R, rho = 0.012, r + skin / 2
+    # the inside of a bowl wall: centres on a cylinder of radius R - r - skin/2 (its outer
+    # face is the other side, where a sphere has left the scene; over the rim, strays)
+    R = 0.012
     wall = Cylinder.make(R, center=(side / 2, side / 2, 0.0), lower=-0.004, upper=0.0104,
                          inside=True)
-    expected = (2 * np.pi * (R - rho) * 0.0144
-                + np.pi / 2 * rho * 2 * np.pi * (R - 2 * rho / np.pi)) / per_sphere
+    expected = 2 * np.pi * (R - r - skin / 2) * 0.0144 / per_sphere
     assert nb.monolayer(wall, grid, r, skin) == pytest.approx(expected, rel=0.05)
     # a skin of a diameter or more lets spheres stack within it: no layer bounds the list
     assert nb.monolayer(Plane.make(), grid, r, 2 * r) > 10**9

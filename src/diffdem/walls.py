@@ -186,11 +186,14 @@ class Cylinder(AnalyticWall):
         return WallContact(delta, n, jnp.zeros_like(x), r_w)
 
     def sphere_side(self, x):
-        """(N,) bool: ``x`` on the side the spheres start on (``inside``); what a bound on
-        how many spheres lie along the wall counts (diffdem.neighbors.monolayer): a sphere
-        that gets to the other side has left the scene."""
-        _, rho, _ = _axial_frame(x, self.center, self.axis)
-        return rho <= self.radius if self.inside else rho >= self.radius
+        """(N,) bool: ``x`` beside the face the spheres start on (``inside``), within the
+        axial range; what a bound on how many spheres lie along the wall counts
+        (diffdem.neighbors.monolayer: the face, as before the wall had a rim and an outer
+        face, so lists start as large as they did): a sphere that gets to the other side has
+        left the scene, and one over the rim is a stray the lists grow for."""
+        h, rho, _ = _axial_frame(x, self.center, self.axis)
+        side = rho <= self.radius if self.inside else rho >= self.radius
+        return side & (h >= self.lower) & (h <= self.upper)
 
 
 @jax.tree_util.register_dataclass
