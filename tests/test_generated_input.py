@@ -13,6 +13,7 @@ below); ``benchmarks/faults.py`` runs the same generators with many more example
 import json
 import math
 import os
+import re
 
 import numpy as np
 import pytest
@@ -31,7 +32,8 @@ from diffdem.schema import INTEGER, NUMBER, NUMBERS, STRING  # noqa: E402
 #: examples per command in CI (the campaign script runs more: DIFFDEM_FAULT_EXAMPLES)
 EXAMPLES = int(os.environ.get("DIFFDEM_FAULT_EXAMPLES", "25"))
 SCENES = {"bowl": BOWL_TABLES, "drum": DRUM_TABLES, "fit-restitution": DROP_TABLES,
-          "drop": DROP_TABLES, "calibrate": CALIBRATE_TABLES}
+          "drop": DROP_TABLES, "calibrate": CALIBRATE_TABLES, "sensitivity bowl": BOWL_TABLES,
+          "sensitivity drop": DROP_TABLES}
 
 
 class Ran(Exception):
@@ -49,6 +51,8 @@ def stop_at_the_run(monkeypatch):
     driver = importlib.import_module("diffdem.driver")
 
     drop = importlib.import_module("diffdem.scenes.drop")
+    monkeypatch.setattr(importlib.import_module("diffdem.sensitivity"), "drop_sensitivities",
+                        ran)
     monkeypatch.setattr(driver, "run", ran)
     monkeypatch.setattr(plan, "run_plans", ran)
     monkeypatch.setattr(drop, "simulate_drop_jit", ran)
@@ -124,16 +128,21 @@ def _check(code, err, path, what, out_dir):
     # the file, the key, or the record the config names (a value that makes the record
     # impossible for this ball is named by the record's check: "... or wrong config?")
     named = [str(path), path.name, "sample_drop_record"] + ([what] if what else [])
-    assert any(n in lines[0] for n in named) or "toml" in lines[0].lower(), (what, lines[0])
+    # or another key or option the message blames (a heavy ball's dt outgrows a window)
+    other = re.search(r"\b[a-z_]+\.[a-z_]+ ?=|--[a-z-]+", lines[0])
+    assert (any(n in lines[0] for n in named) or other
+            or "toml" in lines[0].lower()), (what, lines[0])
     assert not any(out_dir.iterdir()), list(out_dir.iterdir())  # no output, not half of one
 
 
 def _run(command, cfg, out_dir, capsys):
-    argv = [command, str(cfg)]
+    argv = [*command.split(), str(cfg)]
     if command in ("bowl", "drum"):
         argv += ["--quiet", "--out", str(out_dir / "run.h5")]
     elif command == "calibrate":
         argv += ["--quiet", "--out", str(out_dir / "cal.json")]
+    elif command.startswith("sensitivity"):
+        argv += ["--out", str(out_dir / "sens")]
     else:
         argv += ["--out", str(out_dir / "fit")]
     try:
@@ -158,7 +167,7 @@ def test_generated_configs_end_in_exit_2_by_name_or_are_valid(command, tmp_path_
         folder = tmp_path_factory.mktemp("cfg")
         out_dir = folder / "out"
         out_dir.mkdir()
-        if command in ("fit-restitution", "drop"):  # the packaged sample, edited
+        if command in ("fit-restitution", "drop", "sensitivity drop"):  # the sample, edited
             record = sample.parent / "sample_drop_record.csv.gz"
             base = sample.read_text().replace('file = "sample_drop_record.csv.gz"',
                                               f'file = "{record}"')

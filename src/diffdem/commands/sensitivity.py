@@ -108,15 +108,7 @@ def run_bowl(args) -> int:
     if not names:
         raise InputError("--params: no parameter named")
     out_dir = _out_dir(args)
-    if out_dir is None:
-        report, rep = frozen_bed(cfg, names, args.segments, args.segment_steps)
-    else:  # the run to the window resumes from the output folder; one process writes it
-        from diffdem.io.lock import holding
-
-        out_dir.mkdir(parents=True, exist_ok=True)
-        with holding(out_dir / "sensitivity.json"):
-            report, rep = frozen_bed(cfg, names, args.segments, args.segment_steps,
-                                     resume_file=out_dir / "bowl_to_window.resume")
+    report, rep = frozen_bed(cfg, names, args.segments, args.segment_steps, out_dir=out_dir)
     report["provenance"] = provenance()
     return _finish(args, out_dir, report, rep, names, f"bowl sensitivities ({cfg.source})",
                    f"bowl sensitivities: {cfg.source}, {args.segments} windows of "

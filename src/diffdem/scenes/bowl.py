@@ -130,10 +130,10 @@ BOWL_TABLES = {
                          "(0.001 for files in mm)", **_POS),
         "segments": Key(INTEGER, 96, "–", "facets around the bowl's circle (model = "
                         "\"facets\"); the flats lie inside it by at most R (1 - cos(π/segments))",
-                        lo=8),
+                        lo=8, hi=100_000),
         "rod_segments": Key(INTEGER, None, "–", "facets around the rod (model = \"facets\")",
-                            lo=8, default_text="as many as make the rod's flats as deep as "
-                            "the bowl's (at least 8)"),
+                            lo=8, hi=100_000, default_text="as many as make the rod's flats "
+                            "as deep as the bowl's (at least 8)"),
     },
 }
 

@@ -105,7 +105,8 @@ DRUM_TABLES = {
                      "planes; `\"facets\"`: the same surfaces as triangles (what a mesh-based "
                      "code such as LIGGGHTS runs)", choices=("analytic", "facets")),
         "segments": Key(INTEGER, 64, "–", "flat sides around the drum (model = \"facets\"); "
-                        "they lie inside the circle by at most R (1 - cos(π/segments))", lo=8),
+                        "they lie inside the circle by at most R (1 - cos(π/segments))", lo=8,
+                        hi=100_000),
     },
 }
 
@@ -153,10 +154,13 @@ def packing(cfg: DrumConfig) -> tuple[np.ndarray, np.ndarray]:
     R, L, r0 = d["radius"], d["length"], m["radius"]
     rng = np.random.default_rng(m["seed"])
     n = m.get("count")
-    sites = (2 * R / (2.2 * r0)) ** 2 * max(L / (2.2 * r0), 1.0)
-    if n is None:
-        volume = d["fill"] * math.pi * R ** 2 * L * m["solid_fraction"]
-        n = volume / (4 / 3 * math.pi * r0 ** 3)
+    try:
+        sites = (2 * R / (2.2 * r0)) ** 2 * max(L / (2.2 * r0), 1.0)
+        if n is None:
+            volume = d["fill"] * math.pi * R ** 2 * L * m["solid_fraction"]
+            n = volume / (4 / 3 * math.pi * r0 ** 3)
+    except OverflowError:
+        sites = n = math.inf
     if not (n <= MAX_SPHERES and sites <= 4 * MAX_SPHERES):
         raise InputError(f"drum.radius = {plain(R)} m, drum.length = {plain(L)} m, "
                          f"media.radius = {plain(r0)} m give a drum of about {n:.3g} spheres "

@@ -156,11 +156,12 @@ def truncated_sensitivities(starts, params, theta: dict, *, stiffness_scale: flo
             "stderr": err, "per_segment": {"values": ys.tolist(), "jacobians": js.tolist()}}
 
 
-def frozen_bed(cfg, names, segments: int, segment_steps: int, resume_file=None
+def frozen_bed(cfg, names, segments: int, segment_steps: int, out_dir=None
                ) -> tuple[dict, dict]:
     """(report, estimate): the bowl of ``cfg`` built once and run to its window's start
-    (:func:`diffdem.driver.run`; resumable from ``resume_file``: a killed estimate keeps the
-    run to the window, the long part of its cost), then ``segments`` consecutive windows of
+    (:func:`diffdem.driver.run`; with ``out_dir``, resumable from its
+    ``bowl_to_window.resume``, which one process at a time writes: a killed estimate keeps
+    the run to the window, the long part of its cost), then ``segments`` consecutive windows of
     ``segment_steps`` steps, each differentiated with its start state held fixed
     (:func:`truncated_sensitivities`, forward mode in ``names``): the frozen-bed response.
     InputError when the windows do not fit in the averaging window or the scene has replicas
@@ -178,10 +179,18 @@ def frozen_bed(cfg, names, segments: int, segment_steps: int, resume_file=None
     length = segment_steps // every * every
     span = segments * length * dt
     if start + span > end + 1e-12:
-        raise InputError(f"{segments} segments of {length} steps ({span:.4g} s) do not fit "
-                         f"in the averaging window [{start:.4g}, {end:.4g}] s; use fewer or "
-                         "shorter segments, or widen run.window_end")
-    res = driver.run(scene, until=start, resume_file=resume_file)
+        raise InputError(f"--segments {segments} windows of --segment-steps {length} steps at "
+                         f"dt = {dt:.4g} s ({span:.4g} s) do not fit in the averaging window "
+                         f"[{start:.4g}, {end:.4g}] s; use fewer or shorter segments, or widen "
+                         "run.window_end")
+    if out_dir is None:
+        res = driver.run(scene, until=start)
+    else:  # made once the inputs are known good: a refused config leaves no folder
+        from diffdem.io.lock import holding
+
+        out_dir.mkdir(parents=True, exist_ok=True)
+        with holding(out_dir / "sensitivity.json"):
+            res = driver.run(scene, until=start, resume_file=out_dir / "bowl_to_window.resume")
     params, rod = scene.params, scene.facts["rod_wall"]
     now, starts = res["run"], []
     for _ in range(segments):
