@@ -140,6 +140,19 @@ def sigkill_campaign(folder: Path, kills: int, rng) -> list[dict]:
     return rows
 
 
+def killed_after_first_save(toml: Path, out: Path) -> Path:
+    """``diffdem bowl TOML --out OUT`` killed (SIGKILL) once its first resume file is saved:
+    the resume file, as a run killed there leaves it."""
+    proc = subprocess.Popen(cli("bowl", toml, "--quiet", "--out", out), env=env(),
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    resume = out.with_name(out.name + ".resume")
+    while proc.poll() is None and not resume.is_file():
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    return resume
+
+
 def damaged_resume_campaign(folder: Path, trials: int, rng) -> dict:
     """A resume file cut at a random length, with random bytes flipped, or of another
     version: exit 2, one line, the file left as it was, no output written."""
@@ -148,15 +161,8 @@ def damaged_resume_campaign(folder: Path, trials: int, rng) -> dict:
     base = folder / "damage"
     base.mkdir()
     (base / "bowl.toml").write_text(SMALL_BOWL)
-    good_out = base / "good"
-    good_out.mkdir()
-    proc = subprocess.Popen(cli("bowl", base / "bowl.toml", "--quiet", "--out",
-                                good_out / "run.h5"), env=env(), stderr=subprocess.DEVNULL)
-    resume = good_out / "run.h5.resume"
-    while proc.poll() is None and not resume.is_file():
-        time.sleep(0.05)
-    proc.send_signal(signal.SIGKILL)
-    proc.wait()
+    (base / "good").mkdir()
+    resume = killed_after_first_save(base / "bowl.toml", base / "good" / "run.h5")
     good = resume.read_bytes()
     tried = refused = 0
     bad = []
@@ -226,13 +232,7 @@ def full_disk_campaign(folder: Path) -> dict:
     base.mkdir()
     (base / "bowl.toml").write_text(SMALL_BOWL)
     out = base / "run.h5"
-    proc = subprocess.Popen(cli("bowl", base / "bowl.toml", "--quiet", "--out", out), env=env(),
-                            stderr=subprocess.DEVNULL)
-    resume = base / "run.h5.resume"
-    while proc.poll() is None and not resume.is_file():
-        time.sleep(0.05)
-    proc.send_signal(signal.SIGKILL)
-    proc.wait()
+    resume = killed_after_first_save(base / "bowl.toml", out)
     before = resume.read_bytes()
     limit = len(before) // 2  # the next save cannot be written whole
     r = subprocess.run(cli("bowl", base / "bowl.toml", "--quiet", "--out", out), env=env(),
