@@ -523,8 +523,8 @@ def allocate(position, radius, walls=(), t: float = 0.0, skin: float | None = No
         if lo.shape != (3,) or hi.shape != (3,) or not np.all(hi > lo):
             raise InputError(f"domain must be two 3-vectors lo < hi, got {plain(domain)}")
     shape = np.maximum(np.ceil((hi - lo) / cell).astype(int), 1)
-    if np.prod(shape.astype(float)) > MAX_CELLS:
-        raise InputError(f"the cell grid would need {int(np.prod(shape.astype(float)))} cells "
+    if grid_cells(lo, hi, cell) > MAX_CELLS:
+        raise InputError(f"the cell grid would need {int(grid_cells(lo, hi, cell))} cells "
                          f"(more than {MAX_CELLS}); give a tighter domain or a larger skin")
     grid = Grid(tuple(float(v) for v in lo), float(cell), tuple(int(s) for s in shape))
     ijk = np.clip(np.floor((x - lo) / cell).astype(int), 0, shape - 1)
@@ -572,6 +572,14 @@ def allocate(position, radius, walls=(), t: float = 0.0, skin: float | None = No
 
 #: at most this many points sample the cell grid's box for :func:`monolayer`
 AREA_SAMPLES = 1_000_000
+
+
+def grid_cells(lo, hi, cell: float) -> float:
+    """How many cells of width ``cell`` the grid over the box (``lo``, ``hi``) holds (a float:
+    an absurd box must not overflow an integer before it is refused); the cell of
+    :func:`allocate` is 2 r_max + skin, 2.3 r_max at the default skin."""
+    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
+    return float(np.prod(np.maximum(np.ceil((hi - lo) / cell), 1.0)))
 
 
 def monolayer(wall, grid: Grid, radius: float, skin: float, t: float = 0.0) -> int:

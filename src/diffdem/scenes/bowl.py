@@ -352,10 +352,9 @@ def check_size(cfg: BowlConfig, r: np.ndarray, meshes=None):
     the neighbour lists' own) would exceed diffdem.neighbors.MAX_CELLS: a size in mm typed as m
     is the usual cause, and the walls' triangles, the grid and the pictures would all be built
     before the lists refused it."""
-    from diffdem.neighbors import MAX_CELLS
+    from diffdem.neighbors import MAX_CELLS, grid_cells
 
-    lo, hi = (np.asarray(c, float) for c in domain(cfg, r, meshes))
-    cells = float(np.prod(np.ceil((hi - lo) / (2.3 * float(np.max(r))))))
+    cells = grid_cells(*domain(cfg, r, meshes), 2.3 * float(np.max(r)))
     if not cells <= MAX_CELLS:
         raise InputError(f"bowl.radius = {plain(cfg['bowl']['radius'])} m, bowl.height = "
                          f"{plain(cfg['bowl']['height'])} m, rod.top = "
