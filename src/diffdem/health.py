@@ -184,11 +184,10 @@ def speed_scale(params, reference: Health | None, wall_speed: float = 0.0,
     return max(own, wall_speed, np.sqrt(2 * g * extent))
 
 
-def cure_dt(run, params, scale: float, wall_speed: float = 0.0) -> float | None:
-    """A time step that resolves the run's shortest contact at ``scale`` m/s with
-    :data:`CURE_STEPS` steps, and is at most half the run's (s); None when nothing moves."""
-    dt = float(run.spec.model.dt)
-    steps = contact_steps(run, params, scale, wall_speed)
+def cure_dt(dt: float, steps: float) -> float | None:
+    """A time step that resolves a contact that ``dt`` resolves with ``steps`` steps
+    (:func:`contact_steps` at the run's speed scale) with :data:`CURE_STEPS`, and is at most
+    half of ``dt`` (s); None when nothing moves (``steps`` infinite)."""
     if not np.isfinite(steps):
         return None
     return min(dt * steps / CURE_STEPS, dt / 2)
@@ -205,8 +204,8 @@ def check(run, params, max_overlap: float = MAX_OVERLAP, reference: Health | Non
     h = health(run, params)
     dt = run.spec.model.dt
     scale = speed_scale(params, reference, wall_speed, h)
-    cure = cure_dt(run, params, scale, wall_speed)
     steps_at_scale = contact_steps(run, params, scale, wall_speed)
+    cure = cure_dt(dt, steps_at_scale)
     advice = ("" if cure is None else
               f"; dt <= {cure:.3g} s resolves the contacts at this run's speeds (up to "
               f"{scale:.3g} m/s) with {CURE_STEPS} steps")
@@ -244,7 +243,7 @@ def check(run, params, max_overlap: float = MAX_OVERLAP, reference: Health | Non
               and reference.finite else 0.0)
     steps = contact_steps(run, params, top, wall_speed)
     if steps < min_contact_steps:
-        fix = dt * steps / CURE_STEPS
+        fix = cure_dt(dt, steps)  # (below dt / 4 here: the cap does not bind)
         raise Unstable(f"dt = {dt:.4g} s resolves the shortest contact (spheres at up "
                        f"to {top:.3g} m/s, walls at {wall_speed:.3g} m/s) with "
                        f"{steps:.3g} steps, fewer than {min_contact_steps:g}: the "
