@@ -16,6 +16,13 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 
+def _f_n(c: dict) -> str:
+    """A run's mean F_n ± its block error, the error starred where it had not levelled off
+    (the window is short against the force's correlation time: a lower bound)."""
+    star = "" if c.get("F_n_sem_converged", True) else "*"
+    return f"{c['F_n_mean_N']:.3f} ± {c['F_n_sem_N']:.3f}{star}"
+
+
 def _pct(x: float, digits: int = 1) -> str:
     return f"{100 * x:.{digits}f} %"
 
@@ -114,14 +121,14 @@ def bowl_study(root: Path = ROOT) -> str:
         who = f"diffdem ({who})" if who else "diffdem"
         scene = f"x{c['stiffness_scale']:g} | {c['rod_speed_m_s']:g} m/s | {rev}"
         rows.append(f"| {scene} | {who}{flag} | "
-                    f"{c['F_n_mean_N']:.3f} ± {c['F_n_sem_N']:.3f} | "
+                    f"{_f_n(c)} | "
                     f"{_pct(c['F_n_sem_N'] / abs(c['F_n_mean_N']), 2)} | "
                     f"{c['particle_steps_per_s']:.3g} | calibration/bowl, {name} |")
         for _code, p in sorted(same, key=lambda cp: cp[0]):
             procs = max(p.get("processes", [1]))
             who = "1 thread" if procs == 1 else f"1 thread; some segments {procs} MPI processes"
             rows.append(f"| {scene} | {p['code']} ({who}) | "
-                        f"{p['F_n_mean_N']:.3f} ± {p['F_n_sem_N']:.3f} | "
+                        f"{_f_n(p)} | "
                         f"{_pct(p['F_n_sem_N'] / abs(p['F_n_mean_N']), 2)} | "
                         f"{p['particle_steps_per_s']:.3g} | benchmarks/results/peers_cpu.json |")
     pooled = calibration.get("pooled", {})
@@ -140,6 +147,7 @@ def bowl_study(root: Path = ROOT) -> str:
             "averaged from 0.25 revolutions to the end of the run; runs on this shared 2-core "
             "machine, whose load differed between runs: speeds are indicative, the same-run "
             "ratios are in `benchmarks/results/bowl_speed_cpu.md`):\n\n" + "\n".join(rows)
+            + "\n\n\\* the block error had not levelled off: a lower bound."
             + ("\n\nSoftened against physical stiffness (calibration/bowl/summary.md; within 5 % "
                "only where the difference plus two combined standard errors is below 5 %):\n\n"
                + "\n".join(lines) if lines else ""))

@@ -231,6 +231,18 @@ def _number(x: float) -> float | None:
     return None if x != x else x
 
 
+#: what a starred error means, under every table that stars one
+STARRED = ("\\* the block error had not levelled off: the window is short against the force's "
+           "correlation time, and the error is a lower bound.")
+
+
+def _f_n(c: dict) -> str:
+    """A run's mean F_n ± its block error, the error starred where it had not levelled off
+    (the window is short against the force's correlation time: a lower bound)."""
+    star = "" if c.get("F_n_sem_converged", True) else "*"
+    return f"{c['F_n_mean_N']:.3f} ± {c['F_n_sem_N']:.3f}{star}"
+
+
 def _window(c: dict) -> float:
     lo, hi = c["window_s"]
     return hi - lo
@@ -296,8 +308,7 @@ def peer_comparison(results: dict) -> list[str]:
             rel = abs(diff) / abs(p["F_n_mean_N"])
             sem_ok = max(c["F_n_sem_N"] / abs(c["F_n_mean_N"]),
                          p["F_n_sem_N"] / abs(p["F_n_mean_N"])) < CRITERIA["sem_relative"]
-            rows.append(f"| {name} | {pname} | {c['F_n_mean_N']:.3f} ± {c['F_n_sem_N']:.3f} | "
-                        f"{p['F_n_mean_N']:.3f} ± {p['F_n_sem_N']:.3f} | {100 * rel:.1f} % | "
+            rows.append(f"| {name} | {pname} | {_f_n(c)} | {_f_n(p)} | {100 * rel:.1f} % | "
                         f"{abs(diff) / sigma:.2f} | "
                         f"{'yes' if rel < CRITERIA['relative'] else 'no'} / "
                         f"{'yes' if abs(diff) < CRITERIA['sigmas'] * sigma else 'no'} / "
@@ -306,8 +317,10 @@ def peer_comparison(results: dict) -> list[str]:
             mean = sum(p["F_n_mean_N"] for p in same) / len(same)
             se = math.sqrt(sum(p["F_n_sem_N"] ** 2 for p in same)) / len(same)
             rel = (c["F_n_mean_N"] - mean) / abs(mean)
-            means.append(f"| {name} | {c['F_n_mean_N']:.3f} ± {c['F_n_sem_N']:.3f} | "
-                         f"{mean:.3f} ± {se:.3f} ({len(same)} peers) | {100 * rel:+.1f} % | "
+            pooled = {"F_n_mean_N": mean, "F_n_sem_N": se,  # starred if any peer's is
+                      "F_n_sem_converged": all(p.get("F_n_sem_converged", True) for p in same)}
+            means.append(f"| {name} | {_f_n(c)} | {_f_n(pooled)} ({len(same)} peers) | "
+                         f"{100 * rel:+.1f} % | "
                          f"{'yes' if abs(rel) < CRITERIA['relative'] else 'no'} |")
         if set(codes) - seen:
             missing.append(f"- {name}: no run of this scene by "
@@ -329,10 +342,10 @@ def peer_comparison(results: dict) -> list[str]:
             f"error below {100 * CRITERIA['sem_relative']:g} % of its mean.", "",
             "| case | peer run | diffdem F_n [N] | peer F_n [N] | difference | in combined "
             "SE | within 5 % / 2 SE / both SE < 2.5 % |", "|---|---|---|---|---|---|---|",
-            *rows, "", *missing, *need, "",
+            *rows, "", STARRED, "", *missing, *need, "",
             *(["Against the peers' mean (the mean of their runs of the scene; its error "
                "from theirs):", "", "| case | diffdem F_n [N] | peers' mean F_n [N] | "
-               "difference | within 5 % |", "|---|---|---|---|---|", *means, ""]
+               "difference | within 5 % |", "|---|---|---|---|---|", *means, "", STARRED, ""]
               if means else [])]
 
 
