@@ -278,9 +278,9 @@ def run(scene: Scene, *, progress=None, resume_file: Path | None = None, stop_af
             first["position"][k] = after
         changed = None
         if scene.lost is not None and kept is None:  # spheres that left: out of the run
-            gone = [np.asarray(scene.lost(np.asarray(m.state.position), scene.radius), bool)
+            gone = [np.asarray(scene.lost(first["position"][k], scene.radius), bool)
                     & (np.ones(len(scene.radius), bool) if m.layout.live is None
-                       else np.asarray(m.layout.live, bool)) for m in now_members]
+                       else np.asarray(m.layout.live, bool)) for k, m in enumerate(now_members)]
             if any(g.any() for g in gone):
                 now = changed = engine.parked(now, run_params,
                                               np.stack(gone) if batched else gone[0], batched)
