@@ -33,7 +33,7 @@ from diffdem.scene import Scene
 
 #: what a resume file holds; a file of another layout, another diffdem version, another scene
 #: or a longer run is refused (InputError, the file left in place), never overwritten
-RESUME_FORMAT = 6
+RESUME_FORMAT = 7
 #: the lists are cut to size (engine.refit) at a scene's refit times (the bowl: when the bed
 #: has settled, once the rod has stirred it and where the averaging window starts: a stirred
 #: bed has far fewer touching pairs than a bed at rest, and the contact law runs on slots
@@ -77,6 +77,8 @@ def start(scene: Scene):
     rep = scene.replicas
     run = engine.setup(scene.position, scene.params, scene.materials, list(scene.wall_material),
                        scene.model, domain=scene.domain, settling=True)
+    if scene.tally is not None:  # every step adds its contacts with the wall's patches
+        run = engine.tallying(run, scene.tally, scene.schedule.window)
     params = scene.params
     if rep.count > 1:
         run = engine.broadcast(run, rep.count)
@@ -178,6 +180,16 @@ def _recovered(err: Unstable, good, events: list, retries: int, partition, done:
     return engine.with_dt(good, dt / 2)
 
 
+def _tally_result(run, tallied) -> dict | None:
+    """What a run's tally gives its result: the cumulative window time and sums after every
+    chunk (``time`` (C,) s, ``sums`` (C, P, Q); a batch: a replica axis after C) and the final
+    ``hist``ograms; None without a tally."""
+    if run.tally is None:
+        return None
+    return {"time": np.stack([t for t, _ in tallied]), "sums": np.stack([s for _, s in tallied]),
+            "hist": np.asarray(run.tally.hist)}
+
+
 def run(scene: Scene, *, progress=None, resume_file: Path | None = None, stop_after=None,
         particles: bool = False, on_frame=None, until: float | None = None,
         partition: Partition | None = None, retries: int | None = None) -> dict:
@@ -221,12 +233,14 @@ def run(scene: Scene, *, progress=None, resume_file: Path | None = None, stop_af
     run, run_params = start(scene)
     base = run  # the Run as set up: what slabs are cut from
     strategy = "one device" if partition is None else "slabs"
-    if partition is not None and (batched or scene.observe is not None):
+    if partition is not None and (batched or scene.observe is not None
+                                  or scene.tally is not None):
         raise InputError(f"{scene.source}: a run partitioned by space runs one replica and "
                          "no in-scan observables (this scene has "
                          + ("replicas" if batched else "observables") + ")")
     whole = None  # a partitioned run's state on the host
     done, parts, tunnelled = 0, [], [set() for _ in range(replicas)]
+    tallied = []  # after every chunk: (the tally's window time, its sums), cumulative
     enlarged = 0  # list enlargements (each redoes a chunk and compiles the step again)
     worst = 0.0  # largest overlap (fraction of a radius) any chunk's end showed
     steps = 0  # steps run (a chunk redone at a smaller dt runs more of them per record)
@@ -244,6 +258,11 @@ def run(scene: Scene, *, progress=None, resume_file: Path | None = None, stop_af
         tunnelled = [set(t) for t in saved["tunnelled"]]
         enlarged, worst = saved["enlarged"], saved["max_overlap"]
         steps, events = saved["steps"], list(saved["dt_events"])
+        tallied = list(saved["tallied"])
+        if scene.tally is not None:  # the window of this run (a longer run moves its end)
+            window = np.broadcast_to(np.asarray(scene.schedule.window, float),
+                                     np.shape(run.tally.window))
+            run = replace(run, tally=replace(run.tally, window=jax.numpy.asarray(window)))
         clock.update(before=saved["wall_s"], compiled_before=saved["compile_s"],
                      invocations=saved["invocations"] + 1)
     # a run whose chunks were redone at a smaller step records every 2^k steps as many
@@ -288,6 +307,8 @@ def run(scene: Scene, *, progress=None, resume_file: Path | None = None, stop_af
                                       zip(first["taken_out"], gone, strict=True)]
         first["good"] = now
         parts.append(rec)
+        if now.tally is not None:
+            tallied.append((np.asarray(now.tally.time), np.asarray(now.tally.sums)))
         done += rec.time.shape[-1]
         steps += rec.time.shape[-1] * every
         if on_frame is not None:
@@ -302,7 +323,7 @@ def run(scene: Scene, *, progress=None, resume_file: Path | None = None, stop_af
                                           "run": (jax.tree_util.tree_map(np.asarray, now)
                                                   if kept is None else kept),
                                           "done": done, "parts": parts, "steps": steps,
-                                          "dt_events": events,
+                                          "dt_events": events, "tallied": tallied,
                                           "tunnelled": [sorted(t) for t in tunnelled],
                                           "enlarged": enlarged, "max_overlap": worst,
                                           "wall_s": elapsed(), "compile_s": compiled(),
@@ -351,7 +372,7 @@ def run(scene: Scene, *, progress=None, resume_file: Path | None = None, stop_af
             "x": scene.position, "r": scene.radius, "dt": sched.dt / 2 ** len(events),
             "replicas": replicas, "steps": steps, "record_every": every,
             "steps_per_contact": scene.steps_per_contact * 2 ** len(events),
-            "dt_events": events,
+            "dt_events": events, "tally": _tally_result(run, tallied),
             "taken_out": first["taken_out"] if batched else first["taken_out"][0],
             "tunnelled": [sorted(t) for t in tunnelled] if batched else sorted(tunnelled[0]),
             "wall_material": scene.wall_material, "list_enlargements": enlarged,

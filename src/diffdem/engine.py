@@ -104,6 +104,9 @@ class Spec:
 
     model: Model
     lists: nb.NeighborSpec  # the grid and every list capacity
+    #: what every step adds to ``Run.tally`` (None: nothing): an object with ``update(tally,
+    #: state, forces, params, layout, model) -> tally``, hashable (diffdem.surface.Patches)
+    tally: object = None
 
 
 @jax.tree_util.register_dataclass
@@ -117,6 +120,8 @@ class Run:
     nbrs: nb.Neighbors
     layout: Layout  # material of every body; its pairs are replaced by the lists at each step
     spec: Spec = field(metadata=dict(static=True))
+    #: what ``spec.tally`` has accumulated over the steps (a pytree; None without one)
+    tally: object = None
 
 
 def step(run: Run, params: Params, axis_name=None, pair_axis=None) -> tuple[Run, Forces]:
@@ -132,8 +137,12 @@ def step(run: Run, params: Params, axis_name=None, pair_axis=None) -> tuple[Run,
                             barriers=axis_name is None)
     if pair_axis is not None:
         layout = replace(layout, pair_axis=pair_axis)
-    state, f = integrate.step(state, params, layout, run.spec.model)
-    return replace(run, state=state, nbrs=nb.saw_contacts(lists, nbrs, f.touching)), f
+    new, f = integrate.step(state, params, layout, run.spec.model)
+    tally = run.tally
+    if run.spec.tally is not None:  # the forces of the step, at the state they were taken at
+        tally = run.spec.tally.update(tally, state, f, params, layout, run.spec.model)
+    return replace(run, state=new, nbrs=nb.saw_contacts(lists, nbrs, f.touching),
+                   tally=tally), f
 
 
 def rollout(run: Run, params: Params, n_records: int, record_every: int = 1,
@@ -164,21 +173,22 @@ def rollout(run: Run, params: Params, n_records: int, record_every: int = 1,
 
     def segment(carry, _):
         def body(c, _):
-            r, f = step(replace(run, state=c[0], nbrs=c[1]), params, axis_name, pair_axis)
+            r, f = step(replace(run, state=c[0], nbrs=c[1], tally=c[2]), params, axis_name,
+                        pair_axis)
             if exchange is not None:
                 r, f = exchange(r, f)
-            return (r.state, r.nbrs), (f.wall_force, f.wall_torque)
+            return (r.state, r.nbrs, r.tally), (f.wall_force, f.wall_torque)
 
         step_fn = jax.checkpoint(body) if checkpoint else body
-        (s, n), (wf, wt) = jax.lax.scan(step_fn, carry, None, length=record_every)
+        (s, n, t), (wf, wt) = jax.lax.scan(step_fn, carry, None, length=record_every)
         x, v, w = ((s.position, s.velocity, s.spin) if particles  # (empty: varying as s does)
                    else (jnp.zeros((0, 3), s.position.dtype) + 0.0 * s.time,) * 3)
         rec = Recorded(s.time, x, v, w, wf[-1], jnp.mean(wf, 0), wt[-1], jnp.mean(wt, 0),
                        n.builds, None if observe is None else observe(s, params))
-        return (s, n), rec
+        return (s, n, t), rec
 
     seg = jax.checkpoint(segment) if checkpoint else segment
-    carry, xs = (run.state, run.nbrs), None
+    carry, xs = (run.state, run.nbrs, run.tally), None
     if active is not None:
         shapes = jax.eval_shape(seg, carry, None)[1]
         run_seg, xs = seg, jnp.arange(n_records)
@@ -191,8 +201,8 @@ def rollout(run: Run, params: Params, n_records: int, record_every: int = 1,
         def seg(c, k):  # noqa: F811  (the segment, or nothing past ``active``)
             return jax.lax.cond(k < active, lambda c: run_seg(c, None), idle, c)
 
-    (state, nbrs), recs = jax.lax.scan(seg, carry, xs, length=n_records)
-    return replace(run, state=state, nbrs=nbrs), recs
+    (state, nbrs, tally), recs = jax.lax.scan(seg, carry, xs, length=n_records)
+    return replace(run, state=state, nbrs=nbrs, tally=tally), recs
 
 
 def _rollout_batch(run: Run, params: Params, n_records: int, record_every: int,
@@ -277,6 +287,15 @@ def broadcast(tree, size: int):
     return jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (size,) + jnp.shape(a)), tree)
 
 
+def tallying(run: Run, tally, window) -> Run:
+    """``run`` with ``tally`` (e.g. :class:`diffdem.surface.Patches`) added to every step from
+    an empty start over the averaging ``window`` (lo, hi) s (one Run, before a batch is made
+    of it)."""
+    return replace(run, spec=replace(run.spec, tally=tally),
+                   tally=tally.init(run.state.position.shape[0], window,
+                                    run.state.position.dtype))
+
+
 def with_dt(run: Run, dt: float) -> Run:
     """``run`` continued at time step ``dt`` (s): its Spec's model at ``dt``, and the stored
     (half-step) velocities and spins moved to what the new step needs: the velocity at the
@@ -327,7 +346,7 @@ def _resized(run: Run, seen: nb.Neighbors, lists: nb.NeighborSpec, batched: bool
         return state, nbrs
 
     state, nbrs = _map(one, batched)(run.state, run.nbrs, seen)
-    return Run(state, nbrs, run.layout, replace(run.spec, lists=lists))
+    return replace(run, state=state, nbrs=nbrs, spec=replace(run.spec, lists=lists))
 
 
 def _rebuild_states(state, nbrs, params, live, lists: nb.NeighborSpec, batched: bool):
@@ -348,7 +367,7 @@ def _rebuilt(run: Run, params: Params, lists: nb.NeighborSpec, batched: bool) ->
     """Fresh lists sized ``lists`` at ``run``'s positions, springs carried over."""
     state, nbrs = _rebuild_jit(run.state, run.nbrs, params, run.layout.live, lists=lists,
                                batched=batched)
-    return Run(state, nbrs, run.layout, replace(run.spec, lists=lists))
+    return replace(run, state=state, nbrs=nbrs, spec=replace(run.spec, lists=lists))
 
 
 def refit(run: Run, params: Params, factor: float = 1.15, batched: bool = False) -> Run:
@@ -363,7 +382,7 @@ def refit(run: Run, params: Params, factor: float = 1.15, batched: bool = False)
     lists = nb.shrink(run.spec.lists, nb.worst(run.nbrs), factor)
     nbrs, state = nb.cut(lists, run.nbrs, run.state)
     nbrs = nb.census(lists, nbrs, state.position, params.radius)  # counted afresh from here
-    return Run(state, nbrs, run.layout, replace(run.spec, lists=lists))
+    return replace(run, state=state, nbrs=nbrs, spec=replace(run.spec, lists=lists))
 
 
 #: ``simulate(refit_at="auto")`` cuts the lists (:func:`refit`) after a chunk only where the

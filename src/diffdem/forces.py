@@ -72,6 +72,19 @@ class PairForces(NamedTuple):
     walls: tuple = ()  # WallForces of the walls whose contacts ran with the pairs' law
 
 
+class ContactDetail(NamedTuple):
+    """Per contact of one wall, what the law saw and gave (F,) each: what a tally of the
+    wall's surface reads (:mod:`diffdem.surface`); a step that does not read it computes
+    none of it (the compiled program drops unused results)."""
+
+    delta: jnp.ndarray  # (F,) overlap, > 0 in contact
+    normal: jnp.ndarray  # (F, 3) unit normal, wall -> sphere
+    point: jnp.ndarray  # (F, 3) the contact point (middle of the overlap), lab frame
+    velocity: jnp.ndarray  # (F, 3) sphere's contact point minus the wall's, at the step's instant
+    normal_force: jnp.ndarray  # (F,) compression > 0
+    tangential_force: jnp.ndarray  # (F, 3) on the sphere
+
+
 class WallForces(NamedTuple):
     particle: jnp.ndarray | None  # (F,) the spheres of the rows, None: every sphere in order
     force: jnp.ndarray  # (F, 3) on the spheres
@@ -79,6 +92,7 @@ class WallForces(NamedTuple):
     spring: jnp.ndarray  # (F, 3) the contacts' new tangential springs
     on_wall: jnp.ndarray  # (3,) force of the spheres on the wall
     on_wall_torque: jnp.ndarray  # (3,) its torque about the lab origin
+    detail: ContactDetail | None = None
 
 
 def overlap(b: Bodies, pair_i, pair_j):
@@ -218,7 +232,8 @@ def _listed_forces(b: Bodies, tab: Tables, i, j, spring, model, barriers: bool =
     out, start = [], p
     for g in wg:
         f = g.normal.shape[0]
-        out.append(wall_result(g, type(res_all)(*(a[start:start + f] for a in res_all))))
+        out.append(wall_result(g, type(res_all)(*(a[start:start + f] for a in res_all)),
+                               merged[0][start:start + f], merged[3][start:start + f]))
         start += f
     return PairForces(rows, res.spring, res.normal, jnp.sum(delta > 0, dtype=jnp.int32),
                       tuple(out))
@@ -265,7 +280,8 @@ def _near_wall_forces(b: Bodies, tab: Tables, wall, material, pairs, spring, t, 
             return jnp.zeros((f,) + a.shape[1:], a.dtype).at[slot].set(a, mode="drop")
 
         return WallForces(particle, back(res.force), back(res.torque), back(res.spring),
-                          res.on_wall, res.on_wall_torque)
+                          res.on_wall, res.on_wall_torque,
+                          ContactDetail(*(back(a) for a in res.detail)))
 
     def every(_):
         return _all_wall_forces(b, tab, wall, material, pairs, spring, t, model)
@@ -320,10 +336,13 @@ def wall_geometry(b: Bodies, tab: Tables, wall, material, pairs, spring, t) -> W
                         s.position, s.weight)
 
 
-def wall_result(g: WallGeometry, res) -> WallForces:
-    """The rows and the wall's force and torque from the law's result on ``g``."""
+def wall_result(g: WallGeometry, res, delta=None, v_damp=None) -> WallForces:
+    """The rows and the wall's force and torque from the law's result on ``g`` (``delta``
+    and ``v_damp``: the law's, where ``g`` no longer holds them), and the contacts' detail."""
     torque = jnp.cross(-g.lever * g.normal, res.tangential)
     contact_point = g.position - g.lever * g.normal
     counted = res.force if g.weight is None else res.force * g.weight[:, None]
+    detail = ContactDetail(g.delta if delta is None else delta, g.normal, contact_point,
+                           g.v_damp if v_damp is None else v_damp, res.normal, res.tangential)
     return WallForces(g.particle, res.force, torque, res.spring, -jnp.sum(counted, axis=0),
-                      -jnp.sum(jnp.cross(contact_point, counted), axis=0))
+                      -jnp.sum(jnp.cross(contact_point, counted), axis=0), detail)

@@ -168,6 +168,8 @@ class Forces(NamedTuple):
     wall_torque: jnp.ndarray | None = None  # (W, 3) torque on each wall about the lab origin
     listed_spring: tuple = ()  # as State.listed_spring
     touching: jnp.ndarray | None = None  # () int: pairs in contact at this step
+    #: per wall, its contacts' rows and detail (diffdem.forces.WallForces)
+    walls: tuple = ()
 
 
 class Snapshot(NamedTuple):
@@ -270,7 +272,7 @@ def compute_forces(state: State, params: Params, layout: Layout, model: Model) -
     else:
         pairs, both = _split_pair_forces(bodies, tables, layout, state.pair_spring, model)
         force, torque, rows = both[:, :3], both[:, 3:], []
-    on_wall, on_wall_torque, wall_spring, listed_spring = [], [], [], []
+    on_wall, on_wall_torque, wall_spring, listed_spring, each = [], [], [], [], []
     for k, wall in enumerate(params.walls):
         is_listed = wall_pairs[k] is not None
         if k in merged:
@@ -287,6 +289,7 @@ def compute_forces(state: State, params: Params, layout: Layout, model: Model) -
         listed_spring.append(wf.spring if is_listed else listed[k])
         on_wall.append(wf.on_wall)
         on_wall_torque.append(wf.on_wall_torque)
+        each.append(wf)
     if rows:
         both = _rows_added(rows, jnp.zeros((x.shape[0], 6), x.dtype))
         force, torque = force + both[:, :3], torque + both[:, 3:]
@@ -295,7 +298,8 @@ def compute_forces(state: State, params: Params, layout: Layout, model: Model) -
     has_list = any(s is not None for s in listed_spring)
     return Forces(force, torque, pairs.spring, tuple(wall_spring) if n_walls else
                   state.wall_spring, wall_force, pairs.normal, wall_torque,
-                  tuple(listed_spring) if has_list else state.listed_spring, pairs.touching)
+                  tuple(listed_spring) if has_list else state.listed_spring, pairs.touching,
+                  tuple(each))
 
 
 def _rows_added(rows, base):

@@ -21,10 +21,12 @@ def write_json(path: Path, obj) -> Path:
     return Path(path)
 
 
-def write_h5(path: Path, scene, res: dict, summary: dict, series: dict) -> Path:
+def write_h5(path: Path, scene, res: dict, summary: dict, series: dict,
+             surface: dict | None = None) -> Path:
     """HDF5: the series (group ``scene.series_group``) with the lab-frame force of each wall
     ``scene.lab_forces`` names, the scene's parameters (attributes of ``parameters``), the
-    final state, the summary and the provenance (file attributes, JSON)."""
+    final state, the summary and the provenance (file attributes, JSON); a surface map's
+    arrays (group ``surface``, :func:`diffdem.surface_maps.h5_arrays`)."""
     from diffdem.io.hdf5 import write_hdf5
     from diffdem.provenance import provenance
 
@@ -33,7 +35,12 @@ def write_h5(path: Path, scene, res: dict, summary: dict, series: dict) -> Path:
         data[name] = res["records"].wall_force_mean[..., wall, :]
     final = {"position_m": np.asarray(res["state"].position),  # (replicas,) N, 3
              "velocity_m_s": np.asarray(res["state"].velocity), "radius_m": res["r"]}
-    return write_hdf5(path, {scene.series_group: data, "parameters": {}, "final_state": final},
+    groups = {scene.series_group: data, "parameters": {}, "final_state": final}
+    if surface is not None:
+        from diffdem.surface_maps import h5_arrays
+
+        groups["surface"] = h5_arrays(scene.tally, surface)
+    return write_hdf5(path, groups,
                       group_attrs={"parameters": scene.parameters},
                       attrs={"summary_json": json.dumps(summary),
                              "provenance_json": json.dumps(provenance(), default=str)})
@@ -154,19 +161,35 @@ def plot_series(path: Path, series: dict, summary: dict, name: str, unit: str,
     plt.close(fig)
 
 
-def write_run(out: Path, scene, res: dict, summary: dict, series: dict) -> list[str]:
+def write_run(out: Path, scene, res: dict, summary: dict, series: dict,
+              surface: dict | None = None) -> list[str]:
     """FILE.h5 (:func:`write_h5`), FILE.png (the first summarised series over time) and
-    FILE_network.png (replica 0's interaction network at the end); returns their paths."""
+    FILE_network.png (replica 0's interaction network at the end); with a ``surface`` map
+    (:func:`diffdem.surface_maps.maps`) FILE_surface.vtu (the workpiece's patches with every
+    statistic as cell data, where the workpiece stands when the drag starts),
+    FILE_surface.png (heat maps) and FILE_impacts.png (the impact spectrum); returns their
+    paths."""
     from diffdem.observables import replica
 
-    write_h5(out, scene, res, summary, series)
+    write_h5(out, scene, res, summary, series, surface)
     name, unit = scene.summarised[0]
     with replacing(out.with_suffix(".png")) as tmp:
         plot_series(tmp, series, summary, name, unit, scene.references.get(name, ()))
     net = out.with_name(out.stem + "_network.png")
     with replacing(net) as tmp:
         plot_network(tmp, replica(res, 0)["run"], res["params"], scene)
-    return [str(out), str(out.with_suffix(".png")), str(net)]
+    written = [str(out), str(out.with_suffix(".png")), str(net)]
+    if surface is not None:
+        from diffdem import surface_maps as sm
+
+        probe = summary.get("surface", {}).get("probe")
+        written += [str(sm.write_vtk(out.with_name(out.stem + "_surface.vtu"), scene.tally,
+                                     surface)),
+                    str(sm.plot_maps(out.with_name(out.stem + "_surface.png"), scene.tally,
+                                     surface)),
+                    str(sm.plot_spectrum(out.with_name(out.stem + "_impacts.png"), scene.tally,
+                                         surface, probe))]
+    return written
 
 
 def speed(res: dict) -> float | None:

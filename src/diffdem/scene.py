@@ -136,6 +136,9 @@ class Scene:
     census_warnings: Callable | None = None
     reported: dict = field(default_factory=dict)  # entries every summary of the scene carries
     particle_material: np.ndarray | None = None  # (N,) material index (None: all 0)
+    #: the patches of a wall whose contact intensities every step tallies over the window
+    #: (diffdem.surface.Patches; None: none)
+    tally: object = None
     #: a chunk the health checks refuse is redone from the last good state at half the step,
     #: at most this many times (0: exit 3 at once; :func:`diffdem.driver.run`)
     retries: int = 3

@@ -26,24 +26,34 @@ class BlockSEM(NamedTuple):
     converged: bool  # the estimate levelled off before the largest blocks
 
 
-def block_sem(x, min_blocks: int = 8) -> BlockSEM:
-    """Standard error of the mean of a correlated series by block averaging."""
+def block_sems(x, min_blocks: int = 8) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`block_sem` of many series at once, along the first axis of ``x`` (T, ...):
+    (standard errors, block lengths, levelled off), each of shape ``x.shape[1:]``."""
     x = np.asarray(x, dtype=float)
-    if x.size < 2 * min_blocks:
-        raise ValueError(f"block_sem needs at least {2 * min_blocks} samples, got {x.size}")
-    estimates = []
+    t = x.shape[0]
+    if t < 2 * min_blocks:
+        raise ValueError(f"block_sem needs at least {2 * min_blocks} samples, got {t}")
+    estimates, lengths = [], []
     length = 1
-    while x.size // length >= min_blocks:
-        n = x.size // length
-        means = x[: n * length].reshape(n, length).mean(axis=1)
-        estimates.append((float(np.std(means, ddof=1) / np.sqrt(n)), length, n))
+    while t // length >= min_blocks:
+        n = t // length
+        means = x[: n * length].reshape((n, length) + x.shape[1:]).mean(axis=1)
+        estimates.append(np.std(means, axis=0, ddof=1) / np.sqrt(n))
+        lengths.append(length)
         length *= 2
-    best = max(range(len(estimates)), key=lambda k: estimates[k][0])
-    sem, length, n = estimates[best]
+    estimates = np.stack(estimates)
+    best = np.argmax(estimates, axis=0)
     # levelled off: the estimate stopped growing before the largest blocks (past the plateau
     # the estimates only scatter, by ~1/sqrt(2 (blocks - 1)))
-    converged = best < len(estimates) - 2
-    return BlockSEM(sem, length, n, converged)
+    return (np.take_along_axis(estimates, best[None], 0)[0], np.asarray(lengths)[best],
+            best < len(lengths) - 2)
+
+
+def block_sem(x, min_blocks: int = 8) -> BlockSEM:
+    """Standard error of the mean of a correlated series by block averaging."""
+    x = np.asarray(x, dtype=float).reshape(-1)
+    sem, length, converged = block_sems(x, min_blocks)
+    return BlockSEM(float(sem), int(length), x.size // int(length), bool(converged))
 
 
 def lowpass(x, sample_rate: float, cutoff: float, order: int = 4) -> np.ndarray:

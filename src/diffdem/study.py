@@ -11,7 +11,7 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
-from diffdem import driver, outputs
+from diffdem import driver, outputs, surface_maps
 from diffdem.health import MIN_OVERLAP_ULPS
 from diffdem.io.lock import holding
 from diffdem.observables import MAX_REPLICA_CORRELATION, summarise
@@ -109,8 +109,13 @@ def _simulate(scene, out, progress, vtk_dir):
     summary.update(facts(scene, res))
     summary.update(scene.reported)
     summary["warnings"] = warnings(scene, summary, res)
+    surface = surface_maps.report(scene, res)
+    if surface is not None:  # the contact intensities on the workpiece's patches
+        summary["surface"] = surface[0]
+        summary["warnings"] += surface[0]["warnings"]
     if out is not None:
-        summary["outputs"] = outputs.write_run(out, scene, res, summary, series)
+        summary["outputs"] = outputs.write_run(out, scene, res, summary, series,
+                                               None if surface is None else surface[1])
     return summary, res
 
 

@@ -17,7 +17,7 @@ OVERRIDES = {"stiffness_scale": ("run", "stiffness_scale"), "revolutions": ("run
              "settle_time": ("run", "settle_time"), "dt": ("run", "dt"),
              "rod_speed": ("rod", "speed"), "particles": ("media", "count"),
              "walls": ("walls", "model"), "replicas": ("run", "replicas"),
-             "preset": ("run", "preset")}
+             "preset": ("run", "preset"), "surface_map": ("surface", "map")}
 def add_arguments(p):
     p.add_argument("config", nargs="?", help="scene TOML (every key: docs/bowl.md)")
     p.add_argument("--preset", metavar="NAME",
@@ -38,6 +38,10 @@ def add_arguments(p):
     p.add_argument("--replicas", type=int, metavar="R",
                    help="R independent replicas in one vmapped batch (run.replicas): the "
                    "mean's standard error from their scatter too")
+    p.add_argument("--surface-map", action="store_const", const="on",
+                   help="tally the contacts on the rod's surface patch by patch over the "
+                   "window (surface.map): stresses, impacts, energies, the Preston integral; "
+                   "with --out also FILE_surface.vtu, FILE_surface.png, FILE_impacts.png")
     add_outputs(p, "the force series", "at the start and every 5 ms of simulated time")
 
 
@@ -89,6 +93,14 @@ def run(args) -> int:
           + (f"{wall:.0f} s{runs} ({summary['compile_time_s']:.0f} s of it compiling), "
              f"{summary['particle_steps_per_s']:.3g} particle-steps/s" if wall is not None
              else "wall time unknown"))
+    if "surface" in summary:
+        t = summary["surface"]["totals"]
+        print(f"  rod surface ({t['patches']} patches): {t['impacts_per_s']:.4g} impacts/s "
+              f"(cap {t['impacts_per_s_cap']:.4g}), mean normal speed "
+              + ("-" if t["mean_impact_speed_m_s"] is None
+                 else f"{t['mean_impact_speed_m_s']:.3g} m/s")
+              + f", Preston rate {t['preston_rate_N_m_s']:.3g} N m/s, force along "
+              f"{t['force_along_N']:.3f} N summed over the patches")
     for w in warnings:
         print(f"  warning: {w}")
     if out is not None:

@@ -60,3 +60,24 @@ def write_surface(path: str | Path, corners):
     """Triangles from (T, 3, 3) corner coordinates (m)."""
     c = np.asarray(corners, float).reshape(-1, 3)
     _write(path, c, [("triangle", np.arange(len(c)).reshape(-1, 3))])
+
+
+def write_polygons(path: str | Path, polygons, fields: dict) -> Path:
+    """One polygon cell per entry of ``polygons`` ((V, 3) corners in order, m), ``fields``:
+    name -> (cells,) cell data, and a ``patch`` field with each cell's index (VTU keeps
+    polygons of one corner count per block: the cells are grouped by it)."""
+    points, blocks = [], {}
+    start = 0
+    for k, poly in enumerate(polygons):
+        poly = np.asarray(poly, float)
+        points.append(poly)
+        blocks.setdefault(len(poly), []).append((k, np.arange(start, start + len(poly))))
+        start += len(poly)
+    cells, order = [], []
+    for _, members in sorted(blocks.items()):
+        cells.append(("polygon", np.stack([idx for _, idx in members])))
+        order.append(np.array([k for k, _ in members]))
+    data = {name: [np.asarray(v, float)[o] for o in order] for name, v in fields.items()}
+    data["patch"] = [o.astype(float) for o in order]
+    _write(path, np.concatenate(points), cells, cell_data=data)
+    return Path(path)

@@ -135,6 +135,33 @@ BOWL_TABLES = {
                             lo=8, hi=100_000, default_text="as many as make the rod's flats "
                             "as deep as the bowl's (at least 8)"),
     },
+    "surface": {
+        "map": Key(STRING, "off", "–", "`\"on\"`: tally the contacts on the rod's surface, "
+                   "patch by patch, over the averaging window (contact intensities: "
+                   "docs/surface.md); `diffdem bowl --surface-map` sets it",
+                   choices=("off", "on")),
+        "angle_bins": Key(INTEGER, 24, "–", "patches around the rod (angle from its direction "
+                          "of motion, towards the bowl's wall)", lo=4, hi=720),
+        "height_step": Key(NUMBER, 0.005, "m", "height of a side patch (the side from "
+                           "rod.bottom to rod.top is cut into equal bins at most this high)",
+                           **_POS),
+        "cap_rings": Key(INTEGER, 2, "–", "rings of equal area on the rod's bottom cap (times "
+                         "the angle bins)", lo=1, hi=100),
+        "impact_speed": Key(NUMBER, 0.05, "m/s", "a contact is an impact when its normal "
+                            "approach speed at the first touch exceeds this", lo=0.0),
+        "assignment": Key(STRING, "nearest", "–", "`\"nearest\"`: a contact counts on the patch "
+                          "it lies on; `\"smooth\"`: shared between the four nearest patch "
+                          "centres with linear weights (differentiable maps)",
+                          choices=("nearest", "smooth")),
+        "histogram_bins": Key(INTEGER, 30, "–", "bins of each impact histogram (speeds, "
+                              "angle, energy, peak force, duration)", lo=4, hi=1000),
+        "probe_angle": Key(NUMBER, 0.0, "deg", "the virtual probe's centre: angle around the "
+                           "rod (0: the front)", lo=0.0, hi=360.0, open=(False, True)),
+        "probe_height": Key(NUMBER, 0.03, "m", "the virtual probe's centre: height above the "
+                            "floor", lo=0.0),
+        "probe_radius": Key(NUMBER, 0.002, "m", "the virtual probe's radius (a laser probe's "
+                            "spot): it reads the patches whose centres lie within it", **_POS),
+    },
 }
 
 PACKING_COLUMNS = ("x_m", "y_m", "z_m", "radius_m")
@@ -429,6 +456,56 @@ def build(cfg: BowlConfig, x: np.ndarray, r: np.ndarray, meshes=None):
     return params, (1,) * len(walls), omega, rod_wall
 
 
+def check_surface(cfg: BowlConfig):
+    """InputError for a ``[surface]`` table the rod cannot take: an STL rod, a probe off the
+    rod's side."""
+    srf, rod = cfg["surface"], cfg["rod"]
+    if srf["map"] != "on":
+        return
+    if cfg["walls"]["model"] == "stl":
+        raise InputError(f"{cfg.source}: surface.map = \"on\" needs the analytic or facet rod "
+                         "(walls.model); an STL workpiece's facets are not yet patches")
+    if srf["probe_height"] < rod["bottom"] or srf["probe_height"] > rod["top"]:
+        raise InputError(f"{cfg.source}: surface.probe_height = {plain(srf['probe_height'])} m "
+                         f"is not on the rod's side ({plain(rod['bottom'])} to "
+                         f"{plain(rod['top'])} m)")
+
+
+def surface_patches(cfg: BowlConfig, r: np.ndarray, record_dt: float, rod_wall: int,
+                    meshes=None):
+    """The rod's patches (:class:`diffdem.surface.Patches`) of the ``[surface]`` table, or
+    None when it is off; the impact histograms' ranges from the scene's scales: speeds up to
+    three times the rod's, peak forces and durations from the Hertz impact of a mean sphere on
+    the rod between the impact threshold and that speed."""
+    from diffdem.surface import Bins, Patches
+
+    srf = cfg["surface"]
+    if srf["map"] != "on":
+        return None
+    rod, c = cfg["rod"], cfg["ceramic"]
+    e_c, e_s = moduli(cfg)
+    e_eq = float(effective_modulus(e_c, c["poisson_ratio"], e_s, cfg["steel"]["poisson_ratio"]))
+    r_mean = float(np.mean(r))
+    m = float(sphere_mass(r_mean, c["density"]))
+    kn = float(hertz_stiffness(e_eq, r_mean * rod["radius"] / (r_mean + rod["radius"])))
+    v_max = 3.0 * max(rod["speed"], 0.1)
+    v_low = max(srf["impact_speed"], 0.01 * v_max)
+    slow, fast = hertz_impact(m, kn, v_low), hertz_impact(m, kn, v_max)
+    b = srf["histogram_bins"]
+    bins = (Bins(0.0, v_max, b), Bins(0.0, v_max, b), Bins(0.0, 90.0, b),
+            Bins(0.5 * m * v_low**2 / 10, 0.5 * m * v_max**2, b, True),
+            Bins(0.3 * slow.force_max, 3.0 * fast.force_max, b, True),
+            Bins(0.3 * fast.duration, 1000.0 * slow.duration, b, True))
+    span = rod["top"] - rod["bottom"]
+    return Patches(wall=rod_wall, center=(rod["axis_distance"], 0.0), forward=(0.0, 1.0),
+                   radius=rod["radius"], bottom=rod["bottom"], top=rod["top"],
+                   angles=srf["angle_bins"], heights=max(1, math.ceil(span / srf["height_step"]
+                                                                       - 1e-9)),
+                   rings=srf["cap_rings"], impact_speed=srf["impact_speed"],
+                   record_dt=record_dt, bins=bins, smooth=srf["assignment"] == "smooth",
+                   probe=(srf["probe_angle"], srf["probe_height"], srf["probe_radius"]))
+
+
 def domain(cfg: BowlConfig, r: np.ndarray, meshes=None):
     """Corners of the cell grid: the bowl plus a margin (spheres thrown out stay correct)."""
     R, floor, rim = extent(cfg, meshes)
@@ -576,6 +653,7 @@ def scene(cfg: BowlConfig):
     from diffdem.integrate import Model
     from diffdem.scene import Scene, Schedule
 
+    check_surface(cfg)
     meshes = stl_walls(cfg) if cfg["walls"]["model"] == "stl" else None
     x, r = read_packing(cfg.packing or packaged_packing(), cfg["media"].get("count"))
     check_geometry(cfg, x, r, meshes)
@@ -628,6 +706,7 @@ def scene(cfg: BowlConfig):
         references={"F_n": (("measured (Uhlmann et al. 2015)",) + MEASURED_F_N,
                             ("paper's Yade model", PAPER_DEM_F_N[0], None))},
         outline=_outline(cfg, R, rim, omega), census_warnings=census_warnings,
+        tally=surface_patches(cfg, r, dt * record_every, rod_wall, meshes),
         reported={"walls": cfg["walls"]["model"],
                   "stiffness_scale": cfg["run"]["stiffness_scale"],
                   "rod_speed_m_s": cfg["rod"]["speed"]},

@@ -1,0 +1,331 @@
+"""Contact intensities per patch of a workpiece, from a run's tally (:mod:`diffdem.surface`):
+rates and stresses per area with their standard errors, the totals, a virtual probe, and the
+files (VTK surface with cell data, heat map, impact spectrum, HDF5 arrays).
+
+Every statistic is a ratio of two sums over the averaging window, a quantity's and the
+window's time (or, for a mean per impact, the impacts'). Its standard error comes from the
+chunks' sums (a chunk is the driver's unit, 5 ms of the bowl): the residuals ``x_c - R t_c``
+of the chunks, block-averaged (:func:`diffdem.statistics.block_sems`), which is the error of
+a ratio of correlated sums; replicas are pooled as :func:`diffdem.statistics.pool` pools means
+(the window-weighted mean, the larger of the combined block errors and the replicas' scatter).
+Fewer than 16 chunks in the window give no error (NaN), and every map says whether each
+error had levelled off.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+
+from diffdem.statistics import block_sems
+from diffdem.surface import HISTOGRAMS, QUANTITIES, Q
+
+#: name -> (numerator, denominator: "time" or a quantity, per area, unit): the per-patch
+#: statistics of a map
+STATISTICS = {
+    "contacts": ("contact_time", "time", False, "–"),
+    "occupancy": ("occupied_time", "time", False, "–"),
+    "force_along_N": ("impulse_along", "time", False, "N"),
+    "force_radial_N": ("impulse_radial", "time", False, "N"),
+    "force_z_N": ("impulse_z", "time", False, "N"),
+    "normal_stress_Pa": ("normal_impulse", "time", True, "Pa"),
+    "tangential_stress_Pa": ("tangential_impulse", "time", True, "Pa"),
+    "impact_rate_per_m2_s": ("impacts", "time", True, "1/(m² s)"),
+    "touch_rate_per_m2_s": ("touches", "time", True, "1/(m² s)"),
+    "mean_impact_speed_m_s": ("impact_speed", "impacts", False, "m/s"),
+    "impact_power_W_m2": ("impact_energy", "time", True, "W/m²"),
+    "normal_dissipation_W_m2": ("normal_work", "time", True, "W/m²"),
+    "normal_loading_W_m2": ("normal_loading_work", "time", True, "W/m²"),
+    "tangential_dissipation_W_m2": ("tangential_dissipation", "time", True, "W/m²"),
+    "preston_rate_Pa_m_s": ("preston", "time", True, "Pa m/s"),
+}
+#: chunks a window must hold for an error (block averaging needs blocks of several chunks)
+MIN_CHUNKS = 16
+
+
+def _increments(cumulative):
+    """Per-chunk sums from cumulative ones (C, ...)."""
+    c = np.asarray(cumulative, float)
+    return np.diff(np.concatenate([np.zeros_like(c[:1]), c]), axis=0)
+
+
+def _ratio(num, den):
+    """(ratio, standard error, levelled off) of the sums of ``num`` and ``den`` (C, ...) over
+    their chunks; only chunks with a denominator count."""
+    total_n, total_d = num.sum(0), den.sum(0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        r = np.where(total_d > 0, total_n / np.where(total_d > 0, total_d, 1.0), 0.0)
+    used = np.any(den > 0, axis=tuple(range(1, den.ndim))) if den.ndim > 1 else den > 0
+    n, d = num[used], den[used]
+    if len(n) < MIN_CHUNKS:
+        return r, np.full(np.shape(r), np.nan), np.zeros(np.shape(r), bool)
+    mean_d = np.where(d.mean(0) > 0, d.mean(0), 1.0)
+    resid = (n - r * d) / mean_d
+    sem, _, converged = block_sems(resid)
+    return r, np.where(total_d > 0, sem, 0.0), converged | (total_d <= 0)
+
+
+def _pooled(values, sems, weights):
+    """Replicas (leading axis) pooled: window-weighted mean and the larger of the combined
+    errors and the scatter (:func:`diffdem.statistics.pool`, patch by patch)."""
+    w = np.asarray(weights, float).reshape((-1,) + (1,) * (values.ndim - 1))
+    total = w.sum(0)
+    mean = (w * values).sum(0) / total
+    block = np.sqrt(((w * sems) ** 2).sum(0)) / total
+    if values.shape[0] == 1:
+        return mean, block
+    scatter = np.sqrt((w * (values - mean) ** 2).sum(0) / ((values.shape[0] - 1) * total))
+    return mean, np.maximum(block, scatter)
+
+
+def maps(patches, tally: dict, replicas: int = 1) -> dict:
+    """Per-patch statistics (:data:`STATISTICS`, (P,) each, with ``NAME_sem`` and
+    ``NAME_converged``) of a run's ``tally`` (:func:`diffdem.driver.run`'s ``res["tally"]``),
+    the window's time ``window_s``, the impact histograms summed over the patches' replicas
+    ``hist`` (P, H, B) with ``edges`` (H, B + 1), and the patches' ``areas_m2``."""
+    time = np.asarray(tally["time"], float)
+    sums = np.asarray(tally["sums"], float)
+    if replicas == 1:
+        time, sums = time[:, None], sums[:, None]
+    dt, ds = _increments(time), _increments(sums)  # (C, B), (C, B, P, K)
+    area = patches.areas()
+    out = {"areas_m2": area, "window_s": float(time[-1].sum()),
+           "window_per_replica_s": time[-1].tolist()}
+    for name, (num, den, per_area, _) in STATISTICS.items():
+        values, errors, levelled = [], [], []
+        for b in range(time.shape[1]):
+            n = ds[:, b, :, Q[num]]
+            d = (np.broadcast_to(dt[:, b, None], n.shape) if den == "time"
+                 else ds[:, b, :, Q[den]])
+            r, se, ok = _ratio(n, d)
+            values.append(r / area if per_area else r)
+            errors.append(se / area if per_area else se)
+            levelled.append(ok)
+        weights = (time[-1] if den == "time" else
+                   np.maximum(sums[-1][..., Q[den]].sum(-1), 1e-300))
+        mean, sem = _pooled(np.stack(values), np.stack(errors), weights)
+        out[name], out[f"{name}_sem"] = mean, sem
+        out[f"{name}_converged"] = np.all(np.stack(levelled), 0)
+    # the Preston integral over the window, per area (Pa m): a wear coefficient (1/Pa) times
+    # it is the depth removed
+    out["preston_Pa_m"] = out["preston_rate_Pa_m_s"] * out["window_s"] / time.shape[1]
+    out["preston_Pa_m_sem"] = out["preston_rate_Pa_m_s_sem"] * out["window_s"] / time.shape[1]
+    hist = np.asarray(tally["hist"], float)
+    out["hist"] = hist.sum(0) if replicas > 1 else hist
+    out["edges"] = np.stack([np.asarray(b.edges()) for b in patches.bins])
+    return out
+
+
+def totals(patches, m: dict) -> dict:
+    """JSON totals of a map: the force on the wall summed over its patches (N, the wall's
+    frame: equal to the mean force its records give), side and cap apart, impacts per second
+    and their mean normal speed, powers (W), the Preston integral (N m / s summed over the
+    area), the mean contact number."""
+    side = np.arange(patches.count) < patches.side_count
+    area = m["areas_m2"]
+
+    def total(name, where=slice(None)):
+        per_area = STATISTICS[name][2]
+        v = m[name] * (area if per_area else 1.0)
+        e = m[f"{name}_sem"] * (area if per_area else 1.0)
+        err = float(np.sqrt(np.sum(e[where] ** 2)))
+        return float(v[where].sum()), err if math.isfinite(err) else None
+
+    out = {"window_s": m["window_s"], "patches": patches.count, "side_patches": patches.side_count}
+    for name, key in (("force_along_N", "force_along_N"), ("force_radial_N", "force_radial_N"),
+                      ("force_z_N", "force_z_N"), ("contacts", "contacts"),
+                      ("impact_rate_per_m2_s", "impacts_per_s"),
+                      ("touch_rate_per_m2_s", "touches_per_s"),
+                      ("impact_power_W_m2", "impact_power_W"),
+                      ("normal_dissipation_W_m2", "normal_dissipation_W"),
+                      ("tangential_dissipation_W_m2", "tangential_dissipation_W"),
+                      ("preston_rate_Pa_m_s", "preston_rate_N_m_s")):
+        for part, where in (("", slice(None)), ("_side", side), ("_cap", ~side)):
+            v, e = total(name, where)
+            out[f"{key}{part}"], out[f"{key}{part}_sem"] = v, e
+    # the patches' errors are added as if independent: neighbours correlate, so the totals'
+    # errors are indicative; the force's own error is the records' (the summary's)
+    impacts = m["impact_rate_per_m2_s"] * area
+    out["mean_impact_speed_m_s"] = (float((m["mean_impact_speed_m_s"] * impacts).sum()
+                                          / impacts.sum()) if impacts.sum() > 0 else None)
+    out["errors_levelled_off"] = bool(np.all(m["normal_stress_Pa_converged"]))
+    return out
+
+
+def probe(patches, m: dict, angle_deg: float, height: float, radius: float) -> dict:
+    """The virtual probe: the side patches whose centres lie within ``radius`` (m, along the
+    surface) of (``angle_deg``, ``height``): the impacts' normal-speed distribution there (the
+    measurement a laser probe on the workpiece would make), their rate per area and mean."""
+    a = np.radians(patches.angle_centres() - angle_deg)
+    arc = patches.radius * np.angle(np.exp(1j * a))  # wrapped to +-pi R
+    dz = patches.height_centres() - height
+    near = np.hypot(arc[:, None], dz[None, :]) <= radius
+    if not near.any():  # a probe smaller than a patch reads the patch it stands on
+        near[np.argmin(np.abs(arc)), np.argmin(np.abs(dz))] = True
+    idx = np.flatnonzero(near.reshape(-1))  # side patch index a * heights + h
+    counts = m["hist"][idx, HISTOGRAMS.index("normal_speed")].sum(0)
+    edges = m["edges"][HISTOGRAMS.index("normal_speed")]
+    area = float(m["areas_m2"][idx].sum())
+    n = float(counts.sum())
+    mid = 0.5 * (edges[1:] + edges[:-1])
+    return {"angle_deg": angle_deg, "height_m": height, "radius_m": radius,
+            "patches": idx.tolist(), "area_m2": area, "impacts": n,
+            "impact_rate_per_m2_s": n / (area * m["window_s"]) if m["window_s"] > 0 else 0.0,
+            "mean_normal_speed_m_s": float((counts * mid).sum() / n) if n else None,
+            "normal_speed_edges_m_s": edges.tolist(), "normal_speed_counts": counts.tolist()}
+
+
+def unrolled(patches, values) -> np.ndarray:
+    """The side patches' (P,) values as an (heights, angles) image, height up."""
+    return np.asarray(values)[:patches.side_count].reshape(patches.angles, patches.heights).T
+
+
+def plot_maps(path: Path, patches, m: dict, title: str = "") -> Path:
+    """The unrolled angle-height heat maps of the side (normal stress, impact rate, Preston
+    integral) and the cap's normal stress by angle and ring, one PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from diffdem.io._atomic import replacing
+
+    shown = (("normal_stress_Pa", "mean normal stress (Pa)"),
+             ("impact_rate_per_m2_s", "impacts per m² per s"),
+             ("preston_Pa_m", "Preston integral F_n |v_t| per area (Pa m)"))
+    fig, axes = plt.subplots(1, len(shown) + 1, figsize=(4.2 * (len(shown) + 1), 4.4))
+    ext = (0.0, 360.0, 1e3 * patches.bottom, 1e3 * patches.top)
+    # up to the highest patch any contact reached (and one more): the buried part of the rod
+    touched = np.flatnonzero(unrolled(patches, m["contacts"]).max(axis=1) > 0)
+    dh = 1e3 * (patches.top - patches.bottom) / patches.heights
+    top = ext[3] if not len(touched) else min(ext[3], ext[2] + dh * (touched[-1] + 2))
+    for ax, (name, label) in zip(axes, shown, strict=False):
+        im = ax.imshow(unrolled(patches, m[name]), origin="lower", aspect="auto", extent=ext,
+                       cmap="viridis", interpolation="nearest")
+        fig.colorbar(im, ax=ax, shrink=0.8)
+        ax.set(title=label, xlabel="angle from the direction of motion (deg)",
+               ylabel="height (mm)", ylim=(ext[2], top))
+        ax.set_xticks([0, 90, 180, 270, 360])
+    ax = axes[-1]
+    cap = np.asarray(m["normal_stress_Pa"])[patches.side_count:].reshape(patches.angles,
+                                                                         patches.rings)
+    theta = np.radians(np.linspace(0.0, 360.0, patches.angles + 1))
+    rings = 1e3 * patches.ring_edges()
+    ax.remove()
+    ax = fig.add_subplot(1, len(shown) + 1, len(shown) + 1, projection="polar")
+    ax.set_theta_zero_location("N")
+    ax.set_theta_direction(-1)  # clockwise from the front, seen from above: outward at 90
+    im = ax.pcolormesh(theta, rings, cap.T, cmap="viridis")
+    fig.colorbar(im, ax=ax, shrink=0.8)
+    ax.set_title("cap, seen from above: normal stress (Pa)")
+    fig.suptitle(title or "contact intensities on the rod (front: 0 deg, outward: 90 deg)")
+    fig.tight_layout()
+    with replacing(path) as tmp:
+        fig.savefig(tmp, dpi=110, format="png")
+    plt.close(fig)
+    return Path(path)
+
+
+def plot_spectrum(path: Path, patches, m: dict, probe_result: dict | None = None) -> Path:
+    """The cumulative impact-energy spectrum (impacts per second with energy above E) of the
+    side, the cap and the whole rod, and the impacts' normal-speed distribution (the whole rod
+    and the virtual probe), one PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from diffdem.io._atomic import replacing
+
+    k = HISTOGRAMS.index("energy")
+    edges = m["edges"][k]
+    side = np.arange(patches.count) < patches.side_count
+    fig, (a, b) = plt.subplots(1, 2, figsize=(10, 4))
+    per_s = 1.0 / max(m["window_s"], 1e-300)
+    for where, label in ((slice(None), "whole rod"), (side, "side"), (~side, "cap")):
+        counts = m["hist"][where, k].sum(0)
+        above = counts[::-1].cumsum()[::-1] * per_s
+        a.step(edges[:-1], above, where="post", label=label)
+    a.set(xscale="log", yscale="log", xlabel="impact energy 1/2 m v_n² (J)",
+          ylabel="impacts per second above", title="cumulative impact-energy spectrum")
+    a.legend()
+    k = HISTOGRAMS.index("normal_speed")
+    e = m["edges"][k]
+    mid, width = 0.5 * (e[1:] + e[:-1]), np.diff(e)
+    whole = m["hist"][:, k].sum(0)
+    b.step(mid, whole / max(whole.sum(), 1) / width, where="mid", label="whole rod")
+    if probe_result is not None and probe_result["impacts"]:
+        c = np.asarray(probe_result["normal_speed_counts"])
+        b.step(mid, c / c.sum() / width, where="mid",
+               label=f"probe at {probe_result['angle_deg']:g} deg, "
+               f"{1e3 * probe_result['height_m']:g} mm ({probe_result['impacts']:.0f} impacts)")
+    b.set(xlabel="normal speed at first touch (m/s)", ylabel="probability density (s/m)",
+          title="impact speeds")
+    b.legend()
+    fig.tight_layout()
+    with replacing(path) as tmp:
+        fig.savefig(tmp, dpi=110, format="png")
+    plt.close(fig)
+    return Path(path)
+
+
+def write_vtk(path: Path, patches, m: dict, pose=None) -> Path:
+    """The patches as polygons (body frame, or moved by ``pose`` = (R, c)) with every
+    statistic and its error as cell data: ParaView's surface of the workpiece."""
+    from diffdem.io.vtk import write_polygons
+
+    polys = patches.polygons()
+    if pose is not None:
+        rot, c = (np.asarray(a) for a in pose)
+        polys = [p @ rot.T + c for p in polys]
+    data = {"area_m2": m["areas_m2"]}
+    for name in STATISTICS:
+        data[name], data[f"{name}_sem"] = m[name], m[f"{name}_sem"]
+    data["preston_Pa_m"] = m["preston_Pa_m"]
+    return write_polygons(path, polys, data)
+
+
+def h5_arrays(patches, m: dict) -> dict:
+    """The map's arrays for the HDF5 group ``surface``."""
+    out = {"areas_m2": m["areas_m2"], "hist": m["hist"], "hist_edges": m["edges"],
+           "angle_centres_deg": patches.angle_centres(),
+           "height_centres_m": patches.height_centres(), "ring_edges_m": patches.ring_edges()}
+    for name in STATISTICS:
+        out[name], out[f"{name}_sem"] = m[name], m[f"{name}_sem"]
+    out["preston_Pa_m"], out["preston_Pa_m_sem"] = m["preston_Pa_m"], m["preston_Pa_m_sem"]
+    return out
+
+
+def report(scene, res: dict) -> tuple[dict, dict] | None:
+    """(the summary's ``surface`` entry: patches, totals, probe, warnings; the map) of a run
+    with a tally, None without one."""
+    patches, tally = scene.tally, res.get("tally")
+    if patches is None or tally is None:
+        return None
+    m = maps(patches, tally, res["replicas"])
+    out = {"patches_def": describe(patches), "totals": totals(patches, m)}
+    if patches.probe:
+        out["probe"] = probe(patches, m, *patches.probe)
+    warn = []
+    if not np.all(np.isfinite(m["normal_stress_Pa_sem"])):
+        warn.append(f"the surface map's window holds fewer than {MIN_CHUNKS} chunks: its "
+                    "patches have no standard errors; lengthen the window")
+    elif not out["totals"]["errors_levelled_off"]:
+        warn.append("the surface map's block errors had not levelled off on every patch: the "
+                    "window is short against the flow's correlation time")
+    out["warnings"] = warn
+    return out, m
+
+
+def describe(patches) -> dict:
+    """The patches in words and numbers (the JSON's ``surface.patches_def``)."""
+    return {"angle_bins": patches.angles, "height_bins": patches.heights,
+            "height_step_m": (patches.top - patches.bottom) / patches.heights,
+            "cap_rings": patches.rings, "assignment": "smooth" if patches.smooth else "nearest",
+            "impact_speed_m_s": patches.impact_speed,
+            "angle": "deg from the rod's direction of motion, 90 towards the bowl's wall",
+            "quantities": [f"{n} ({u})" for n, u in QUANTITIES],
+            "histograms": list(HISTOGRAMS), "wall": patches.wall,
+            "cap_patch_area_m2": math.pi * patches.radius**2 / (patches.angles * patches.rings)}
