@@ -73,7 +73,7 @@ def main(argv=None):
     base = float(np.median(times["off"]))
     x_ref = np.asarray(variants["off"][2].state.position)
     rows = []
-    for name, (_, sim, end) in variants.items():
+    for name, (_, _, end) in variants.items():
         med = float(np.median(times[name]))
         row = {"tally": name, "us_per_step": 1e6 * med / steps,
                "particle_steps_per_s": len(r) * steps / med, "cost_vs_off": med / base - 1.0,

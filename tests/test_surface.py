@@ -200,7 +200,29 @@ def test_the_command_writes_the_maps(tmp_path, capsys):
     import h5py
 
     with h5py.File(out) as fh:
-        assert fh["surface/normal_stress_Pa"].shape == (24 * 23 + 48,)
+        stress = np.asarray(fh["surface/normal_stress_Pa"])
+    assert stress.shape == (24 * 23 + 48,)
+    patches, tally, replicas = surface_maps.read(out)  # the file holds the raw tally too
+    np.testing.assert_allclose(surface_maps.maps(patches, tally, replicas)["normal_stress_Pa"],
+                               stress, rtol=1e-13, atol=0.0)
+
+
+def test_finer_patches_merged_are_the_coarser_patches_tally(small):
+    """A run with the patches halved in angle and height and the cap's rings doubled,
+    merged back (surface_maps.coarsened), tallies what the default patches tally."""
+    scene, res, _ = small
+    if scene.tally.smooth:
+        pytest.skip("the smooth weights of finer patches are not those of coarser ones")
+    span = 0.115 - 0.004
+    cfg = load_bowl_config(None, {**SMALL, ("surface", "angle_bins"): 48,
+                                  ("surface", "height_step"): span / 46 * (1 + 1e-9),
+                                  ("surface", "cap_rings"): 4})
+    fine = bowl.scene(cfg)
+    assert (fine.tally.angles, fine.tally.heights, fine.tally.rings) == (48, 46, 4)
+    merged, tally = surface_maps.coarsened(fine.tally, driver.run(fine)["tally"], 2, 2, 2)
+    assert merged.count == scene.tally.count
+    np.testing.assert_allclose(tally["sums"], res["tally"]["sums"], rtol=1e-11, atol=1e-300)
+    np.testing.assert_array_equal(tally["hist"], res["tally"]["hist"])
 
 
 @pytest.mark.parametrize("toml, needle", [

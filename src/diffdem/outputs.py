@@ -36,12 +36,13 @@ def write_h5(path: Path, scene, res: dict, summary: dict, series: dict,
     final = {"position_m": np.asarray(res["state"].position),  # (replicas,) N, 3
              "velocity_m_s": np.asarray(res["state"].velocity), "radius_m": res["r"]}
     groups = {scene.series_group: data, "parameters": {}, "final_state": final}
+    group_attrs = {"parameters": scene.parameters}
     if surface is not None:
-        from diffdem.surface_maps import h5_arrays
+        from diffdem.surface_maps import h5_arrays, patches_json
 
-        groups["surface"] = h5_arrays(scene.tally, surface)
-    return write_hdf5(path, groups,
-                      group_attrs={"parameters": scene.parameters},
+        groups["surface"] = h5_arrays(scene.tally, surface, res["tally"])
+        group_attrs["surface"] = {"patches_json": patches_json(scene.tally)}
+    return write_hdf5(path, groups, group_attrs=group_attrs,
                       attrs={"summary_json": json.dumps(summary),
                              "provenance_json": json.dumps(provenance(), default=str)})
 

@@ -287,15 +287,83 @@ def write_vtk(path: Path, patches, m: dict, pose=None) -> Path:
     return write_polygons(path, polys, data)
 
 
-def h5_arrays(patches, m: dict) -> dict:
-    """The map's arrays for the HDF5 group ``surface``."""
+def h5_arrays(patches, m: dict, tally: dict | None = None) -> dict:
+    """The map's arrays for the HDF5 group ``surface``, and the run's ``tally`` as it came
+    (``tally_time`` (C,) s and ``tally_sums`` (C, P, Q) cumulative after every chunk, a replica
+    axis after C; ``tally_hist``): :func:`read` turns them back into a map, at these patches or
+    coarser ones (:func:`coarsened`)."""
     out = {"areas_m2": m["areas_m2"], "hist": m["hist"], "hist_edges": m["edges"],
            "angle_centres_deg": patches.angle_centres(),
            "height_centres_m": patches.height_centres(), "ring_edges_m": patches.ring_edges()}
     for name in STATISTICS:
         out[name], out[f"{name}_sem"] = m[name], m[f"{name}_sem"]
     out["preston_Pa_m"], out["preston_Pa_m_sem"] = m["preston_Pa_m"], m["preston_Pa_m_sem"]
+    if tally is not None:
+        out.update({f"tally_{k}": np.asarray(v) for k, v in tally.items()})
     return out
+
+
+def patches_json(patches) -> str:
+    """The patches' definition as JSON (the HDF5 group's attribute; :func:`read`)."""
+    import dataclasses
+    import json
+
+    d = dataclasses.asdict(patches)
+    d["bins"] = [list(b) for b in patches.bins]
+    return json.dumps(d)
+
+
+def read(path) -> tuple:
+    """(patches, tally, replicas) from a ``diffdem bowl --surface-map --out`` HDF5 file."""
+    import json
+
+    import h5py
+
+    from diffdem.surface import Bins, Patches
+
+    with h5py.File(path) as fh:
+        g = fh["surface"]
+        d = json.loads(g.attrs["patches_json"])
+        tally = {k: np.asarray(g[f"tally_{k}"]) for k in ("time", "sums", "hist")}
+    d["bins"] = tuple(Bins(*b) for b in d["bins"])
+    d["center"], d["forward"], d["probe"] = (tuple(d[k]) for k in ("center", "forward",
+                                                                   "probe"))
+    replicas = 1 if tally["time"].ndim == 1 else tally["time"].shape[1]
+    return Patches(**d), tally, replicas
+
+
+def coarsened(patches, tally: dict, angles: int = 1, heights: int = 1, rings: int = 1):
+    """(patches, tally) with ``angles`` x ``heights`` neighbouring side patches, and
+    ``angles`` x ``rings`` cap patches, merged into one (each must divide its count): the
+    sums and histograms are additive, so the coarser map is what a run with the coarser
+    patches tallies (to rounding: the sums are added in another order)."""
+    from dataclasses import replace
+
+    for n, k, what in ((patches.angles, angles, "angle bins"),
+                       (patches.heights, heights, "height bins"),
+                       (patches.rings, rings, "cap rings")):
+        if n % k:
+            raise ValueError(f"{n} {what} do not merge by {k}")
+    coarse = replace(patches, angles=patches.angles // angles,
+                     heights=patches.heights // heights, rings=patches.rings // rings)
+
+    def merge(a):  # (..., P, X) -> (..., P', X)
+        lead, tail = a.shape[:-2], a.shape[-1:]
+        side = a[..., :patches.side_count, :].reshape(
+            lead + (coarse.angles, angles, coarse.heights, heights) + tail).sum(
+            axis=(len(lead) + 1, len(lead) + 3))
+        cap = a[..., patches.side_count:, :].reshape(
+            lead + (coarse.angles, angles, coarse.rings, rings) + tail).sum(
+            axis=(len(lead) + 1, len(lead) + 3))
+        return np.concatenate([side.reshape(lead + (-1,) + tail),
+                               cap.reshape(lead + (-1,) + tail)], axis=-2)
+
+    hist = np.asarray(tally["hist"])
+    shape = hist.shape
+    merged = merge(hist.reshape(shape[:-2] + (-1,))).reshape(
+        shape[:-3] + (coarse.count,) + shape[-2:])
+    return coarse, {"time": tally["time"], "sums": merge(np.asarray(tally["sums"])),
+                    "hist": merged}
 
 
 def report(scene, res: dict) -> tuple[dict, dict] | None:
