@@ -15,6 +15,7 @@ from diffdem import driver, engine, surface_maps
 from diffdem.cli import main
 from diffdem.config import load_bowl_config
 from diffdem.contact import hertz_stiffness
+from diffdem.errors import InputError
 from diffdem.integrate import Model, Params
 from diffdem.materials import Material, effective_modulus, harmonic, sphere_mass
 from diffdem.observables import summarise
@@ -185,6 +186,32 @@ def test_a_resumed_run_tallies_what_the_uninterrupted_run_tallies(small, tmp_pat
     again = driver.run(scene, resume_file=resume)
     np.testing.assert_array_equal(again["tally"]["sums"], res["tally"]["sums"])
     np.testing.assert_array_equal(again["tally"]["hist"], res["tally"]["hist"])
+
+
+def test_a_resumed_map_refuses_a_window_moved_before_where_it_stands(tmp_path):
+    cfg = load_bowl_config(None, SMALL)
+    resume = tmp_path / "run.resume"
+    with pytest.raises(KeyboardInterrupt):
+        driver.run(bowl.scene(cfg), resume_file=resume, stop_after=9)  # past the window start
+    moved = load_bowl_config(None, {**SMALL, ("run", "window_start"): 0.01})
+    with pytest.raises(InputError, match="has tallied the window"):
+        driver.run(bowl.scene(moved), resume_file=resume)
+    assert resume.is_file()
+
+
+def test_the_surface_defaults_are_the_convergence_studys_choice():
+    """calibration/surface/convergence.py chose the patches and the threshold from the paper's
+    bowl; the [surface] defaults are its choice (a changed default needs the study again)."""
+    import json
+    from pathlib import Path
+
+    doc = json.loads((Path(__file__).parents[1] / "calibration/surface/convergence.json")
+                     .read_text())
+    keys = bowl.BOWL_TABLES["surface"]
+    assert doc["defaults_are_chosen"]
+    assert doc["chosen_patches"]["angle_deg"] == pytest.approx(360 / keys["angle_bins"].default)
+    assert doc["chosen_patches"]["height_mm"] == pytest.approx(1e3 * keys["height_step"].default)
+    assert doc["chosen_threshold_m_s"] == pytest.approx(keys["impact_speed"].default)
 
 
 def test_the_command_writes_the_maps(tmp_path, capsys):

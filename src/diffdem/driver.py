@@ -144,6 +144,16 @@ def _resumed(path: Path, scene: Scene, strategy: str, n_records: int) -> dict | 
     if saved.get("strategy") != strategy:
         raise InputError(f"{path}: written by a run on {saved.get('strategy')}, and this one "
                          f"runs on {strategy}; {keep}")
+    tally = getattr(saved.get("run"), "tally", None)
+    if scene.tally is not None and tally is not None:  # the map's window is what it tallied
+        old = np.asarray(tally.window, float).reshape(-1, 2)[0]
+        lo, hi = scene.schedule.window
+        now = float(np.max(np.asarray(saved["run"].state.time)))
+        if (old[0] != lo and now > min(old[0], lo)) or (old[1] != hi and now > min(old[1], hi)):
+            raise InputError(f"{path}: its surface map has tallied the window from "
+                             f"{old[0]:.6g} s to {old[1]:.6g} s up to t = {now:.6g} s, and this "
+                             f"run's window is {lo:.6g} s to {hi:.6g} s (a window can be "
+                             f"extended past where the run stands, not moved before it); {keep}")
     if saved["done"] > n_records:
         raise InputError(f"{path}: holds {saved['done']} records, more than the {n_records} "
                          "this run asks for (a shorter run cannot be cut from a longer one); "

@@ -196,18 +196,22 @@ def plot_maps(path: Path, patches, m: dict, title: str = "") -> Path:
              ("impact_rate_per_m2_s", "impacts per m² per s"),
              ("preston_Pa_m", "Preston integral F_n |v_t| per area (Pa m)"))
     fig, axes = plt.subplots(1, len(shown) + 1, figsize=(4.2 * (len(shown) + 1), 4.4))
-    ext = (0.0, 360.0, 1e3 * patches.bottom, 1e3 * patches.top)
+    # the front in the middle: columns from -180 deg (the side towards the bowl's centre) to
+    # +180 deg, through +90 deg (towards the bowl's wall)
+    half = patches.angles // 2
+    ext = (-360.0 * half / patches.angles, 360.0 * (patches.angles - half) / patches.angles,
+           1e3 * patches.bottom, 1e3 * patches.top)
     # up to the highest patch any contact reached (and one more): the buried part of the rod
     touched = np.flatnonzero(unrolled(patches, m["contacts"]).max(axis=1) > 0)
     dh = 1e3 * (patches.top - patches.bottom) / patches.heights
     top = ext[3] if not len(touched) else min(ext[3], ext[2] + dh * (touched[-1] + 2))
     for ax, (name, label) in zip(axes, shown, strict=False):
-        im = ax.imshow(unrolled(patches, m[name]), origin="lower", aspect="auto", extent=ext,
-                       cmap="viridis", interpolation="nearest")
+        im = ax.imshow(np.roll(unrolled(patches, m[name]), half, axis=1), origin="lower",
+                       aspect="auto", extent=ext, cmap="viridis", interpolation="nearest")
         fig.colorbar(im, ax=ax, shrink=0.8)
         ax.set(title=label, xlabel="angle from the direction of motion (deg)",
                ylabel="height (mm)", ylim=(ext[2], top))
-        ax.set_xticks([0, 90, 180, 270, 360])
+        ax.set_xticks([-180, -90, 0, 90, 180])
     ax = axes[-1]
     cap = np.asarray(m["normal_stress_Pa"])[patches.side_count:].reshape(patches.angles,
                                                                          patches.rings)
@@ -220,7 +224,8 @@ def plot_maps(path: Path, patches, m: dict, title: str = "") -> Path:
     im = ax.pcolormesh(theta, rings, cap.T, cmap="viridis")
     fig.colorbar(im, ax=ax, shrink=0.8)
     ax.set_title("cap, seen from above: normal stress (Pa)")
-    fig.suptitle(title or "contact intensities on the rod (front: 0 deg, outward: 90 deg)")
+    fig.suptitle(title or "contact intensities on the rod over the window (front: 0 deg, "
+                 "towards the bowl's wall: +90 deg, towards its centre: -90 deg)")
     fig.tight_layout()
     with replacing(path) as tmp:
         fig.savefig(tmp, dpi=110, format="png")

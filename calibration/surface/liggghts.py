@@ -1,0 +1,284 @@
+"""The rod's normal stress by angle: diffdem's surface map against LIGGGHTS'
+``fix mesh/surface/stress`` on the identical bowl.
+
+Usage:
+    python calibration/surface/liggghts.py            # run LIGGGHTS (resumes nothing: ~3 min)
+    python calibration/surface/liggghts.py --reuse    # compare an existing LIGGGHTS run again
+
+LIGGGHTS runs the reference input of benchmarks/peers/liggghts_bowl/ (64-segment bowl,
+24-segment rod, skin 0.3 mm, the packaged packing; stiffness x0.01, dt 0.25 r_min
+sqrt(rho / E_ceramic), 0.25 s settling and 1.25 revolutions at 0.5 m/s) with one line added
+before the drag: ``dump mesh/vtk`` of the rod every ``--dump-every`` steps with its
+per-triangle stress (``normal_stress_average``: |f . n| / area of the force the spheres put on
+the triangle at that step, LIGGGHTS' fix_mesh_surface_stress.cpp). Its rod's side facets span
+the full height, so the comparison is by angle only: each 15 deg segment (two triangles) of
+the 24-gon against the column of diffdem's side patches in that angle bin (the ``paper`` case
+of calibration/surface/run.py: analytic rod, default patches, the same window 0.25-1.25
+revolutions, records whose middle lies in it; the normal stress of a column is its patches'
+normal-force integral over the window's time and the column's area). LIGGGHTS' samples are
+block-averaged (diffdem.statistics.block_sem) for their standard error. Angles are counted in
+the rod's frame from its direction of motion towards the bowl's wall. Writes
+liggghts_profile.json, liggghts_profile.md and liggghts_profile.png here.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import re
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+ROOT = HERE.parents[1]
+PEER = ROOT / "benchmarks" / "peers" / "liggghts_bowl"
+WORK = HERE / "runs" / "liggghts"
+#: the share of bins whose means must agree within two combined standard errors
+AGREE_SHARE = 0.8
+
+
+def run_liggghts(dump_every: int) -> dict:
+    """The reference input with the rod's stress dumped, run in WORK; its facts."""
+    from diffdem.config import load_bowl_config
+    from diffdem.scenes import bowl
+
+    cfg = load_bowl_config(None)
+    scene = bowl.scene(cfg)
+    dt = scene.schedule.dt
+    period = scene.schedule.unit_seconds
+    nsettle = round(cfg["run"]["settle_time"] / dt)
+    ndrag = round(cfg["run"]["revolutions"] * period / dt)
+    if WORK.exists():
+        shutil.rmtree(WORK)
+    (WORK / "post").mkdir(parents=True)
+    shutil.copy(ROOT / "src" / "diffdem" / "data" / "bowl_initial_packing.csv", WORK)
+    subprocess.run([sys.executable, str(PEER / "make_inputs.py")], cwd=WORK, check=True)
+    text = (PEER / "in.bowl").read_text()
+    dump = (f"dump dmesh all mesh/vtk {dump_every} post/rod_*.vtk output face stress rod\n")
+    assert text.rstrip().endswith("run ${ndrag}")
+    (WORK / "in.stress").write_text(text.rstrip()[:-len("run ${ndrag}")] + dump
+                                    + "run ${ndrag}\n")
+    cmd = ["liggghts", "-in", "in.stress", "-var", "escale",
+           repr(cfg["run"]["stiffness_scale"]), "-var", "dt", repr(dt), "-var", "nsettle",
+           str(nsettle), "-var", "ndrag", str(ndrag), "-var", "period", repr(period),
+           "-log", "full.log"]
+    t0 = time.perf_counter()
+    with open(WORK / "screen.txt", "w") as fh:
+        subprocess.run(cmd, cwd=WORK, check=True, stdout=fh, stderr=subprocess.STDOUT,
+                       env=dict(os.environ, OMP_NUM_THREADS="1"))
+    version = re.search(r"LIGGGHTS \(([^)]*)\)", (WORK / "screen.txt").read_text())
+    facts = {"command": " ".join(cmd), "wall_s": time.perf_counter() - t0,
+             "version": version.group(1) if version else "unknown", "dt_s": dt,
+             "nsettle": nsettle, "ndrag": ndrag, "period_s": period,
+             "dump_every": dump_every}
+    (WORK / "facts.json").write_text(json.dumps(facts, indent=2) + "\n")
+    return facts
+
+
+def read_vtk(path: Path):
+    """(points (V, 3), cells as point indices, normal_stress_average per cell) of one dump."""
+    lines = path.read_text().split("\n")
+    k = next(i for i, s in enumerate(lines) if s.startswith("POINTS"))
+    n = int(lines[k].split()[1])
+    vals, j = [], k + 1
+    while len(vals) < 3 * n:
+        vals += lines[j].split()
+        j += 1
+    points = np.asarray(vals[:3 * n], float).reshape(n, 3)
+    k = next(i for i, s in enumerate(lines) if s.startswith("normal_stress_average"))
+    cells = int(lines[k].split()[2])
+    vals, j = [], k + 1
+    while len(vals) < cells:
+        vals += lines[j].split()
+        j += 1
+    return points, np.asarray(vals[:cells], float)
+
+
+def liggghts_profile(facts: dict, angles: int, window) -> dict:
+    """Per angle bin of the rod's side: LIGGGHTS' mean normal stress over the window's dumps
+    and its block-averaged standard error; the cap's too."""
+    from diffdem.statistics import block_sem
+
+    files = sorted((WORK / "post").glob("rod_*.vtk"), key=lambda p: int(p.stem.split("_")[1]))
+    dt, nsettle, period = facts["dt_s"], facts["nsettle"], facts["period_s"]
+    omega = 2 * math.pi / period
+    d = 0.025
+    samples, phi, side = [], None, None
+    for f in files:
+        step = int(f.stem.split("_")[1])
+        t_drag = (step - nsettle) * dt  # time since the rod started
+        if not window[0] <= t_drag <= window[1]:
+            continue
+        points, stress = read_vtk(f)
+        if phi is None:  # the triangles in the rod's frame, from this dump's pose
+            theta = omega * t_drag
+            c, s = math.cos(theta), math.sin(theta)
+            tri = points.reshape(-1, 3, 3).mean(axis=1)
+            body = np.column_stack([c * tri[:, 0] + s * tri[:, 1] - d,
+                                    -s * tri[:, 0] + c * tri[:, 1], tri[:, 2]])
+            # body frame: x outward (the radial direction at angle 0), y along the motion
+            phi = np.degrees(np.arctan2(body[:, 0], body[:, 1])) % 360.0
+            normals = np.cross(*(np.diff(points.reshape(-1, 3, 3), axis=1)[:, k]
+                                 for k in (0, 1)))
+            side = np.abs(normals[:, 2]) < 1e-6 * np.linalg.norm(normals, axis=1)
+        samples.append(stress)
+    samples = np.asarray(samples)
+    bins = np.floor(phi / (360.0 / angles)).astype(int) % angles
+    out = {"samples": len(samples), "mean_Pa": [], "sem_Pa": [], "sem_converged": []}
+    for b in range(angles):
+        series = samples[:, side & (bins == b)].mean(axis=1)  # equal areas
+        e = block_sem(series)
+        out["mean_Pa"].append(float(series.mean()))
+        out["sem_Pa"].append(e.sem)
+        out["sem_converged"].append(e.converged)
+    cap = samples[:, ~side].mean(axis=1)
+    out["cap_mean_Pa"], out["cap_sem_Pa"] = float(cap.mean()), block_sem(cap).sem
+    # the rod's force along its motion over the same window (force.csv: every 20 steps)
+    f = np.loadtxt(WORK / "force.csv", delimiter=",", skiprows=1)
+    first = -(-(nsettle + 1) // 20) * 20  # fix print fires on steps that 20 divides
+    t = (first + 20 * np.arange(len(f)) - nsettle) * dt
+    fn = -np.sin(omega * t) * f[:, 0] + np.cos(omega * t) * f[:, 1]
+    win = (t >= window[0]) & (t <= window[1])
+    out["F_n_mean_N"], out["F_n_sem_N"] = float(fn[win].mean()), block_sem(fn[win]).sem
+    return out
+
+
+def diffdem_profile(path: Path) -> dict:
+    """Per angle bin: the normal stress of diffdem's side column (its patches' normal-force
+    integrals over the window's time and the column's area) and its standard error (the
+    column merged into one patch before the ratio: surface_maps.coarsened), and the cap's."""
+    from diffdem import surface_maps as sm
+
+    patches, tally, replicas = sm.read(path)
+    column, merged = sm.coarsened(patches, tally, 1, patches.heights, patches.rings)
+    m = sm.maps(column, merged, replicas)
+    a = column.angles
+    return {"mean_Pa": m["normal_stress_Pa"][:a].tolist(),
+            "sem_Pa": m["normal_stress_Pa_sem"][:a].tolist(),
+            "sem_converged": m["normal_stress_Pa_converged"][:a].tolist(),
+            "cap_mean_Pa": float(np.sum(m["normal_stress_Pa"][a:] * m["areas_m2"][a:])
+                                 / np.sum(m["areas_m2"][a:])),
+            "cap_sem_Pa": float(np.sqrt(np.sum((m["normal_stress_Pa_sem"][a:]
+                                                * m["areas_m2"][a:]) ** 2))
+                                / np.sum(m["areas_m2"][a:])),
+            "angles": a, "window_s": m["window_s"],
+            "F_n_mean_N": float(m["force_along_N"].sum())}
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--reuse", action="store_true", help="compare the LIGGGHTS run in runs/")
+    ap.add_argument("--dump-every", type=int, default=100)
+    args = ap.parse_args(argv)
+
+    from diffdem.config import load_bowl_config
+    from diffdem.provenance import provenance
+
+    facts = (json.loads((WORK / "facts.json").read_text()) if args.reuse
+             else run_liggghts(args.dump_every))
+    ours = diffdem_profile(HERE / "runs" / "paper.h5")
+    cfg = load_bowl_config(None)
+    period = facts["period_s"]
+    window = (cfg["run"]["window_start"] * period, cfg["run"]["window_end"] * period)
+    theirs = liggghts_profile(facts, ours["angles"], window)
+    a, b = np.asarray(ours["mean_Pa"]), np.asarray(theirs["mean_Pa"])
+    sa, sb = np.asarray(ours["sem_Pa"]), np.asarray(theirs["sem_Pa"])
+    empty = (a == 0) & (b == 0)  # no contact in either code over the window: they agree
+    with np.errstate(invalid="ignore", divide="ignore"):
+        z = np.where(empty, 0.0, (a - b) / np.hypot(sa, sb))
+    agree = empty | (np.abs(z) <= 2.0)
+    touched = ~empty
+    doc = {"diffdem": ours, "liggghts": theirs, "liggghts_run": facts,
+           "z": z.tolist(), "agree_within_2se": agree.tolist(), "empty_in_both": empty.tolist(),
+           "share_agreeing": float(agree.mean()),
+           "share_agreeing_where_touched": float(agree[touched].mean()),
+           "required_share": AGREE_SHARE,
+           "passed": bool(agree[touched].mean() >= AGREE_SHARE),
+           "provenance": provenance(sys.argv), "command": " ".join(["python", *sys.argv])}
+    (HERE / "liggghts_profile.json").write_text(json.dumps(doc, indent=2) + "\n")
+    (HERE / "liggghts_profile.md").write_text(markdown(doc))
+    plot(doc, HERE / "liggghts_profile.png")
+    print(markdown(doc))
+
+
+def markdown(doc: dict) -> str:
+    ours, theirs = doc["diffdem"], doc["liggghts"]
+    p = doc["provenance"]
+    n = ours["angles"]
+    lines = ["# The rod's normal stress by angle: diffdem against LIGGGHTS (written by "
+             "calibration/surface/liggghts.py; do not edit)", "",
+             f"`{doc['command']}`, {p['utc']}, {p['machine']['cpu']}, diffdem "
+             f"{p['versions'].get('diffdem', '?')}, jax {p['versions']['jax']}; LIGGGHTS "
+             f"{doc['liggghts_run']['version']}: `{doc['liggghts_run']['command']}` "
+             f"({doc['liggghts_run']['wall_s']:.0f} s).", "",
+             "The paper's bowl (stiffness x0.01, 0.5 m/s), window 0.25-1.25 revolutions; "
+             "diffdem's analytic rod and default patches (the `paper` case of run.py), "
+             f"LIGGGHTS' 24-segment rod mesh sampled every {doc['liggghts_run']['dump_every']} "
+             f"steps ({theirs['samples']} samples). Angle from the rod's direction of motion "
+             "towards the bowl's wall; mean normal stress over the rod's side at that angle "
+             "(full height), Pa +- standard error (block averaging; * : not levelled off).", "",
+             "| angle (deg) | diffdem (Pa) | LIGGGHTS (Pa) | z | within 2 SE |",
+             "|---|---|---|---|---|"]
+
+    def v(x, e, ok):
+        return f"{x:.1f} +- {e:.1f}{'' if ok else '*'}"
+
+    for k in range(n):
+        if doc["empty_in_both"][k]:
+            lines.append(f"| {(k + 0.5) * 360 / n:.1f} | 0 | 0 | - | yes (no contact in "
+                         "either) |")
+            continue
+        lines.append(f"| {(k + 0.5) * 360 / n:.1f} | "
+                     f"{v(ours['mean_Pa'][k], ours['sem_Pa'][k], ours['sem_converged'][k])} | "
+                     f"{v(theirs['mean_Pa'][k], theirs['sem_Pa'][k], theirs['sem_converged'][k])}"
+                     f" | {doc['z'][k]:+.2f} | {'yes' if doc['agree_within_2se'][k] else 'no'} |")
+    lines += ["", f"The rod's F_n over the window: diffdem {ours['F_n_mean_N']:.3f} N (the "
+              f"patches' sum), LIGGGHTS {theirs['F_n_mean_N']:.3f} +- {theirs['F_n_sem_N']:.3f} N "
+              "(its force.csv).", "", f"Cap (bottom face, mean over its area): diffdem "
+              f"{ours['cap_mean_Pa']:.1f} +- {ours['cap_sem_Pa']:.1f} Pa, LIGGGHTS "
+              f"{theirs['cap_mean_Pa']:.1f} +- {theirs['cap_sem_Pa']:.1f} Pa.", "",
+              "Bins agreeing within two combined standard errors: "
+              f"{100 * doc['share_agreeing_where_touched']:.0f} % of the "
+              f"{sum(not e for e in doc['empty_in_both'])} bins that either code's spheres "
+              f"touched ({100 * doc['share_agreeing']:.0f} % of all {n}, counting those "
+              "neither touched as agreeing); required: at least "
+              f"{100 * doc['required_share']:.0f} % of the touched bins: "
+              + ("**passed**." if doc["passed"] else "**not passed**.")]
+    return "\n".join(lines) + "\n"
+
+
+def plot(doc: dict, path: Path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    n = doc["diffdem"]["angles"]
+    ang = ((np.arange(n) + 0.5) * 360 / n + 180.0) % 360.0 - 180.0  # the front in the middle
+    order = np.argsort(ang)
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for key, label in (("diffdem", "diffdem (analytic rod)"),
+                       ("liggghts", "LIGGGHTS (24-segment mesh)")):
+        d = doc[key]
+        ax.errorbar(ang[order], np.asarray(d["mean_Pa"])[order],
+                    yerr=2 * np.asarray(d["sem_Pa"])[order], marker="o", ms=3, capsize=2,
+                    label=label)
+    ax.set(xlabel="angle from the rod's direction of motion (deg; +90: towards the bowl's "
+           "wall)", ylabel="mean normal stress on the side (Pa)", xlim=(-180, 180),
+           title="rod side, window 0.25-1.25 rev (error bars: 2 SE)")
+    ax.set_xticks(range(-180, 181, 45))
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+if __name__ == "__main__":
+    main()
