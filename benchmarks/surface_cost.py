@@ -81,7 +81,7 @@ def main(argv=None):
                                                           x_ref)),
                "all_us_per_step": [1e6 * q / steps for q in times[name]]}
         if end.tally is not None:
-            sums = np.asarray(end.tally.sums)
+            sums = np.asarray(end.tally.sums[0])
             row["patches"] = int(sums.shape[0])
             row["impacts"] = float(sums[:, 12].sum())
         rows.append(row)

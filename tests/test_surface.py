@@ -43,7 +43,7 @@ def test_the_patches_forces_add_up_to_the_rods_recorded_force(small):
     records' in the window."""
     scene, res, summary = small
     m = surface_maps.maps(scene.tally, res["tally"])
-    tot = surface_maps.totals(scene.tally, m)
+    tot = surface_maps.totals(scene.tally, m, res["tally"])
     scale = math.sqrt(sum(summary[f"{k}_mean_N"] ** 2 for k in ("F_n", "F_t", "F_z")))
     for ours, theirs in (("force_along_N", "F_n"), ("force_radial_N", "F_t"),
                          ("force_z_N", "F_z")):
@@ -138,12 +138,12 @@ def test_one_sphere_thrown_at_the_rod_is_one_impact_on_its_patch(phi, v_n, v_t):
     right bin; its peak force and duration those of an independent solve of the same normal
     contact (Hertz with Tsuji damping, the rod's curvature in R_eq) to 0.5 %."""
     tally, patches, (m, kn, alpha, dt) = _one_sphere(v_n, v_t, phi, 0.05)
-    sums = np.asarray(tally.sums)
+    sums = np.asarray(tally.sums[0])
     a, h = int(phi // 15), int(0.05 // 0.005)
     k = a * patches.heights + h
     assert sums[:, Q["impacts"]].sum() == 1 and sums[k, Q["impacts"]] == 1
     assert sums[k, Q["impact_speed"]] == pytest.approx(v_n, rel=2e-3)
-    hist = np.asarray(tally.hist)
+    hist = np.asarray(tally.hist[:patches.count])
     assert hist[k, HISTOGRAMS.index("normal_speed"), int(v_n / 2.0 * 40)] == 1
     angle = math.degrees(math.atan2(v_t, v_n))
     assert hist[k, HISTOGRAMS.index("angle"), int(angle / 90.0 * 40)] == 1
@@ -197,6 +197,21 @@ def test_a_resumed_map_refuses_a_window_moved_before_where_it_stands(tmp_path):
     with pytest.raises(InputError, match="has tallied the window"):
         driver.run(bowl.scene(moved), resume_file=resume)
     assert resume.is_file()
+
+
+def test_a_finished_map_extended_is_the_longer_runs_map(tmp_path):
+    """A finished run asked for more revolutions continues from its resume file, its window's
+    end moved on: the map is the one the longer run makes in one go."""
+    resume = tmp_path / "run.resume"
+    driver.run(bowl.scene(load_bowl_config(None, SMALL)), resume_file=resume)
+    longer = {**SMALL, ("run", "revolutions"): 0.1, ("run", "window_end"): 0.1}
+    extended = driver.run(bowl.scene(load_bowl_config(None, longer)), resume_file=resume)
+    direct = driver.run(bowl.scene(load_bowl_config(None, longer)))
+    # what the first run tallied past its window's end joined the window (added in another
+    # order: to rounding)
+    np.testing.assert_allclose(extended["tally"]["sums"][-1], direct["tally"]["sums"][-1],
+                               rtol=1e-12, atol=1e-300)
+    np.testing.assert_array_equal(extended["tally"]["hist"], direct["tally"]["hist"])
 
 
 def test_the_surface_defaults_are_the_convergence_studys_choice():

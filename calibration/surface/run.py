@@ -33,8 +33,8 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 RUNS = HERE / "runs"
 
-SMALL = {("media", "count"): 500, ("run", "settle_time"): 0.1, ("run", "revolutions"): 0.35,
-         ("run", "window_start"): 0.1, ("run", "window_end"): 0.35}
+SMALL = {("media", "count"): 500, ("run", "settle_time"): 0.1, ("run", "revolutions"): 1.1,
+         ("run", "window_start"): 0.1, ("run", "window_end"): 1.1}
 CASES = {
     "paper": {},
     "fine": {("surface", "angle_bins"): 48, ("surface", "height_step"): 0.0025,

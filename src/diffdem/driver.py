@@ -33,7 +33,7 @@ from diffdem.scene import Scene
 
 #: what a resume file holds; a file of another layout, another diffdem version, another scene
 #: or a longer run is refused (InputError, the file left in place), never overwritten
-RESUME_FORMAT = 7
+RESUME_FORMAT = 8
 #: the lists are cut to size (engine.refit) at a scene's refit times (the bowl: when the bed
 #: has settled, once the rod has stirred it and where the averaging window starts: a stirred
 #: bed has far fewer touching pairs than a bed at rest, and the contact law runs on slots
@@ -149,7 +149,11 @@ def _resumed(path: Path, scene: Scene, strategy: str, n_records: int) -> dict | 
         old = np.asarray(tally.window, float).reshape(-1, 2)[0]
         lo, hi = scene.schedule.window
         now = float(np.max(np.asarray(saved["run"].state.time)))
-        if (old[0] != lo and now > min(old[0], lo)) or (old[1] != hi and now > min(old[1], hi)):
+        last = now - 0.5 * scene.schedule.record_dt  # the middle of the last record run
+        # a window's start moves only ahead of the run; its end anywhere ahead of the run or
+        # past every record the run made (what it tallied past the old end then joins it)
+        if (old[0] != lo and last >= min(old[0], lo)) or (
+                old[1] != hi and last > min(old[1], hi) and hi < last):
             raise InputError(f"{path}: its surface map has tallied the window from "
                              f"{old[0]:.6g} s to {old[1]:.6g} s up to t = {now:.6g} s, and this "
                              f"run's window is {lo:.6g} s to {hi:.6g} s (a window can be "
@@ -190,14 +194,14 @@ def _recovered(err: Unstable, good, events: list, retries: int, partition, done:
     return engine.with_dt(good, dt / 2)
 
 
-def _tally_result(run, tallied) -> dict | None:
+def _tally_result(run, tallied, patches) -> dict | None:
     """What a run's tally gives its result: the cumulative window time and sums after every
     chunk (``time`` (C,) s, ``sums`` (C, P, Q); a batch: a replica axis after C) and the final
-    ``hist``ograms; None without a tally."""
+    ``hist``ograms (P, H, B); None without a tally."""
     if run.tally is None:
         return None
     return {"time": np.stack([t for t, _ in tallied]), "sums": np.stack([s for _, s in tallied]),
-            "hist": np.asarray(run.tally.hist)}
+            "hist": np.asarray(run.tally.hist[..., :patches.count, :, :])}
 
 
 def run(scene: Scene, *, progress=None, resume_file: Path | None = None, stop_after=None,
@@ -270,9 +274,7 @@ def run(scene: Scene, *, progress=None, resume_file: Path | None = None, stop_af
         steps, events = saved["steps"], list(saved["dt_events"])
         tallied = list(saved["tallied"])
         if scene.tally is not None:  # the window of this run (a longer run moves its end)
-            window = np.broadcast_to(np.asarray(scene.schedule.window, float),
-                                     np.shape(run.tally.window))
-            run = replace(run, tally=replace(run.tally, window=jax.numpy.asarray(window)))
+            run = replace(run, tally=scene.tally.extended(run.tally, scene.schedule.window))
         clock.update(before=saved["wall_s"], compiled_before=saved["compile_s"],
                      invocations=saved["invocations"] + 1)
     # a run whose chunks were redone at a smaller step records every 2^k steps as many
@@ -317,8 +319,9 @@ def run(scene: Scene, *, progress=None, resume_file: Path | None = None, stop_af
                                       zip(first["taken_out"], gone, strict=True)]
         first["good"] = now
         parts.append(rec)
-        if now.tally is not None:
-            tallied.append((np.asarray(now.tally.time), np.asarray(now.tally.sums)))
+        if now.tally is not None:  # the window's part (past its end: Patches.extended)
+            tallied.append((np.asarray(now.tally.time[..., 0]),
+                            np.asarray(now.tally.sums[..., 0, :, :])))
         done += rec.time.shape[-1]
         steps += rec.time.shape[-1] * every
         if on_frame is not None:
@@ -382,7 +385,7 @@ def run(scene: Scene, *, progress=None, resume_file: Path | None = None, stop_af
             "x": scene.position, "r": scene.radius, "dt": sched.dt / 2 ** len(events),
             "replicas": replicas, "steps": steps, "record_every": every,
             "steps_per_contact": scene.steps_per_contact * 2 ** len(events),
-            "dt_events": events, "tally": _tally_result(run, tallied),
+            "dt_events": events, "tally": _tally_result(run, tallied, scene.tally),
             "taken_out": first["taken_out"] if batched else first["taken_out"][0],
             "tunnelled": [sorted(t) for t in tunnelled] if batched else sorted(tunnelled[0]),
             "wall_material": scene.wall_material, "list_enlargements": enlarged,

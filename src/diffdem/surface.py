@@ -37,7 +37,7 @@ with block-averaged standard errors from the chunks' sums, and writes the maps.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import NamedTuple
 
 import jax
@@ -77,16 +77,18 @@ class Tally:
     program."""
 
     window: jnp.ndarray  # (2,) s: the averaging window (records whose middle lies in it)
-    time: jnp.ndarray  # () s: the window's time so far
-    sums: jnp.ndarray  # (P, len(QUANTITIES))
-    hist: jnp.ndarray  # (P, H, B) impacts per bin
+    #: (2,) s: the window's time so far, and the time past its end ("late": what a run asked
+    #: for a longer window adds to it, :meth:`Patches.extended`)
+    time: jnp.ndarray
+    sums: jnp.ndarray  # (2, P, len(QUANTITIES)): in the window, late
+    hist: jnp.ndarray  # (2 P, H, B) impacts per bin: the window's patches, then the late ones
     touching: jnp.ndarray  # (N,) bool: in contact with the wall at the last step
     began: jnp.ndarray  # (N,) s: the first step of the present (or last) contact
     peak: jnp.ndarray  # (N,) N: its peak normal force so far
     lasted: jnp.ndarray  # (N,) s: the duration of the last contact that ended
     impact: jnp.ndarray  # (N,) bool: it is an impact begun in the window
-    where: jnp.ndarray  # (N, 4) int: its patches at the first touch
-    weight: jnp.ndarray  # (N, 4): their weights
+    where: jnp.ndarray  # (N, C) int: its patches at the first touch (C: Patches.corners)
+    weight: jnp.ndarray  # (N, C): their weights
 
 
 class Bins(NamedTuple):
@@ -138,6 +140,12 @@ class Patches:
     @property
     def side_count(self) -> int:
         return self.angles * self.heights
+
+    @property
+    def corners(self) -> int:
+        """The patches a contact is shared between: the four nearest centres (smooth), or
+        the one it lies on."""
+        return 4 if self.smooth else 1
 
     @property
     def count(self) -> int:
@@ -204,15 +212,30 @@ class Patches:
     def init(self, n: int, window, dtype=jnp.float64) -> Tally:
         """An empty tally for ``n`` spheres and the averaging ``window`` (lo, hi) s."""
         zeros = jnp.zeros(n, dtype)
-        return Tally(jnp.asarray(window, dtype), jnp.zeros((), dtype),
-                     jnp.zeros((self.count, len(QUANTITIES)), dtype),
-                     jnp.zeros((self.count, len(HISTOGRAMS), self.bins[0].count), dtype),
+        return Tally(jnp.asarray(window, dtype), jnp.zeros(2, dtype),
+                     jnp.zeros((2, self.count, len(QUANTITIES)), dtype),
+                     jnp.zeros((2 * self.count, len(HISTOGRAMS), self.bins[0].count), dtype),
                      jnp.zeros(n, bool), zeros, zeros, zeros, jnp.zeros(n, bool),
-                     jnp.zeros((n, 4), jnp.int32), jnp.zeros((n, 4), dtype))
+                     jnp.zeros((n, self.corners), jnp.int32),
+                     jnp.zeros((n, self.corners), dtype))
+
+    def extended(self, tally: Tally, window) -> Tally:
+        """``tally`` (one run or a batch) over the longer ``window``, whose end lies past
+        every step the run has made: what it tallied past its old window's end joins it."""
+        sums, hist = tally.sums, tally.hist
+        p = self.count
+        return replace(tally, window=jnp.broadcast_to(jnp.asarray(window, tally.window.dtype),
+                                                      tally.window.shape),
+                       time=jnp.stack([tally.time[..., 0] + tally.time[..., 1],
+                                       0.0 * tally.time[..., 1]], -1),
+                       sums=jnp.stack([sums[..., 0, :, :] + sums[..., 1, :, :],
+                                       0.0 * sums[..., 1, :, :]], -3),
+                       hist=jnp.concatenate([hist[..., :p, :, :] + hist[..., p:, :, :],
+                                             0.0 * hist[..., p:, :, :]], -3))
 
     def assign(self, point, normal):
-        """(patches (F, 4) int, weights (F, 4)) of contacts at body-frame ``point`` (F, 3)
-        with body-frame ``normal`` (F, 3, wall to sphere)."""
+        """(patches (F, C) int, weights (F, C)) of contacts at body-frame ``point`` (F, 3)
+        with body-frame ``normal`` (F, 3, wall to sphere); C = :attr:`corners`."""
         fx, fy = self.forward
         dx, dy = point[:, 0] - self.center[0], point[:, 1] - self.center[1]
         along, out = dx * fx + dy * fy, dx * fy - dy * fx
@@ -233,15 +256,13 @@ class Patches:
                 f = v - 0.5 - v0
                 k = jnp.clip(v0.astype(jnp.int32)[:, None] + jnp.array([0, 1]), 0, n - 1)
                 return k, jnp.stack([1.0 - f, f], 1)
-        else:
-            a = jnp.clip(jnp.floor(u).astype(jnp.int32), 0, self.angles - 1)[:, None]
-            a = jnp.concatenate([a, a], 1)
-            wa = jnp.stack([jnp.ones_like(u), jnp.zeros_like(u)], 1)
-
-            def linear(v, n):
-                k = jnp.clip(jnp.floor(v).astype(jnp.int32), 0, n - 1)[:, None]
-                return jnp.concatenate([k, k], 1), jnp.stack([jnp.ones_like(v),
-                                                              jnp.zeros_like(v)], 1)
+        else:  # the patch it lies on
+            a = jnp.clip(jnp.floor(u).astype(jnp.int32), 0, self.angles - 1)
+            kh = jnp.clip(jnp.floor(h).astype(jnp.int32), 0, self.heights - 1)
+            kr = jnp.clip(jnp.floor(s).astype(jnp.int32), 0, self.rings - 1)
+            where = jnp.where(on_cap, self.side_count + a * self.rings + kr,
+                              a * self.heights + kh)
+            return where[:, None].astype(jnp.int32), jnp.ones_like(u)[:, None]
         kh, wh = linear(h, self.heights)
         kr, wr = linear(s, self.rings)
         side = a[:, :, None] * self.heights + kh[:, None, :]
@@ -262,8 +283,11 @@ class Patches:
         p = jnp.arange(n_spheres) if wf.particle is None else wf.particle
         record = jnp.floor((t + 0.5 * dt) / self.record_dt)
         middle = (record + 0.5) * self.record_dt
-        gate = (middle >= tally.window[0]) & (middle <= tally.window[1])
+        # the window's steps, and those past its end (a longer window may take them in)
+        gate = middle >= tally.window[0]
+        inside = gate & (middle <= tally.window[1])
         g = jnp.where(gate, dt, 0.0)
+        late = jnp.where(inside, 0, self.count)  # the late patches' offset
         if hasattr(wall, "kinematics"):
             rot, c, _, _ = wall.kinematics(t)
             rot_mid = wall.kinematics(middle)[0]
@@ -316,26 +340,38 @@ class Patches:
         first_bins = jnp.stack([bins[0].index(approach), bins[1].index(vt_size),
                                 bins[2].index(angle), bins[3].index(energy)], 1)  # (F, 4)
         n_bins, n_hist = bins[0].count, len(HISTOGRAMS)
-        flat = ((where[:, :, None] * n_hist + jnp.arange(_FIRST_TOUCH)) * n_bins
-                + first_bins[:, None, :])  # (F, 4 patches, 4 histograms)
-        hist = tally.hist.reshape(-1).at[flat.reshape(-1)].add(
-            jnp.broadcast_to((weight * hv[:, None])[:, :, None], flat.shape).reshape(-1))
+        at_touch = (((where + late)[:, :, None] * n_hist + jnp.arange(_FIRST_TOUCH)) * n_bins
+                    + first_bins[:, None, :])  # (F, C patches, 4 histograms)
+        touch_w = jnp.broadcast_to((weight * hv[:, None])[:, :, None],
+                                   at_touch.shape).reshape(-1)
         # the contacts that ended at this step: their peak force and duration, to the patches
         # of their first touch, when they were impacts begun in the window
         peak_now = jnp.zeros(n_spheres, fn.dtype).at[p].max(jnp.where(touch, fn, 0.0))
         done = ended & tally.impact[p]
         end_bins = jnp.stack([bins[4].index(tally.peak[p]), bins[5].index(t - tally.began[p])],
                              1)
-        flat = ((tally.where[p][:, :, None] * n_hist + _FIRST_TOUCH + jnp.arange(_AT_END))
+        flat = (((tally.where[p] + late)[:, :, None] * n_hist + _FIRST_TOUCH
+                 + jnp.arange(_AT_END))
                 * n_bins + end_bins[:, None, :])
-        hist = hist.at[flat.reshape(-1)].add(jnp.broadcast_to(
-            (tally.weight[p] * done[:, None])[:, :, None], flat.shape).reshape(-1))
+        end_w = jnp.broadcast_to((tally.weight[p] * done[:, None])[:, :, None],
+                                 flat.shape).reshape(-1)
+        index = jnp.concatenate([at_touch.reshape(-1), flat.reshape(-1)])
+
+        def add(h):  # most steps begin and end no impact: they skip the scatter
+            return h.reshape(-1).at[index].add(jnp.concatenate([touch_w, end_w])).reshape(
+                h.shape)
+
+        hist = jax.lax.cond(jnp.any(hit) | jnp.any(done), add, lambda h: h, tally.hist)
         # the spheres' state: a new contact starts its record; one going on keeps its peak
         target = jnp.where(new, p, n_spheres)  # others dropped
         touching = jnp.zeros(n_spheres, bool).at[p].max(touch)
         started = jnp.zeros(n_spheres, bool).at[target].set(True, mode="drop")
         return Tally(
-            tally.window, tally.time + g, tally.sums + step_sum, hist.reshape(tally.hist.shape),
+            tally.window, tally.time + jnp.stack([jnp.where(inside, g, 0.0),
+                                                   jnp.where(inside, 0.0, g)]),
+            tally.sums + jnp.stack([jnp.where(inside, step_sum, 0.0),
+                                    jnp.where(inside, 0.0, step_sum)]),
+            hist.reshape(tally.hist.shape),
             touching,
             jnp.where(started, t, tally.began),
             jnp.where(started, peak_now, jnp.where(touching, jnp.maximum(tally.peak, peak_now),

@@ -85,14 +85,35 @@ def maps(patches, tally: dict, replicas: int = 1) -> dict:
     ``NAME_converged``) of a run's ``tally`` (:func:`diffdem.driver.run`'s ``res["tally"]``),
     the window's time ``window_s``, the impact histograms summed over the patches' replicas
     ``hist`` (P, H, B) with ``edges`` (H, B + 1), and the patches' ``areas_m2``."""
+    time, sums = _batched(tally, replicas)
+    area = patches.areas()
+    out = {"areas_m2": area, "window_s": float(time[-1].sum()),
+           "window_per_replica_s": time[-1].tolist()}
+    out.update(_statistics(time, sums, area))
+    # the Preston integral over the window, per area (Pa m): a wear coefficient (1/Pa) times
+    # it is the depth removed
+    out["preston_Pa_m"] = out["preston_rate_Pa_m_s"] * out["window_s"] / time.shape[1]
+    out["preston_Pa_m_sem"] = out["preston_rate_Pa_m_s_sem"] * out["window_s"] / time.shape[1]
+    hist = np.asarray(tally["hist"], float)
+    out["hist"] = hist.sum(0) if replicas > 1 else hist
+    out["edges"] = np.stack([np.asarray(b.edges()) for b in patches.bins])
+    return out
+
+
+def _batched(tally: dict, replicas: int):
+    """(time (C, B), sums (C, B, P, K)) of a tally, one replica given a replica axis."""
     time = np.asarray(tally["time"], float)
     sums = np.asarray(tally["sums"], float)
     if replicas == 1:
         time, sums = time[:, None], sums[:, None]
+    return time, sums
+
+
+def _statistics(time, sums, area) -> dict:
+    """Every statistic of :data:`STATISTICS` per patch of ``sums`` (C, B, P, K) cumulative,
+    ``time`` (C, B), with its error and whether it levelled off (``area`` (P,) m^2)."""
     dt, ds = _increments(time), _increments(sums)  # (C, B), (C, B, P, K)
-    area = patches.areas()
-    out = {"areas_m2": area, "window_s": float(time[-1].sum()),
-           "window_per_replica_s": time[-1].tolist()}
+    out = {}
     for name, (num, den, per_area, _) in STATISTICS.items():
         values, errors, levelled = [], [], []
         for b in range(time.shape[1]):
@@ -108,49 +129,39 @@ def maps(patches, tally: dict, replicas: int = 1) -> dict:
         mean, sem = _pooled(np.stack(values), np.stack(errors), weights)
         out[name], out[f"{name}_sem"] = mean, sem
         out[f"{name}_converged"] = np.all(np.stack(levelled), 0)
-    # the Preston integral over the window, per area (Pa m): a wear coefficient (1/Pa) times
-    # it is the depth removed
-    out["preston_Pa_m"] = out["preston_rate_Pa_m_s"] * out["window_s"] / time.shape[1]
-    out["preston_Pa_m_sem"] = out["preston_rate_Pa_m_s_sem"] * out["window_s"] / time.shape[1]
-    hist = np.asarray(tally["hist"], float)
-    out["hist"] = hist.sum(0) if replicas > 1 else hist
-    out["edges"] = np.stack([np.asarray(b.edges()) for b in patches.bins])
     return out
 
 
-def totals(patches, m: dict) -> dict:
-    """JSON totals of a map: the force on the wall summed over its patches (N, the wall's
-    frame: equal to the mean force its records give), side and cap apart, impacts per second
-    and their mean normal speed, powers (W), the Preston integral (N m / s summed over the
-    area), the mean contact number."""
+#: the totals of a map: statistic -> the JSON key of its sum over the patches
+TOTALS = {"force_along_N": "force_along_N", "force_radial_N": "force_radial_N",
+          "force_z_N": "force_z_N", "contacts": "contacts",
+          "impact_rate_per_m2_s": "impacts_per_s", "touch_rate_per_m2_s": "touches_per_s",
+          "mean_impact_speed_m_s": "mean_impact_speed_m_s",
+          "impact_power_W_m2": "impact_power_W", "normal_dissipation_W_m2": "normal_dissipation_W",
+          "tangential_dissipation_W_m2": "tangential_dissipation_W",
+          "preston_rate_Pa_m_s": "preston_rate_N_m_s"}
+
+
+def totals(patches, m: dict, tally: dict, replicas: int = 1) -> dict:
+    """JSON totals of a map, for the whole wall, its side and its cap: the force on the wall
+    (N, the wall's frame: the patches' sum is the mean force its records give), the mean
+    contact number, impacts and contacts begun per second and the impacts' mean normal speed,
+    powers (W), the Preston rate (N m / s over the area). Each with its standard error, that
+    of the patches merged into one before the ratio (patches correlate: their errors do not
+    add in quadrature); None where the window held too few chunks."""
+    time, sums = _batched(tally, replicas)
     side = np.arange(patches.count) < patches.side_count
-    area = m["areas_m2"]
-
-    def total(name, where=slice(None)):
-        per_area = STATISTICS[name][2]
-        v = m[name] * (area if per_area else 1.0)
-        e = m[f"{name}_sem"] * (area if per_area else 1.0)
-        err = float(np.sqrt(np.sum(e[where] ** 2)))
-        return float(v[where].sum()), err if math.isfinite(err) else None
-
     out = {"window_s": m["window_s"], "patches": patches.count, "side_patches": patches.side_count}
-    for name, key in (("force_along_N", "force_along_N"), ("force_radial_N", "force_radial_N"),
-                      ("force_z_N", "force_z_N"), ("contacts", "contacts"),
-                      ("impact_rate_per_m2_s", "impacts_per_s"),
-                      ("touch_rate_per_m2_s", "touches_per_s"),
-                      ("impact_power_W_m2", "impact_power_W"),
-                      ("normal_dissipation_W_m2", "normal_dissipation_W"),
-                      ("tangential_dissipation_W_m2", "tangential_dissipation_W"),
-                      ("preston_rate_Pa_m_s", "preston_rate_N_m_s")):
-        for part, where in (("", slice(None)), ("_side", side), ("_cap", ~side)):
-            v, e = total(name, where)
-            out[f"{key}{part}"], out[f"{key}{part}_sem"] = v, e
-    # the patches' errors are added as if independent: neighbours correlate, so the totals'
-    # errors are indicative; the force's own error is the records' (the summary's)
-    impacts = m["impact_rate_per_m2_s"] * area
-    out["mean_impact_speed_m_s"] = (float((m["mean_impact_speed_m_s"] * impacts).sum()
-                                          / impacts.sum()) if impacts.sum() > 0 else None)
-    out["errors_levelled_off"] = bool(np.all(m["normal_stress_Pa_converged"]))
+    levelled = True
+    for part, where in (("", slice(None)), ("_side", side), ("_cap", ~side)):
+        one = _statistics(time, sums[..., where, :].sum(-2, keepdims=True), np.ones(1))
+        for name, key in TOTALS.items():
+            err = float(one[f"{name}_sem"][0])
+            out[f"{key}{part}"] = float(one[name][0])
+            out[f"{key}{part}_sem"] = err if math.isfinite(err) else None
+        levelled &= bool(one["normal_stress_Pa_converged"][0])
+    out["errors_levelled_off"] = levelled
+    out["patch_errors_levelled_off"] = bool(np.all(m["normal_stress_Pa_converged"]))
     return out
 
 
@@ -378,14 +389,14 @@ def report(scene, res: dict) -> tuple[dict, dict] | None:
     if patches is None or tally is None:
         return None
     m = maps(patches, tally, res["replicas"])
-    out = {"patches_def": describe(patches), "totals": totals(patches, m)}
+    out = {"patches_def": describe(patches), "totals": totals(patches, m, tally, res["replicas"])}
     if patches.probe:
         out["probe"] = probe(patches, m, *patches.probe)
     warn = []
     if not np.all(np.isfinite(m["normal_stress_Pa_sem"])):
         warn.append(f"the surface map's window holds fewer than {MIN_CHUNKS} chunks: its "
                     "patches have no standard errors; lengthen the window")
-    elif not out["totals"]["errors_levelled_off"]:
+    elif not out["totals"]["patch_errors_levelled_off"]:
         warn.append("the surface map's block errors had not levelled off on every patch: the "
                     "window is short against the flow's correlation time")
     out["warnings"] = warn
