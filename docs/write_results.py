@@ -236,11 +236,124 @@ def split_pairs(root: Path = ROOT) -> str:
             + "; ".join(parts) + ".")
 
 
+def _load(root: Path, name: str) -> dict:
+    return json.loads((root / name).read_text())
+
+
+def surface_study(root: Path = ROOT) -> str:
+    """docs/surface.md: the paper's map, the tally's cost, the convergence study, LIGGGHTS and
+    the stiffness check (calibration/surface/*.json, benchmarks/results/surface_cost_cpu.json)."""
+    paper = _load(root, "calibration/surface/results.json")["cases"]["long"]
+    t = paper["surface"]["totals"]
+    pr = paper["surface"]["profile"]
+    cost = {r["tally"]: r for r in _load(root, "benchmarks/results/surface_cost_cpu.json")["rows"]}
+    conv = _load(root, "calibration/surface/convergence.json")
+    lig = _load(root, "calibration/surface/liggghts_long.json")
+    stiff = _load(root, "calibration/surface/stiffness.json")
+    c = conv["chosen_patches"]
+    res = {(r["angle_deg"], r["height_mm"]): r for r in conv["resolutions"]}
+    coarse = res[(2 * c["angle_deg"], 2 * c["height_mm"])]
+    thr = {r["threshold_m_s"]: r for r in conv["thresholds"]}[conv["chosen_threshold_m_s"]]
+    same = [r["label"] for r in stiff["rows"] if r.get("z_from_equal") is not None
+            and abs(r["z_from_equal"]) < 2]
+    differ = [r["label"] for r in stiff["rows"] if r.get("z_from_equal") is not None
+              and abs(r["z_from_equal"]) >= 2]
+    scaled = {r["statistic"]: r for r in stiff["rows"] if "hertz_ratio" in r}
+
+    def e(key):
+        v, err = t[key], t[f"{key}_sem"]
+        return f"{v:.3g} ± {err:.2g}" if err is not None else f"{v:.3g}"
+
+    return (
+        "- **The paper's bowl** (stiffness x0.01, 0.5 m/s, window 0.25-4.25 rev: the `long` "
+        "case of `calibration/surface/run.py`, `long_surface.png`, `long_impacts.png`): "
+        f"{e('impacts_per_s')} impacts per second on the rod ({e('impacts_per_s_cap')} on the "
+        f"cap), mean normal speed {e('mean_impact_speed_m_s')} m/s, {e('contacts')} contacts at "
+        f"any time; Preston rate {e('preston_rate_N_m_s')} N m/s; impact power "
+        f"{e('impact_power_W')} W, tangential dissipation {e('tangential_dissipation_W')} W; the "
+        f"patches' force {t['force_along_N']:.3f} N along the motion against the records' "
+        f"{paper['F_n_mean_N']:.3f} N. Where it is hit: {_pct(pr['front_45_share'], 0)} of the "
+        f"side's normal force acts within 45 deg of the front and {_pct(pr['front_90_share'])} "
+        f"within 90 deg (the back, in the void the rod leaves behind it, is barely touched); "
+        f"{_pct(pr['towards_wall_share'], 0)} on the half facing the bowl's wall, the most "
+        f"at {pr['largest_angle_deg']:+.1f} deg (bins of the map: noisy); "
+        f"{_pct(pr['lowest_10mm_share'], 0)} on the lowest 10 mm of the side; contacts reach "
+        f"{1e3 * pr['highest_touched_m']:.0f} mm up the rod; the cap takes "
+        f"{_pct(pr['cap_share'])} of the normal force.\n"
+        f"- **Cost** (`benchmarks/surface_cost.py`, the dragged bed): "
+        f"{_pct(cost['nearest']['cost_vs_off'])} of the step with nearest assignment, "
+        f"{_pct(cost['smooth']['cost_vs_off'])} with smooth; the trajectory is identical.\n"
+        f"- **Patch size and threshold** (`calibration/surface/convergence.py`, one run on "
+        "patches half the size merged back exactly): halving "
+        f"{coarse['angle_deg']:g} deg x {coarse['height_mm']:g} mm patches reveals "
+        f"{_pct(coarse['halved_normal_stress_Pa_hidden'], 0)} of the normal stress beyond "
+        f"noise; halving {c['angle_deg']:g} deg x {c['height_mm']:g} mm reveals "
+        f"{_pct(c['halved_normal_stress_Pa_hidden'], 0)}, and its patches carry "
+        f"{_pct(c['normal_stress_Pa_noise'], 0)} noise over one revolution (a longer window "
+        f"lowers it): the default. {conv['chosen_threshold_m_s']:g} m/s keeps "
+        f"{_pct(thr['energy_share'])} of the impact energy of the contacts begun faster than "
+        f"0.01 m/s ({_pct(thr['share_of_contacts_begun'], 0)} of all contacts begun).\n"
+        f"- **Against LIGGGHTS** (`calibration/surface/liggghts.py`, the reference input with "
+        "`fix mesh/surface/stress` dumped per triangle, by angle only: its rod's facets span "
+        f"the full height; window {lig['window_rev'][0]:g}-{lig['window_rev'][1]:g} rev): the "
+        "side's mean normal stress agrees within two combined standard "
+        f"errors in {_pct(lig['share_agreeing_where_touched'], 0)} of the "
+        f"{sum(not x for x in lig['empty_in_both'])} angle bins either code's spheres touched "
+        f"(`liggghts_long.md`); the rod's F_n over the window {lig['diffdem']['F_n_mean_N']:.3f}"
+        f" N against LIGGGHTS' {lig['liggghts']['F_n_mean_N']:.3f} ± "
+        f"{lig['liggghts']['F_n_sem_N']:.3f} N.\n"
+        "- **Stiffness** (`calibration/surface/stiffness.py`, the lowest 500 spheres, x1 "
+        "against x0.01): within two standard errors of each other: "
+        + "; ".join(same) + ". Not: " + ("; ".join(differ) or "none") + "; per impact the "
+        f"median peak force x {scaled['median_peak_force']['ratio']:.3g} and duration x "
+        f"{scaled['median_duration']['ratio']:.3g} (Hertz at one speed: x "
+        f"{scaled['median_peak_force']['hertz_ratio']:.3g} and x "
+        f"{scaled['median_duration']['hertz_ratio']:.3g}). Maps of peak forces and contact "
+        "times from a softened run are to be scaled by Hertz's law or taken at x1; counts, "
+        "speeds, energies, stresses and the Preston integral are the physical bed's.")
+
+
+def surface_gradient(root: Path = ROOT) -> str:
+    """docs/surface.md: the map statistic's derivative against central differences
+    (calibration/surface/gradient.json)."""
+    g = _load(root, "calibration/surface/gradient.json")
+    rows = ["| assignment | window (steps) | window (ms) | d/d mu_cs (jvp) | d/d mu_cs (central, "
+            f"h = {g['h']:g}) | relative difference |", "|---|---|---|---|---|---|"]
+    for r in g["rows"]:
+        rows.append(f"| {r['assignment']} | {r['steps']} | {1e3 * r['window_s']:.2f} | "
+                    f"{r['derivative_jvp']:.4g} | {r['derivative_central']:.4g} | "
+                    f"{r['relative_difference']:.2g} |")
+    return ("The statistic: the coefficient of variation of the Preston rate's angular "
+            f"profile, from the dragged bed ({g['state']}, mu_cs = {g['mu_cs']:g}).\n\n"
+            + "\n".join(rows))
+
+
+def surface_headline(root: Path = ROOT) -> str:
+    """The README's line on the surface maps."""
+    paper = _load(root, "calibration/surface/results.json")["cases"]["long"]
+    t = paper["surface"]["totals"]
+    pr = paper["surface"]["profile"]
+    lig = _load(root, "calibration/surface/liggghts_long.json")
+    cost = {r["tally"]: r for r in _load(root, "benchmarks/results/surface_cost_cpu.json")["rows"]}
+    return (f"- **Contact intensities on the rod** (`calibration/surface`, "
+            f"[surface.md](docs/surface.md)): on the paper's bowl over 4 revolutions "
+            f"{t['impacts_per_s']:.3g} ± "
+            f"{t['impacts_per_s_sem']:.2g} impacts per second at a mean normal speed of "
+            f"{t['mean_impact_speed_m_s']:.3f} m/s, Preston rate {t['preston_rate_N_m_s']:.3g} ± "
+            f"{t['preston_rate_N_m_s_sem']:.2g} N m/s, {_pct(pr['front_45_share'], 0)} of the "
+            "side's normal force within 45 deg of the front; the side's "
+            f"normal stress by angle agrees with LIGGGHTS' `fix mesh/surface/stress` within two "
+            f"standard errors in {_pct(lig['share_agreeing_where_touched'], 0)} of the touched "
+            f"bins; the tally costs {_pct(cost['nearest']['cost_vs_off'])} of a step.")
+
+
 BLOCKS = {"drop_study": drop_study, "bowl_study": bowl_study, "friction_fit": friction_fit,
           "ensemble": ensemble, "split_pairs": split_pairs, "bowl_headline": bowl_headline,
-          "drum_headline": drum_headline}
+          "drum_headline": drum_headline, "surface_study": surface_study,
+          "surface_gradient": surface_gradient, "surface_headline": surface_headline}
 #: the files whose results blocks are written here
-PAGES = ("README.md", "docs/results.md", "docs/engine.md", "benchmarks/README.md")
+PAGES = ("README.md", "docs/results.md", "docs/engine.md", "benchmarks/README.md",
+         "docs/surface.md")
 #: a block may be empty (a new one), so the newline before its end marker is optional: the
 #: lazy match must stop at the block's own end marker, never run on to the next block's
 PATTERN = re.compile(r"(<!-- results: (\w+) -->\n)(.*?)\n?(<!-- /results -->)", re.S)

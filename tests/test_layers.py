@@ -22,9 +22,10 @@ LAYERS = [
     ("diffdem.forces",),
     ("diffdem.neighbors", "diffdem.integrate"),
     ("diffdem.engine", "diffdem.health", "diffdem.snapshot", "diffdem.verification",
-     "diffdem.scene", "diffdem.observables", "diffdem.scenes", "diffdem.config"),
+     "diffdem.scene", "diffdem.observables", "diffdem.scenes", "diffdem.config",
+     "diffdem.surface"),
     ("diffdem.domains",),
-    ("diffdem.driver", "diffdem.outputs", "diffdem.study"),
+    ("diffdem.driver", "diffdem.outputs", "diffdem.study", "diffdem.surface_maps"),
     ("diffdem.calibrate", "diffdem.sensitivity"),
     ("diffdem.commands", "diffdem.cli", "diffdem.__main__"),
 ]

@@ -2,23 +2,26 @@
 ``fix mesh/surface/stress`` on the identical bowl.
 
 Usage:
-    python calibration/surface/liggghts.py            # run LIGGGHTS (resumes nothing: ~3 min)
-    python calibration/surface/liggghts.py --reuse    # compare an existing LIGGGHTS run again
+    python calibration/surface/liggghts.py                 # the long case (4.25 rev): ~8 min
+    python calibration/surface/liggghts.py --case paper    # 1.25 rev: ~3 min
+    python calibration/surface/liggghts.py --reuse         # compare an existing run again
 
 LIGGGHTS runs the reference input of benchmarks/peers/liggghts_bowl/ (64-segment bowl,
 24-segment rod, skin 0.3 mm, the packaged packing; stiffness x0.01, dt 0.25 r_min
-sqrt(rho / E_ceramic), 0.25 s settling and 1.25 revolutions at 0.5 m/s) with one line added
+sqrt(rho / E_ceramic), 0.25 s settling, then the case's revolutions at 0.5 m/s) with one line
+added
 before the drag: ``dump mesh/vtk`` of the rod every ``--dump-every`` steps with its
 per-triangle stress (``normal_stress_average``: |f . n| / area of the force the spheres put on
 the triangle at that step, LIGGGHTS' fix_mesh_surface_stress.cpp). Its rod's side facets span
 the full height, so the comparison is by angle only: each 15 deg segment (two triangles) of
-the 24-gon against the column of diffdem's side patches in that angle bin (the ``paper`` case
-of calibration/surface/run.py: analytic rod, default patches, the same window 0.25-1.25
-revolutions, records whose middle lies in it; the normal stress of a column is its patches'
-normal-force integral over the window's time and the column's area). LIGGGHTS' samples are
-block-averaged (diffdem.statistics.block_sem) for their standard error. Angles are counted in
-the rod's frame from its direction of motion towards the bowl's wall. Writes
-liggghts_profile.json, liggghts_profile.md and liggghts_profile.png here.
+the 24-gon against the column of diffdem's side patches in that angle bin (the ``long`` or
+``paper`` case of calibration/surface/run.py: analytic rod, default patches, the same window
+from 0.25 revolutions to the end, records whose middle lies in it; the normal stress of a
+column is its patches' normal-force integral over the window's time and the column's area).
+LIGGGHTS' samples are block-averaged (diffdem.statistics.block_sem) for their standard error.
+Angles are counted in the rod's frame from its direction of motion towards the bowl's wall.
+Writes
+liggghts_CASE.json, liggghts_CASE.md and liggghts_CASE.png here.
 """
 
 from __future__ import annotations
@@ -38,47 +41,55 @@ import numpy as np
 
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parents[1]
+sys.path.insert(0, str(HERE))
 PEER = ROOT / "benchmarks" / "peers" / "liggghts_bowl"
-WORK = HERE / "runs" / "liggghts"
+RUNS = HERE / "runs"
 #: the share of bins whose means must agree within two combined standard errors
 AGREE_SHARE = 0.8
 
 
-def run_liggghts(dump_every: int) -> dict:
-    """The reference input with the rod's stress dumped, run in WORK; its facts."""
+def case_config(case: str):
+    """The bowl config of a case of run.py."""
+    from run import CASES
+
     from diffdem.config import load_bowl_config
+
+    return load_bowl_config(None, {("surface", "map"): "on", **CASES[case]})
+
+
+def run_liggghts(work: Path, cfg, dump_every: int) -> dict:
+    """The reference input with the rod's stress dumped, run in ``work``; its facts."""
     from diffdem.scenes import bowl
 
-    cfg = load_bowl_config(None)
     scene = bowl.scene(cfg)
     dt = scene.schedule.dt
     period = scene.schedule.unit_seconds
     nsettle = round(cfg["run"]["settle_time"] / dt)
     ndrag = round(cfg["run"]["revolutions"] * period / dt)
-    if WORK.exists():
-        shutil.rmtree(WORK)
-    (WORK / "post").mkdir(parents=True)
-    shutil.copy(ROOT / "src" / "diffdem" / "data" / "bowl_initial_packing.csv", WORK)
-    subprocess.run([sys.executable, str(PEER / "make_inputs.py")], cwd=WORK, check=True)
+    if work.exists():
+        shutil.rmtree(work)
+    (work / "post").mkdir(parents=True)
+    shutil.copy(ROOT / "src" / "diffdem" / "data" / "bowl_initial_packing.csv", work)
+    subprocess.run([sys.executable, str(PEER / "make_inputs.py")], cwd=work, check=True)
     text = (PEER / "in.bowl").read_text()
     dump = (f"dump dmesh all mesh/vtk {dump_every} post/rod_*.vtk output face stress rod\n")
     assert text.rstrip().endswith("run ${ndrag}")
-    (WORK / "in.stress").write_text(text.rstrip()[:-len("run ${ndrag}")] + dump
+    (work / "in.stress").write_text(text.rstrip()[:-len("run ${ndrag}")] + dump
                                     + "run ${ndrag}\n")
     cmd = ["liggghts", "-in", "in.stress", "-var", "escale",
            repr(cfg["run"]["stiffness_scale"]), "-var", "dt", repr(dt), "-var", "nsettle",
            str(nsettle), "-var", "ndrag", str(ndrag), "-var", "period", repr(period),
            "-log", "full.log"]
     t0 = time.perf_counter()
-    with open(WORK / "screen.txt", "w") as fh:
-        subprocess.run(cmd, cwd=WORK, check=True, stdout=fh, stderr=subprocess.STDOUT,
+    with open(work / "screen.txt", "w") as fh:
+        subprocess.run(cmd, cwd=work, check=True, stdout=fh, stderr=subprocess.STDOUT,
                        env=dict(os.environ, OMP_NUM_THREADS="1"))
-    version = re.search(r"LIGGGHTS \(([^)]*)\)", (WORK / "screen.txt").read_text())
+    version = re.search(r"LIGGGHTS \(([^)]*)\)", (work / "screen.txt").read_text())
     facts = {"command": " ".join(cmd), "wall_s": time.perf_counter() - t0,
              "version": version.group(1) if version else "unknown", "dt_s": dt,
              "nsettle": nsettle, "ndrag": ndrag, "period_s": period,
              "dump_every": dump_every}
-    (WORK / "facts.json").write_text(json.dumps(facts, indent=2) + "\n")
+    (work / "facts.json").write_text(json.dumps(facts, indent=2) + "\n")
     return facts
 
 
@@ -101,12 +112,12 @@ def read_vtk(path: Path):
     return points, np.asarray(vals[:cells], float)
 
 
-def liggghts_profile(facts: dict, angles: int, window) -> dict:
+def liggghts_profile(work: Path, facts: dict, angles: int, window) -> dict:
     """Per angle bin of the rod's side: LIGGGHTS' mean normal stress over the window's dumps
     and its block-averaged standard error; the cap's too."""
     from diffdem.statistics import block_sem
 
-    files = sorted((WORK / "post").glob("rod_*.vtk"), key=lambda p: int(p.stem.split("_")[1]))
+    files = sorted((work / "post").glob("rod_*.vtk"), key=lambda p: int(p.stem.split("_")[1]))
     dt, nsettle, period = facts["dt_s"], facts["nsettle"], facts["period_s"]
     omega = 2 * math.pi / period
     d = 0.025
@@ -141,7 +152,7 @@ def liggghts_profile(facts: dict, angles: int, window) -> dict:
     cap = samples[:, ~side].mean(axis=1)
     out["cap_mean_Pa"], out["cap_sem_Pa"] = float(cap.mean()), block_sem(cap).sem
     # the rod's force along its motion over the same window (force.csv: every 20 steps)
-    f = np.loadtxt(WORK / "force.csv", delimiter=",", skiprows=1)
+    f = np.loadtxt(work / "force.csv", delimiter=",", skiprows=1)
     first = -(-(nsettle + 1) // 20) * 20  # fix print fires on steps that 20 divides
     t = (first + 20 * np.arange(len(f)) - nsettle) * dt
     fn = -np.sin(omega * t) * f[:, 0] + np.cos(omega * t) * f[:, 1]
@@ -174,20 +185,22 @@ def diffdem_profile(path: Path) -> dict:
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--case", default="long", choices=("long", "paper"),
+                    help="the case of run.py whose scene and diffdem run are compared")
     ap.add_argument("--reuse", action="store_true", help="compare the LIGGGHTS run in runs/")
     ap.add_argument("--dump-every", type=int, default=100)
     args = ap.parse_args(argv)
 
-    from diffdem.config import load_bowl_config
     from diffdem.provenance import provenance
 
-    facts = (json.loads((WORK / "facts.json").read_text()) if args.reuse
-             else run_liggghts(args.dump_every))
-    ours = diffdem_profile(HERE / "runs" / "paper.h5")
-    cfg = load_bowl_config(None)
+    cfg = case_config(args.case)
+    work = RUNS / f"liggghts_{args.case}"
+    facts = (json.loads((work / "facts.json").read_text()) if args.reuse
+             else run_liggghts(work, cfg, args.dump_every))
+    ours = diffdem_profile(RUNS / f"{args.case}.h5")
     period = facts["period_s"]
     window = (cfg["run"]["window_start"] * period, cfg["run"]["window_end"] * period)
-    theirs = liggghts_profile(facts, ours["angles"], window)
+    theirs = liggghts_profile(work, facts, ours["angles"], window)
     a, b = np.asarray(ours["mean_Pa"]), np.asarray(theirs["mean_Pa"])
     sa, sb = np.asarray(ours["sem_Pa"]), np.asarray(theirs["sem_Pa"])
     empty = (a == 0) & (b == 0)  # no contact in either code over the window: they agree
@@ -195,16 +208,18 @@ def main(argv=None):
         z = np.where(empty, 0.0, (a - b) / np.hypot(sa, sb))
     agree = empty | (np.abs(z) <= 2.0)
     touched = ~empty
-    doc = {"diffdem": ours, "liggghts": theirs, "liggghts_run": facts,
+    doc = {"case": args.case, "window_rev": [cfg["run"]["window_start"],
+                                             cfg["run"]["window_end"]],
+           "diffdem": ours, "liggghts": theirs, "liggghts_run": facts,
            "z": z.tolist(), "agree_within_2se": agree.tolist(), "empty_in_both": empty.tolist(),
            "share_agreeing": float(agree.mean()),
            "share_agreeing_where_touched": float(agree[touched].mean()),
            "required_share": AGREE_SHARE,
            "passed": bool(agree[touched].mean() >= AGREE_SHARE),
            "provenance": provenance(sys.argv), "command": " ".join(["python", *sys.argv])}
-    (HERE / "liggghts_profile.json").write_text(json.dumps(doc, indent=2) + "\n")
-    (HERE / "liggghts_profile.md").write_text(markdown(doc))
-    plot(doc, HERE / "liggghts_profile.png")
+    (HERE / f"liggghts_{args.case}.json").write_text(json.dumps(doc, indent=2) + "\n")
+    (HERE / f"liggghts_{args.case}.md").write_text(markdown(doc))
+    plot(doc, HERE / f"liggghts_{args.case}.png")
     print(markdown(doc))
 
 
@@ -218,8 +233,9 @@ def markdown(doc: dict) -> str:
              f"{p['versions'].get('diffdem', '?')}, jax {p['versions']['jax']}; LIGGGHTS "
              f"{doc['liggghts_run']['version']}: `{doc['liggghts_run']['command']}` "
              f"({doc['liggghts_run']['wall_s']:.0f} s).", "",
-             "The paper's bowl (stiffness x0.01, 0.5 m/s), window 0.25-1.25 revolutions; "
-             "diffdem's analytic rod and default patches (the `paper` case of run.py), "
+             f"The paper's bowl (stiffness x0.01, 0.5 m/s), window {doc['window_rev'][0]:g}-"
+             f"{doc['window_rev'][1]:g} revolutions; diffdem's analytic rod and default patches "
+             f"(the `{doc['case']}` case of run.py), "
              f"LIGGGHTS' 24-segment rod mesh sampled every {doc['liggghts_run']['dump_every']} "
              f"steps ({theirs['samples']} samples). Angle from the rod's direction of motion "
              "towards the bowl's wall; mean normal stress over the rod's side at that angle "
@@ -272,7 +288,8 @@ def plot(doc: dict, path: Path):
                     label=label)
     ax.set(xlabel="angle from the rod's direction of motion (deg; +90: towards the bowl's "
            "wall)", ylabel="mean normal stress on the side (Pa)", xlim=(-180, 180),
-           title="rod side, window 0.25-1.25 rev (error bars: 2 SE)")
+           title=f"rod side, window {doc['window_rev'][0]:g}-{doc['window_rev'][1]:g} rev "
+           "(error bars: 2 SE)")
     ax.set_xticks(range(-180, 181, 45))
     ax.legend()
     fig.tight_layout()

@@ -13,13 +13,15 @@ file kept in runs/):
 * ``fine``: the same run with the patches halved in angle and height, the cap's rings doubled,
   the impact threshold at 0.01 m/s and twice the histogram bins: convergence.py merges its
   patches back (exactly: the sums add) and moves the threshold along its histograms;
+* ``long``: the paper's scene over 4.25 revolutions (window 0.25-4.25), the default patches:
+  the comparison with LIGGGHTS (liggghts.py) and the maps with four times the window;
 * ``small_x0.01`` and ``small_x1``: a smaller bed (the lowest 500 spheres, 0.1 s of settling,
   0.35 revolutions, window 0.1-0.35) at stiffness x0.01 and x1 (physical, dt 10x smaller):
   stiffness.py sets the statistics of the two against each other.
 
 Each case's summary (with its ``surface`` entry) goes to results.json, with the machine, the
-versions and the command; the paper case's heat map and spectrum are copied beside this
-script (paper_surface.png, paper_impacts.png).
+versions and the command; the paper and long cases' heat maps and spectra are copied beside
+this script (CASE_surface.png, CASE_impacts.png).
 """
 
 from __future__ import annotations
@@ -40,6 +42,7 @@ CASES = {
     "fine": {("surface", "angle_bins"): 48, ("surface", "height_step"): 0.0025,
              ("surface", "cap_rings"): 4, ("surface", "impact_speed"): 0.01,
              ("surface", "histogram_bins"): 60},
+    "long": {("run", "revolutions"): 4.25, ("run", "window_end"): 4.25},
     "small_x0.01": dict(SMALL),
     "small_x1": {**SMALL, ("run", "stiffness_scale"): 1.0},
 }
@@ -69,7 +72,7 @@ def main(argv=None):
         results["provenance"] = provenance(sys.argv)
         results["command"] = " ".join(["python", *sys.argv])
         path.write_text(json.dumps(results, indent=2, default=str) + "\n")
-        if name == "paper":
+        if name in ("paper", "long"):
             for suffix in ("_surface.png", "_impacts.png"):
                 shutil.copy(RUNS / f"{name}{suffix}", HERE / f"{name}{suffix}")
         t = summary["surface"]["totals"]

@@ -28,7 +28,10 @@ and its energy; when an impact's contact ends, histograms of its peak normal for
 duration (the time from the first step in contact to the first step out of it: unbiased to
 the step). Each sphere's contact state (in contact, since when, its peak force, its impact
 patches) rides in the tally too: at most one contact per sphere and wall is followed (a
-convex rod gives one).
+convex rod gives one). What the steps after the window's end add is kept apart (a run ends
+on a whole record, whose middle may lie past the end): a run resumed with a longer window
+takes it in (:meth:`Patches.extended`), so that it tallies what the longer run tallies in one
+go.
 
 The host side (:mod:`diffdem.surface_maps`) turns the sums into rates and stresses per area
 with block-averaged standard errors from the chunks' sums, and writes the maps.

@@ -41,6 +41,11 @@ STATISTICS = {
     "tangential_dissipation_W_m2": ("tangential_dissipation", "time", True, "W/m²"),
     "preston_rate_Pa_m_s": ("preston", "time", True, "Pa m/s"),
 }
+#: rates per area and their integrals over one replica's window, per area: the Preston
+#: integral (Pa m; a wear coefficient in 1/Pa times it is the depth removed) and the energies
+INTEGRALS = {"preston_rate_Pa_m_s": "preston_Pa_m", "impact_power_W_m2": "impact_energy_J_m2",
+             "normal_dissipation_W_m2": "normal_dissipation_J_m2",
+             "tangential_dissipation_W_m2": "tangential_dissipation_J_m2"}
 #: chunks a window must hold for an error (block averaging needs blocks of several chunks)
 MIN_CHUNKS = 16
 
@@ -92,8 +97,10 @@ def maps(patches, tally: dict, replicas: int = 1) -> dict:
     out.update(_statistics(time, sums, area))
     # the Preston integral over the window, per area (Pa m): a wear coefficient (1/Pa) times
     # it is the depth removed
-    out["preston_Pa_m"] = out["preston_rate_Pa_m_s"] * out["window_s"] / time.shape[1]
-    out["preston_Pa_m_sem"] = out["preston_rate_Pa_m_s_sem"] * out["window_s"] / time.shape[1]
+    per_replica = out["window_s"] / time.shape[1]
+    for rate, integral in INTEGRALS.items():
+        out[integral] = out[rate] * per_replica
+        out[f"{integral}_sem"] = out[f"{rate}_sem"] * per_replica
     hist = np.asarray(tally["hist"], float)
     out["hist"] = hist.sum(0) if replicas > 1 else hist
     out["edges"] = np.stack([np.asarray(b.edges()) for b in patches.bins])
@@ -299,7 +306,8 @@ def write_vtk(path: Path, patches, m: dict, pose=None) -> Path:
     data = {"area_m2": m["areas_m2"]}
     for name in STATISTICS:
         data[name], data[f"{name}_sem"] = m[name], m[f"{name}_sem"]
-    data["preston_Pa_m"] = m["preston_Pa_m"]
+    for name in INTEGRALS.values():
+        data[name] = m[name]
     return write_polygons(path, polys, data)
 
 
@@ -313,7 +321,8 @@ def h5_arrays(patches, m: dict, tally: dict | None = None) -> dict:
            "height_centres_m": patches.height_centres(), "ring_edges_m": patches.ring_edges()}
     for name in STATISTICS:
         out[name], out[f"{name}_sem"] = m[name], m[f"{name}_sem"]
-    out["preston_Pa_m"], out["preston_Pa_m_sem"] = m["preston_Pa_m"], m["preston_Pa_m_sem"]
+    for name in INTEGRALS.values():
+        out[name], out[f"{name}_sem"] = m[name], m[f"{name}_sem"]
     if tally is not None:
         out.update({f"tally_{k}": np.asarray(v) for k, v in tally.items()})
     return out
@@ -382,6 +391,36 @@ def coarsened(patches, tally: dict, angles: int = 1, heights: int = 1, rings: in
                     "hist": merged}
 
 
+def profile(patches, m: dict) -> dict:
+    """Where the rod is hit, in numbers: the side's normal force by angle (its columns) and by
+    height, their shares (the front within 45 and 90 deg, the half towards the bowl's wall,
+    the lowest 10 mm of the side), the angle that carries the most, the highest patch touched,
+    and the cap's share of the whole normal force."""
+    side = np.arange(patches.count) < patches.side_count
+    force = m["normal_stress_Pa"] * m["areas_m2"]  # N per patch
+    grid = unrolled(patches, force)  # (heights, angles)
+    by_angle, by_height = grid.sum(0), grid.sum(1)
+    total_side = float(by_angle.sum())
+    ang = (patches.angle_centres() + 180.0) % 360.0 - 180.0  # -180 .. 180, front 0
+    z = patches.height_centres()
+    touched = np.flatnonzero(unrolled(patches, m["contacts"]).max(axis=1) > 0)
+
+    def share(mask):
+        return float(by_angle[mask].sum() / total_side) if total_side > 0 else None
+
+    whole = float(force.sum())
+    return {"angle_deg": ang.tolist(), "side_normal_force_by_angle_N": by_angle.tolist(),
+            "height_m": z.tolist(), "side_normal_force_by_height_N": by_height.tolist(),
+            "front_45_share": share(np.abs(ang) <= 45.0),
+            "front_90_share": share(np.abs(ang) <= 90.0),
+            "towards_wall_share": share(ang > 0), "towards_centre_share": share(ang < 0),
+            "lowest_10mm_share": (float(by_height[z - patches.bottom <= 0.010].sum()
+                                        / total_side) if total_side > 0 else None),
+            "largest_angle_deg": float(ang[int(np.argmax(by_angle))]),
+            "highest_touched_m": float(z[touched[-1]]) if len(touched) else None,
+            "cap_share": float(force[~side].sum() / whole) if whole > 0 else None}
+
+
 def report(scene, res: dict) -> tuple[dict, dict] | None:
     """(the summary's ``surface`` entry: patches, totals, probe, warnings; the map) of a run
     with a tally, None without one."""
@@ -389,7 +428,8 @@ def report(scene, res: dict) -> tuple[dict, dict] | None:
     if patches is None or tally is None:
         return None
     m = maps(patches, tally, res["replicas"])
-    out = {"patches_def": describe(patches), "totals": totals(patches, m, tally, res["replicas"])}
+    out = {"patches_def": describe(patches), "totals": totals(patches, m, tally, res["replicas"]),
+           "profile": profile(patches, m)}
     if patches.probe:
         out["probe"] = probe(patches, m, *patches.probe)
     warn = []
