@@ -248,8 +248,20 @@ def surface_study(root: Path = ROOT) -> str:
     pr = paper["surface"]["profile"]
     cost = {r["tally"]: r for r in _load(root, "benchmarks/results/surface_cost_cpu.json")["rows"]}
     conv = _load(root, "calibration/surface/convergence.json")
-    lig = _load(root, "calibration/surface/liggghts_long.json")
+    lig = _load(root, "calibration/surface/liggghts_long_facets.json")
+    ana = _load(root, "calibration/surface/liggghts_long.json")
+    one = _load(root, "calibration/surface/liggghts_paper.json")
     stiff = _load(root, "calibration/surface/stiffness.json")
+
+    def touched(d):
+        return sum(not e for e in d["empty_in_both"])
+
+    def apart(d):  # the bins outside two standard errors, with diffdem's side of them
+        n = len(d["z"])
+        return [f"{(k + 0.5) * 360 / n - (360 if (k + 0.5) * 360 / n > 180 else 0):+.1f} deg "
+                f"(diffdem {'higher' if d['z'][k] > 0 else 'lower'}, {d['z'][k]:+.1f} SE)"
+                for k in range(n) if not d["agree_within_2se"][k]] or ["none"]
+
     c = conv["chosen_patches"]
     res = {(r["angle_deg"], r["height_mm"]): r for r in conv["resolutions"]}
     coarse = res[(2 * c["angle_deg"], 2 * c["height_mm"])]
@@ -293,24 +305,29 @@ def surface_study(root: Path = ROOT) -> str:
         f"lowers it): the default. {conv['chosen_threshold_m_s']:g} m/s keeps "
         f"{_pct(thr['energy_share'])} of the impact energy of the contacts begun faster than "
         f"0.01 m/s ({_pct(thr['share_of_contacts_begun'], 0)} of all contacts begun).\n"
-        f"- **Against LIGGGHTS** (`calibration/surface/liggghts.py`, the reference input with "
-        "`fix mesh/surface/stress` dumped per triangle, by angle only: its rod's facets span "
-        f"the full height; window {lig['window_rev'][0]:g}-{lig['window_rev'][1]:g} rev): the "
-        "side's mean normal stress agrees within two combined standard "
-        f"errors in {_pct(lig['share_agreeing_where_touched'], 0)} of the "
-        f"{sum(not x for x in lig['empty_in_both'])} angle bins either code's spheres touched "
-        f"(`liggghts_long.md`); the rod's F_n over the window {lig['diffdem']['F_n_mean_N']:.3f}"
-        f" N against LIGGGHTS' {lig['liggghts']['F_n_mean_N']:.3f} ± "
-        f"{lig['liggghts']['F_n_sem_N']:.3f} N.\n"
+        f"- **Against LIGGGHTS** (`calibration/surface/liggghts.py`: the reference input with "
+        "`fix mesh/surface/stress` dumped per triangle, compared by angle only, as its rod's "
+        f"facets span the full height; window {lig['window_rev'][0]:g}-"
+        f"{lig['window_rev'][1]:g} rev, `liggghts_long_facets.md`): on the identical bowl "
+        "(diffdem's facet walls with LIGGGHTS' 64 and 24 segments) the side's mean normal "
+        f"stress agrees within two combined standard errors in {_pct(lig['share_agreeing'], 0)} "
+        f"of the {len(lig['z'])} angle bins ({_pct(lig['share_agreeing_where_touched'], 0)} of "
+        f"the {touched(lig)} that either code's spheres touched); with diffdem's analytic rod "
+        f"{_pct(ana['share_agreeing'], 0)} ({_pct(ana['share_agreeing_where_touched'], 0)}); "
+        f"over the default one revolution {_pct(one['share_agreeing'], 0)} "
+        f"({_pct(one['share_agreeing_where_touched'], 0)}). Apart on the identical bowl: "
+        + ", ".join(apart(lig)) + "; the rod's F_n over the window "
+        f"{lig['diffdem']['F_n_mean_N']:.3f} N against LIGGGHTS' "
+        f"{lig['liggghts']['F_n_mean_N']:.3f} ± {lig['liggghts']['F_n_sem_N']:.3f} N.\n"
         "- **Stiffness** (`calibration/surface/stiffness.py`, the lowest 500 spheres, x1 "
         "against x0.01): within two standard errors of each other: "
         + "; ".join(same) + ". Not: " + ("; ".join(differ) or "none") + "; per impact the "
         f"median peak force x {scaled['median_peak_force']['ratio']:.3g} and duration x "
         f"{scaled['median_duration']['ratio']:.3g} (Hertz at one speed: x "
         f"{scaled['median_peak_force']['hertz_ratio']:.3g} and x "
-        f"{scaled['median_duration']['hertz_ratio']:.3g}). Maps of peak forces and contact "
-        "times from a softened run are to be scaled by Hertz's law or taken at x1; counts, "
-        "speeds, energies, stresses and the Preston integral are the physical bed's.")
+        f"{scaled['median_duration']['hertz_ratio']:.3g}). A softened run's maps stand for the "
+        "physical bed in the statistics that agree here, not in the others; peak forces and "
+        "contact times are to be scaled by Hertz's law or taken at x1.")
 
 
 def surface_gradient(root: Path = ROOT) -> str:
@@ -333,7 +350,7 @@ def surface_headline(root: Path = ROOT) -> str:
     paper = _load(root, "calibration/surface/results.json")["cases"]["long"]
     t = paper["surface"]["totals"]
     pr = paper["surface"]["profile"]
-    lig = _load(root, "calibration/surface/liggghts_long.json")
+    lig = _load(root, "calibration/surface/liggghts_long_facets.json")
     cost = {r["tally"]: r for r in _load(root, "benchmarks/results/surface_cost_cpu.json")["rows"]}
     return (f"- **Contact intensities on the rod** (`calibration/surface`, "
             f"[surface.md](docs/surface.md)): on the paper's bowl over 4 revolutions "
@@ -342,9 +359,10 @@ def surface_headline(root: Path = ROOT) -> str:
             f"{t['mean_impact_speed_m_s']:.3f} m/s, Preston rate {t['preston_rate_N_m_s']:.3g} ± "
             f"{t['preston_rate_N_m_s_sem']:.2g} N m/s, {_pct(pr['front_45_share'], 0)} of the "
             "side's normal force within 45 deg of the front; the side's "
-            f"normal stress by angle agrees with LIGGGHTS' `fix mesh/surface/stress` within two "
-            f"standard errors in {_pct(lig['share_agreeing_where_touched'], 0)} of the touched "
-            f"bins; the tally costs {_pct(cost['nearest']['cost_vs_off'])} of a step.")
+            f"normal stress by angle agrees with LIGGGHTS' `fix mesh/surface/stress` on the "
+            f"identical bowl within two standard errors in {_pct(lig['share_agreeing'], 0)} of "
+            f"the angle bins ({_pct(lig['share_agreeing_where_touched'], 0)} of those touched); "
+            f"the tally costs {_pct(cost['nearest']['cost_vs_off'])} of a step.")
 
 
 BLOCKS = {"drop_study": drop_study, "bowl_study": bowl_study, "friction_fit": friction_fit,

@@ -271,6 +271,9 @@ def test_finer_patches_merged_are_the_coarser_patches_tally(small):
     ("[surface]\nmap = \"on\"\nprobe_height = 0.2\n", "surface.probe_height = 0.2 m"),
     ("[surface]\nmap = \"yes\"\n", "surface.map must be one of"),
     ("[surface]\nangle_bins = 2\n", "surface.angle_bins must be >= 4"),
+    ("[surface]\nmap = \"on\"\nheight_step = 0.000005\n", "patches on the rod"),
+    ("[surface]\nmap = \"on\"\nhistogram_bins = 1000\nheight_step = 0.0005\n",
+     "histogram cells"),
     ("[surface]\nmap = \"on\"\n[walls]\nmodel = \"stl\"\nbowl_stl = \"a.stl\"\n"
      "rod_stl = \"b.stl\"\n", "needs the analytic or facet rod"),
 ])

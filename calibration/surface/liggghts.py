@@ -2,8 +2,9 @@
 ``fix mesh/surface/stress`` on the identical bowl.
 
 Usage:
-    python calibration/surface/liggghts.py                 # the long case (4.25 rev): ~8 min
-    python calibration/surface/liggghts.py --case paper    # 1.25 rev: ~3 min
+    python calibration/surface/liggghts.py                 # long_facets (4.25 rev): ~4 min
+    python calibration/surface/liggghts.py --case long --reuse   # the analytic rod against it
+    python calibration/surface/liggghts.py --case paper    # 1.25 rev: ~2 min
     python calibration/surface/liggghts.py --reuse         # compare an existing run again
 
 LIGGGHTS runs the reference input of benchmarks/peers/liggghts_bowl/ (64-segment bowl,
@@ -14,10 +15,12 @@ before the drag: ``dump mesh/vtk`` of the rod every ``--dump-every`` steps with 
 per-triangle stress (``normal_stress_average``: |f . n| / area of the force the spheres put on
 the triangle at that step, LIGGGHTS' fix_mesh_surface_stress.cpp). Its rod's side facets span
 the full height, so the comparison is by angle only: each 15 deg segment (two triangles) of
-the 24-gon against the column of diffdem's side patches in that angle bin (the ``long`` or
-``paper`` case of calibration/surface/run.py: analytic rod, default patches, the same window
-from 0.25 revolutions to the end, records whose middle lies in it; the normal stress of a
-column is its patches' normal-force integral over the window's time and the column's area).
+the 24-gon against the column of diffdem's side patches in that angle bin (a case of
+calibration/surface/run.py: ``long_facets``, the identical bowl, diffdem's facet walls with
+LIGGGHTS' segments; ``long`` and ``paper``, diffdem's analytic walls; default patches, the
+same window from 0.25 revolutions to the end, records whose middle lies in it; the normal
+stress of a column is its patches' normal-force integral over the window's time and the
+column's area).
 LIGGGHTS' samples are block-averaged (diffdem.statistics.block_sem) for their standard error.
 Angles are counted in the rod's frame from its direction of motion towards the bowl's wall.
 Writes
@@ -94,7 +97,7 @@ def run_liggghts(work: Path, cfg, dump_every: int) -> dict:
 
 
 def read_vtk(path: Path):
-    """(points (V, 3), cells as point indices, normal_stress_average per cell) of one dump."""
+    """(points (V, 3), normal_stress_average and shear_stress_average per cell) of one dump."""
     lines = path.read_text().split("\n")
     k = next(i for i, s in enumerate(lines) if s.startswith("POINTS"))
     n = int(lines[k].split()[1])
@@ -103,13 +106,16 @@ def read_vtk(path: Path):
         vals += lines[j].split()
         j += 1
     points = np.asarray(vals[:3 * n], float).reshape(n, 3)
-    k = next(i for i, s in enumerate(lines) if s.startswith("normal_stress_average"))
-    cells = int(lines[k].split()[2])
-    vals, j = [], k + 1
-    while len(vals) < cells:
-        vals += lines[j].split()
-        j += 1
-    return points, np.asarray(vals[:cells], float)
+    fields = []
+    for name in ("normal_stress_average", "shear_stress_average"):
+        k = next(i for i, s in enumerate(lines) if s.startswith(name))
+        cells = int(lines[k].split()[2])
+        vals, j = [], k + 1
+        while len(vals) < cells:
+            vals += lines[j].split()
+            j += 1
+        fields.append(np.asarray(vals[:cells], float))
+    return points, fields[0], fields[1]
 
 
 def liggghts_profile(work: Path, facts: dict, angles: int, window) -> dict:
@@ -121,13 +127,13 @@ def liggghts_profile(work: Path, facts: dict, angles: int, window) -> dict:
     dt, nsettle, period = facts["dt_s"], facts["nsettle"], facts["period_s"]
     omega = 2 * math.pi / period
     d = 0.025
-    samples, phi, side = [], None, None
+    samples, shear, phi, side = [], [], None, None
     for f in files:
         step = int(f.stem.split("_")[1])
         t_drag = (step - nsettle) * dt  # time since the rod started
         if not window[0] <= t_drag <= window[1]:
             continue
-        points, stress = read_vtk(f)
+        points, stress, tangential = read_vtk(f)
         if phi is None:  # the triangles in the rod's frame, from this dump's pose
             theta = omega * t_drag
             c, s = math.cos(theta), math.sin(theta)
@@ -140,15 +146,21 @@ def liggghts_profile(work: Path, facts: dict, angles: int, window) -> dict:
                                  for k in (0, 1)))
             side = np.abs(normals[:, 2]) < 1e-6 * np.linalg.norm(normals, axis=1)
         samples.append(stress)
-    samples = np.asarray(samples)
+        shear.append(tangential)
+    samples, shear = np.asarray(samples), np.asarray(shear)
     bins = np.floor(phi / (360.0 / angles)).astype(int) % angles
-    out = {"samples": len(samples), "mean_Pa": [], "sem_Pa": [], "sem_converged": []}
+    out = {"samples": len(samples), "mean_Pa": [], "sem_Pa": [], "sem_converged": [],
+           "shear_Pa": [], "shear_sem_Pa": []}
     for b in range(angles):
         series = samples[:, side & (bins == b)].mean(axis=1)  # equal areas
         e = block_sem(series)
         out["mean_Pa"].append(float(series.mean()))
         out["sem_Pa"].append(e.sem)
         out["sem_converged"].append(e.converged)
+        # |the triangles' tangential force| / area, averaged over the segment's two
+        tangential = shear[:, side & (bins == b)].mean(axis=1)
+        out["shear_Pa"].append(float(tangential.mean()))
+        out["shear_sem_Pa"].append(block_sem(tangential).sem)
     cap = samples[:, ~side].mean(axis=1)
     out["cap_mean_Pa"], out["cap_sem_Pa"] = float(cap.mean()), block_sem(cap).sem
     # the rod's force along its motion over the same window (force.csv: every 20 steps)
@@ -158,6 +170,7 @@ def liggghts_profile(work: Path, facts: dict, angles: int, window) -> dict:
     fn = -np.sin(omega * t) * f[:, 0] + np.cos(omega * t) * f[:, 1]
     win = (t >= window[0]) & (t <= window[1])
     out["F_n_mean_N"], out["F_n_sem_N"] = float(fn[win].mean()), block_sem(fn[win]).sem
+    out["F_z_mean_N"], out["F_z_sem_N"] = float(f[win, 2].mean()), block_sem(f[win, 2]).sem
     return out
 
 
@@ -171,7 +184,12 @@ def diffdem_profile(path: Path) -> dict:
     column, merged = sm.coarsened(patches, tally, 1, patches.heights, patches.rings)
     m = sm.maps(column, merged, replicas)
     a = column.angles
-    return {"mean_Pa": m["normal_stress_Pa"][:a].tolist(),
+    # LIGGGHTS' shear stress is |the triangle's summed tangential force| / area at a step,
+    # diffdem's the sum of its contacts' |F_t| / area: the same with one contact per
+    # triangle (the rod holds about four at a time), an upper bound with more
+    return {"tangential_Pa": m["tangential_stress_Pa"][:a].tolist(),
+            "tangential_sem_Pa": m["tangential_stress_Pa_sem"][:a].tolist(),
+            "mean_Pa": m["normal_stress_Pa"][:a].tolist(),
             "sem_Pa": m["normal_stress_Pa_sem"][:a].tolist(),
             "sem_converged": m["normal_stress_Pa_converged"][:a].tolist(),
             "cap_mean_Pa": float(np.sum(m["normal_stress_Pa"][a:] * m["areas_m2"][a:])
@@ -180,13 +198,16 @@ def diffdem_profile(path: Path) -> dict:
                                                 * m["areas_m2"][a:]) ** 2))
                                 / np.sum(m["areas_m2"][a:])),
             "angles": a, "window_s": m["window_s"],
-            "F_n_mean_N": float(m["force_along_N"].sum())}
+            "F_n_mean_N": float(m["force_along_N"].sum()),
+            "F_z_mean_N": float(m["force_z_N"].sum()),
+            "F_z_cap_N": float(m["force_z_N"][a:].sum())}
 
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--case", default="long", choices=("long", "paper"),
-                    help="the case of run.py whose scene and diffdem run are compared")
+    ap.add_argument("--case", default="long_facets", choices=("long_facets", "long", "paper"),
+                    help="the case of run.py whose diffdem run is compared (LIGGGHTS runs its "
+                    "scene, once per length: cases of one length share its run)")
     ap.add_argument("--reuse", action="store_true", help="compare the LIGGGHTS run in runs/")
     ap.add_argument("--dump-every", type=int, default=100)
     args = ap.parse_args(argv)
@@ -194,7 +215,7 @@ def main(argv=None):
     from diffdem.provenance import provenance
 
     cfg = case_config(args.case)
-    work = RUNS / f"liggghts_{args.case}"
+    work = RUNS / f"liggghts_rev{cfg['run']['revolutions']:g}"
     facts = (json.loads((work / "facts.json").read_text()) if args.reuse
              else run_liggghts(work, cfg, args.dump_every))
     ours = diffdem_profile(RUNS / f"{args.case}.h5")
@@ -208,14 +229,20 @@ def main(argv=None):
         z = np.where(empty, 0.0, (a - b) / np.hypot(sa, sb))
     agree = empty | (np.abs(z) <= 2.0)
     touched = ~empty
-    doc = {"case": args.case, "window_rev": [cfg["run"]["window_start"],
-                                             cfg["run"]["window_end"]],
+    with np.errstate(invalid="ignore", divide="ignore"):
+        zt = np.where(empty, 0.0, (np.asarray(ours["tangential_Pa"]) - theirs["shear_Pa"])
+                      / np.hypot(ours["tangential_sem_Pa"], theirs["shear_sem_Pa"]))
+    doc = {"case": args.case, "walls": cfg["walls"]["model"], "z_tangential": zt.tolist(),
+           "window_rev": [cfg["run"]["window_start"], cfg["run"]["window_end"]],
            "diffdem": ours, "liggghts": theirs, "liggghts_run": facts,
            "z": z.tolist(), "agree_within_2se": agree.tolist(), "empty_in_both": empty.tolist(),
            "share_agreeing": float(agree.mean()),
            "share_agreeing_where_touched": float(agree[touched].mean()),
            "required_share": AGREE_SHARE,
-           "passed": bool(agree[touched].mean() >= AGREE_SHARE),
+           # the issue's test: at least 80 % of the angle bins (a bin neither code's spheres
+           # touched agrees exactly); the touched bins' share is the stricter view, beside it
+           "passed": bool(agree.mean() >= AGREE_SHARE),
+           "passed_where_touched": bool(agree[touched].mean() >= AGREE_SHARE),
            "provenance": provenance(sys.argv), "command": " ".join(["python", *sys.argv])}
     (HERE / f"liggghts_{args.case}.json").write_text(json.dumps(doc, indent=2) + "\n")
     (HERE / f"liggghts_{args.case}.md").write_text(markdown(doc))
@@ -234,14 +261,14 @@ def markdown(doc: dict) -> str:
              f"{doc['liggghts_run']['version']}: `{doc['liggghts_run']['command']}` "
              f"({doc['liggghts_run']['wall_s']:.0f} s).", "",
              f"The paper's bowl (stiffness x0.01, 0.5 m/s), window {doc['window_rev'][0]:g}-"
-             f"{doc['window_rev'][1]:g} revolutions; diffdem's analytic rod and default patches "
-             f"(the `{doc['case']}` case of run.py), "
+             f"{doc['window_rev'][1]:g} revolutions; diffdem's {doc['walls']} walls and default "
+             f"patches (the `{doc['case']}` case of run.py), "
              f"LIGGGHTS' 24-segment rod mesh sampled every {doc['liggghts_run']['dump_every']} "
              f"steps ({theirs['samples']} samples). Angle from the rod's direction of motion "
              "towards the bowl's wall; mean normal stress over the rod's side at that angle "
              "(full height), Pa +- standard error (block averaging; * : not levelled off).", "",
-             "| angle (deg) | diffdem (Pa) | LIGGGHTS (Pa) | z | within 2 SE |",
-             "|---|---|---|---|---|"]
+             "| angle (deg) | diffdem (Pa) | LIGGGHTS (Pa) | z | within 2 SE | tangential: "
+             "diffdem (Pa) | LIGGGHTS (Pa) | z |", "|---|---|---|---|---|---|---|---|"]
 
     def v(x, e, ok):
         return f"{x:.1f} +- {e:.1f}{'' if ok else '*'}"
@@ -249,24 +276,36 @@ def markdown(doc: dict) -> str:
     for k in range(n):
         if doc["empty_in_both"][k]:
             lines.append(f"| {(k + 0.5) * 360 / n:.1f} | 0 | 0 | - | yes (no contact in "
-                         "either) |")
+                         "either) | 0 | 0 | - |")
             continue
         lines.append(f"| {(k + 0.5) * 360 / n:.1f} | "
                      f"{v(ours['mean_Pa'][k], ours['sem_Pa'][k], ours['sem_converged'][k])} | "
                      f"{v(theirs['mean_Pa'][k], theirs['sem_Pa'][k], theirs['sem_converged'][k])}"
-                     f" | {doc['z'][k]:+.2f} | {'yes' if doc['agree_within_2se'][k] else 'no'} |")
+                     f" | {doc['z'][k]:+.2f} | {'yes' if doc['agree_within_2se'][k] else 'no'} | "
+                     f"{ours['tangential_Pa'][k]:.1f} +- {ours['tangential_sem_Pa'][k]:.1f} | "
+                     f"{theirs['shear_Pa'][k]:.1f} +- {theirs['shear_sem_Pa'][k]:.1f} | "
+                     f"{doc['z_tangential'][k]:+.2f} |")
     lines += ["", f"The rod's F_n over the window: diffdem {ours['F_n_mean_N']:.3f} N (the "
               f"patches' sum), LIGGGHTS {theirs['F_n_mean_N']:.3f} +- {theirs['F_n_sem_N']:.3f} N "
               "(its force.csv).", "", f"Cap (bottom face, mean over its area): diffdem "
               f"{ours['cap_mean_Pa']:.1f} +- {ours['cap_sem_Pa']:.1f} Pa, LIGGGHTS "
-              f"{theirs['cap_mean_Pa']:.1f} +- {theirs['cap_sem_Pa']:.1f} Pa.", "",
+              f"{theirs['cap_mean_Pa']:.1f} +- {theirs['cap_sem_Pa']:.1f} Pa. The two define it "
+              "differently at the rim: diffdem counts a contact on the rim as the cap's when its "
+              "normal points more than 45 deg below the horizontal, LIGGGHTS counts an edge "
+              "contact on the triangle that owns the edge. The rod's whole vertical force: "
+              f"diffdem {ours['F_z_mean_N']:.3f} N ({ours['F_z_cap_N']:.3f} N of it on the cap), "
+              f"LIGGGHTS {theirs['F_z_mean_N']:.3f} +- {theirs['F_z_sem_N']:.3f} N.", "",
               "Bins agreeing within two combined standard errors: "
-              f"{100 * doc['share_agreeing_where_touched']:.0f} % of the "
-              f"{sum(not e for e in doc['empty_in_both'])} bins that either code's spheres "
-              f"touched ({100 * doc['share_agreeing']:.0f} % of all {n}, counting those "
-              "neither touched as agreeing); required: at least "
-              f"{100 * doc['required_share']:.0f} % of the touched bins: "
-              + ("**passed**." if doc["passed"] else "**not passed**.")]
+              f"{100 * doc['share_agreeing']:.0f} % of all {n} (a bin neither code's spheres "
+              f"touched agrees exactly); required: at least {100 * doc['required_share']:.0f} "
+              "%: " + ("**passed**" if doc["passed"] else "**not passed**")
+              + f". Of the {sum(not e for e in doc['empty_in_both'])} bins either code's "
+              f"spheres touched: {100 * doc['share_agreeing_where_touched']:.0f} % ("
+              + ("at least" if doc["passed_where_touched"] else "**below**")
+              + f" {100 * doc['required_share']:.0f} %); the bins apart by more: "
+              + (", ".join(f"{(k + 0.5) * 360 / n:.1f} deg ({doc['z'][k]:+.1f})"
+                           for k in range(n) if not doc["agree_within_2se"][k]) or "none")
+              + "."]
     return "\n".join(lines) + "\n"
 
 
@@ -279,19 +318,25 @@ def plot(doc: dict, path: Path):
     n = doc["diffdem"]["angles"]
     ang = ((np.arange(n) + 0.5) * 360 / n + 180.0) % 360.0 - 180.0  # the front in the middle
     order = np.argsort(ang)
-    fig, ax = plt.subplots(figsize=(7, 4))
-    for key, label in (("diffdem", "diffdem (analytic rod)"),
-                       ("liggghts", "LIGGGHTS (24-segment mesh)")):
-        d = doc[key]
-        ax.errorbar(ang[order], np.asarray(d["mean_Pa"])[order],
-                    yerr=2 * np.asarray(d["sem_Pa"])[order], marker="o", ms=3, capsize=2,
-                    label=label)
-    ax.set(xlabel="angle from the rod's direction of motion (deg; +90: towards the bowl's "
-           "wall)", ylabel="mean normal stress on the side (Pa)", xlim=(-180, 180),
-           title=f"rod side, window {doc['window_rev'][0]:g}-{doc['window_rev'][1]:g} rev "
-           "(error bars: 2 SE)")
-    ax.set_xticks(range(-180, 181, 45))
-    ax.legend()
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4))
+    walls = {"analytic": "analytic rod", "facets": "24-segment facet rod"}[doc["walls"]]
+    for ax, (ours, theirs, what) in zip(axes, (("mean_Pa", "mean_Pa", "normal"),
+                                               ("tangential_Pa", "shear_Pa", "tangential")),
+                                        strict=True):
+        for key, field, label in (("diffdem", ours, f"diffdem ({walls})"),
+                                  ("liggghts", theirs, "LIGGGHTS (24-segment mesh)")):
+            d = doc[key]
+            err = d["sem_Pa" if field == "mean_Pa" else
+                    ("tangential_sem_Pa" if field == "tangential_Pa" else "shear_sem_Pa")]
+            ax.errorbar(ang[order], np.asarray(d[field])[order],
+                        yerr=2 * np.asarray(err)[order], marker="o", ms=3, capsize=2,
+                        label=label)
+        ax.set(xlabel="angle from the rod's direction of motion (deg; +90: towards the bowl's "
+               "wall)", ylabel=f"mean {what} stress on the side (Pa)", xlim=(-180, 180),
+               title=f"rod side, {what}, window {doc['window_rev'][0]:g}-"
+               f"{doc['window_rev'][1]:g} rev (bars: 2 SE)")
+        ax.set_xticks(range(-180, 181, 45))
+        ax.legend()
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)

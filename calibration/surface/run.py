@@ -15,6 +15,8 @@ file kept in runs/):
   patches back (exactly: the sums add) and moves the threshold along its histograms;
 * ``long``: the paper's scene over 4.25 revolutions (window 0.25-4.25), the default patches:
   the comparison with LIGGGHTS (liggghts.py) and the maps with four times the window;
+* ``long_facets``: the same with the walls as LIGGGHTS' reference input has them: a 64-segment
+  bowl and a 24-segment rod of flat facets (the identical bowl of the comparison);
 * ``small_x0.01`` and ``small_x1``: a smaller bed (the lowest 500 spheres, 0.1 s of settling,
   0.35 revolutions, window 0.1-0.35) at stiffness x0.01 and x1 (physical, dt 10x smaller):
   stiffness.py sets the statistics of the two against each other.
@@ -43,6 +45,9 @@ CASES = {
              ("surface", "cap_rings"): 4, ("surface", "impact_speed"): 0.01,
              ("surface", "histogram_bins"): 60},
     "long": {("run", "revolutions"): 4.25, ("run", "window_end"): 4.25},
+    "long_facets": {("run", "revolutions"): 4.25, ("run", "window_end"): 4.25,
+                    ("walls", "model"): "facets", ("walls", "segments"): 64,
+                    ("walls", "rod_segments"): 24},
     "small_x0.01": dict(SMALL),
     "small_x1": {**SMALL, ("run", "stiffness_scale"): 1.0},
 }

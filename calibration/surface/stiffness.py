@@ -117,10 +117,9 @@ def markdown(doc: dict) -> str:
               for r in doc["rows"] if "hertz_ratio" in r and r["ratio"] is not None]
     lines += ["", "Within two combined standard errors of each other at x1 and x0.01: "
               + ("; ".join(same) or "none") + ". Apart by more: " + ("; ".join(differ) or "none")
-              + ". Per impact, " + "; ".join(scaled) + ". A softened run's maps of counts, "
-              "speeds, energies, stresses and the Preston integral stand for the physical "
-              "bed where they agree here; its peak forces and contact times do not, and are "
-              "to be scaled by Hertz's law or taken at x1."]
+              + ". Per impact, " + "; ".join(scaled) + ". A softened run's maps stand for "
+              "the physical bed in the statistics that agree here, not in the others; its "
+              "peak forces and contact times are to be scaled by Hertz's law or taken at x1."]
     return "\n".join(lines) + "\n"
 
 

@@ -456,6 +456,12 @@ def build(cfg: BowlConfig, x: np.ndarray, r: np.ndarray, meshes=None):
     return params, (1,) * len(walls), omega, rod_wall
 
 
+#: the most patches and histogram cells a surface map may hold (each patch's sums and
+#: histograms ride in the scan's carry: a height step typed in mm as m would ask for millions)
+MAX_PATCHES = 100_000
+MAX_HISTOGRAM_CELLS = 50_000_000
+
+
 def check_surface(cfg: BowlConfig):
     """InputError for a ``[surface]`` table the rod cannot take: an STL rod, a probe off the
     rod's side."""
@@ -465,6 +471,18 @@ def check_surface(cfg: BowlConfig):
     if cfg["walls"]["model"] == "stl":
         raise InputError(f"{cfg.source}: surface.map = \"on\" needs the analytic or facet rod "
                          "(walls.model); an STL workpiece's facets are not yet patches")
+    heights = math.ceil((rod["top"] - rod["bottom"]) / srf["height_step"] - 1e-9)
+    patches = srf["angle_bins"] * (heights + srf["cap_rings"])
+    if patches > MAX_PATCHES:
+        raise InputError(f"{cfg.source}: surface.angle_bins = {srf['angle_bins']}, "
+                         f"surface.height_step = {plain(srf['height_step'])} m and "
+                         f"surface.cap_rings = {srf['cap_rings']} make {patches} patches on "
+                         f"the rod (at most {MAX_PATCHES}): check the units (m)")
+    cells = 2 * patches * 6 * srf["histogram_bins"]
+    if cells > MAX_HISTOGRAM_CELLS:
+        raise InputError(f"{cfg.source}: surface.histogram_bins = {srf['histogram_bins']} on "
+                         f"{patches} patches make {cells} histogram cells (at most "
+                         f"{MAX_HISTOGRAM_CELLS}): fewer bins or coarser patches")
     if srf["probe_height"] < rod["bottom"] or srf["probe_height"] > rod["top"]:
         raise InputError(f"{cfg.source}: surface.probe_height = {plain(srf['probe_height'])} m "
                          f"is not on the rod's side ({plain(rod['bottom'])} to "
