@@ -250,6 +250,7 @@ def surface_study(root: Path = ROOT) -> str:
     conv = _load(root, "calibration/surface/convergence.json")
     lig = _load(root, "calibration/surface/liggghts_long_facets.json")
     ana = _load(root, "calibration/surface/liggghts_long.json")
+    tri = _load(root, "calibration/surface/liggghts_long_triangles.json")
     one = _load(root, "calibration/surface/liggghts_paper.json")
     stiff = _load(root, "calibration/surface/stiffness.json")
 
@@ -318,7 +319,23 @@ def surface_study(root: Path = ROOT) -> str:
         f"({_pct(one['share_agreeing_where_touched'], 0)}). Apart on the identical bowl: "
         + ", ".join(apart(lig)) + "; the rod's F_n over the window "
         f"{lig['diffdem']['F_n_mean_N']:.3f} N against LIGGGHTS' "
-        f"{lig['liggghts']['F_n_mean_N']:.3f} ± {lig['liggghts']['F_n_sem_N']:.3f} N.\n"
+        f"{lig['liggghts']['F_n_mean_N']:.3f} ± {lig['liggghts']['F_n_sem_N']:.3f} N. The same "
+        "bowl mapped by the rod's own triangles, each contact on the triangle diffdem's mesh "
+        f"gives it (`liggghts_long_triangles.md`): {_pct(tri['share_agreeing'], 0)} "
+        f"({_pct(tri['share_agreeing_where_touched'], 0)} of the touched); apart: "
+        + ", ".join(apart(tri)) + f"; the cap {tri['diffdem']['cap_mean_Pa']:.0f} ± "
+        f"{tri['diffdem']['cap_sem_Pa']:.0f} Pa against LIGGGHTS' "
+        f"{tri['liggghts']['cap_mean_Pa']:.0f} ± {tri['liggghts']['cap_sem_Pa']:.0f} Pa "
+        f"(by the contacts' normals, with the patches: {lig['diffdem']['cap_mean_Pa']:.0f} ± "
+        f"{lig['diffdem']['cap_sem_Pa']:.0f} Pa). The difference is where LIGGGHTS books a "
+        "contact on the rod's rim edge: on the cap's triangle, whose |f · n| keeps only its "
+        f"vertical part (its cap triangles took {lig['liggghts']['cap_horizontal_push_N']:.2f} N "
+        "of push towards the rod's axis, which no flat face can give); given back to the side "
+        "at its angle, the profiles agree in "
+        f"{_pct(lig['share_agreeing_with_rim'], 0)} of the bins "
+        f"({_pct(lig['share_agreeing_with_rim_where_touched'], 0)} of the touched; analytic "
+        f"rod {_pct(ana['share_agreeing_with_rim'], 0)}, one revolution "
+        f"{_pct(one['share_agreeing_with_rim'], 0)}).\n"
         "- **Stiffness** (`calibration/surface/stiffness.py`, the lowest 500 spheres, x1 "
         "against x0.01): within two standard errors of each other: "
         + "; ".join(same) + ". Not: " + ("; ".join(differ) or "none") + "; per impact the "
@@ -337,12 +354,25 @@ def surface_gradient(root: Path = ROOT) -> str:
     rows = ["| assignment | window (steps) | window (ms) | d/d mu_cs (jvp) | d/d mu_cs (central, "
             f"h = {g['h']:g}) | relative difference |", "|---|---|---|---|---|---|"]
     for r in g["rows"]:
+        zero = max(abs(r["derivative_jvp"]), abs(r["derivative_central"])) < 1e-9
         rows.append(f"| {r['assignment']} | {r['steps']} | {1e3 * r['window_s']:.2f} | "
                     f"{r['derivative_jvp']:.4g} | {r['derivative_central']:.4g} | "
-                    f"{r['relative_difference']:.2g} |")
+                    + ("both zero to rounding (no contact moved a patch's Preston sum) |" if zero
+                       else f"{r['relative_difference']:.2g} |"))
+    good = [r for r in g["rows"] if r["assignment"] == "smooth"
+            and r["relative_difference"] <= 0.05]
+    horizon = max(r["steps"] for r in good) if good else None
     return ("The statistic: the coefficient of variation of the Preston rate's angular "
             f"profile, from the dragged bed ({g['state']}, mu_cs = {g['mu_cs']:g}).\n\n"
-            + "\n".join(rows))
+            + "\n".join(rows) + "\n\n"
+            + (f"With smooth assignment the two agree within 5 % up to {horizon} steps "
+               f"({1e3 * horizon * g['dt_s']:.2g} ms of the bed's motion): over such windows the "
+               "gradient is the derivative of what the map measures. Over longer windows they "
+               "part, with either assignment: the trajectory's own sensitivity grows "
+               "exponentially (benchmarks/results/gradient_horizon_cpu.md), and a one-"
+               "trajectory derivative of a map over a long window is not the derivative of "
+               "its mean (the long-run sensitivities are another estimator's business)."
+               if horizon else "No window agreed within 5 %."))
 
 
 def surface_headline(root: Path = ROOT) -> str:

@@ -55,6 +55,46 @@ def test_the_patches_forces_add_up_to_the_rods_recorded_force(small):
     assert scale > 0.01 and tot["impacts_per_s"] > 0  # the rod was pushed and hit
 
 
+@pytest.mark.parametrize("walls", ["facets", "stl"])
+def test_a_mesh_rod_is_mapped_by_its_triangles(tmp_path, walls):
+    """A facet rod (surface.assignment = "facets") or an STL rod: its own triangles are the
+    patches, each contact on the triangle it touches; their forces add up to the recorded
+    mean force, and the files are written."""
+    keys = {**SMALL, ("walls", "model"): "facets", ("walls", "rod_segments"): 12,
+            ("surface", "assignment"): "facets"}
+    cfg = load_bowl_config(None, keys)
+    if walls == "stl":  # the same rod's triangles as an STL file (mm), the bowl as well
+        from diffdem.io.stl import write_stl
+
+        surf = bowl.scene(cfg).surfaces(0.0)
+        write_stl(tmp_path / "bowl.stl", 1e3 * surf["bowl"])
+        write_stl(tmp_path / "rod.stl", 1e3 * surf["rod"])
+        keys = {k: v for k, v in keys.items() if k[0] != "walls" and k != ("surface",
+                                                                          "assignment")}
+        keys.update({("walls", "model"): "stl", ("walls", "stl_scale"): 0.001,
+                     ("walls", "bowl_stl"): str(tmp_path / "bowl.stl"),
+                     ("walls", "rod_stl"): str(tmp_path / "rod.stl")})
+        cfg = load_bowl_config(None, keys)
+    scene = bowl.scene(cfg)
+    assert scene.tally.count == 3 * 12 and scene.tally.side_mask().sum() == 24
+    res = driver.run(scene)
+    summary = summarise(scene, res)
+    m = surface_maps.maps(scene.tally, res["tally"])
+    tot = surface_maps.totals(scene.tally, m, res["tally"])
+    scale = abs(summary["F_n_mean_N"]) + abs(summary["F_z_mean_N"])
+    assert abs(tot["force_along_N"] - summary["F_n_mean_N"]) < 1e-12 * scale
+    assert abs(tot["force_z_N"] - summary["F_z_mean_N"]) < 1e-12 * scale
+    assert tot["impacts_per_s"] > 0
+    one = surface_maps.grouped(scene.tally, res["tally"], np.zeros(scene.tally.count, int))
+    assert one["force_along_N"][0] == pytest.approx(tot["force_along_N"], rel=1e-12)
+    from diffdem import outputs
+
+    series = summary.pop("series")
+    written = outputs.write_run(tmp_path / "o.h5", scene, res, summary, series, m)
+    assert any(w.endswith("_surface.vtu") for w in written)
+    assert surface_maps.read(tmp_path / "o.h5")[0].count == 36
+
+
 def test_every_count_is_a_patch_of_the_rod_and_impacts_have_histograms(small):
     scene, res, _ = small
     sums = res["tally"]["sums"][-1]
@@ -67,6 +107,41 @@ def test_every_count_is_a_patch_of_the_rod_and_impacts_have_histograms(small):
         assert np.allclose(hist[:, k].sum(-1), impacts)
     # an impact's end histograms hold the impacts that ended (at most as many)
     assert np.all(hist[:, 4].sum(-1) <= impacts + 1e-9)
+
+
+def test_one_sphere_thrown_at_a_facet_rod_is_one_impact_on_its_triangle():
+    """A mesh rod lists a sphere once per triangle near it: the impact is counted once, on the
+    triangle the sphere touches, whatever entry comes first in the list."""
+    from diffdem.mesh import cylinder_mesh
+    from diffdem.walls import Moving, Rotation
+
+    r, R = 0.003, 0.005
+    rod = Moving(cylinder_mesh(R, 0.0, 0.1, 24, 1, inside=False, cap_lower=True),
+                 Rotation.make(0.0))
+    params = Params.of([r], (Material(77e9, 0.19, 2656.0), Material(210e9, 0.30)),
+                       [[0.86, 0.68], [0.68, 0.68]], [[0.34, 0.28], [0.28, 0.28]],
+                       (0.0, 0.0, 0.0), (rod,))
+    phi = math.radians(52.0)  # a facet's middle (its flats span 15 deg)
+    radial = np.array([math.sin(phi), math.cos(phi)])
+    x = np.array([[*((R + r + 2e-5) * radial), 0.05]])
+    v = np.array([[*(-0.57 * radial), 0.0]])
+    dt = 5e-8  # the flat lies 43 um inside the circle: ~110 us to the touch, ~20 us in it
+    run = engine.setup(x, params, [0], [1], Model(dt=dt), velocity=v,
+                       domain=((-0.02, -0.02, -0.01), (0.02, 0.02, 0.11)))
+    corners = np.asarray(rod.mesh.triangle_corners, float)
+    bins = tuple(Bins(0.0, 2.0, 20) for _ in range(3)) + (
+        Bins(1e-9, 1e-2, 20, True), Bins(1.0, 1e4, 20, True), Bins(1e-6, 1e-3, 20, True))
+    patches = Patches(wall=0, center=(0.0, 0.0), forward=(0.0, 1.0), radius=R, bottom=0.0,
+                      top=0.1, angles=24, heights=20, rings=2, impact_speed=0.05,
+                      record_dt=dt, bins=bins, facets=tuple(corners.reshape(-1).tolist()))
+    run = engine.tallying(run, patches, (0.0, 1.0))
+    out, _, _ = engine.advance(run, params, 4000, 1, particles=False)
+    sums = np.asarray(out.tally.sums[0])
+    hit = np.flatnonzero(sums[:, Q["impacts"]])
+    assert sums[:, Q["impacts"]].sum() == 1 and len(hit) == 1
+    angle, _ = patches.centres()
+    assert abs(angle[hit[0]] - 52.0) < 7.5 and patches.side_mask()[hit[0]]
+    assert not bool(out.tally.touching[0]) and float(out.tally.lasted[0]) > 0
 
 
 def _one_sphere(v_n: float, v_t: float, phi_deg: float, z: float, smooth=False):
@@ -271,11 +346,10 @@ def test_finer_patches_merged_are_the_coarser_patches_tally(small):
     ("[surface]\nmap = \"on\"\nprobe_height = 0.2\n", "surface.probe_height = 0.2 m"),
     ("[surface]\nmap = \"yes\"\n", "surface.map must be one of"),
     ("[surface]\nangle_bins = 2\n", "surface.angle_bins must be >= 4"),
+    ("[surface]\nmap = \"on\"\nassignment = \"facets\"\n", "needs walls.model"),
     ("[surface]\nmap = \"on\"\nheight_step = 0.000005\n", "patches on the rod"),
     ("[surface]\nmap = \"on\"\nhistogram_bins = 1000\nheight_step = 0.0005\n",
      "histogram cells"),
-    ("[surface]\nmap = \"on\"\n[walls]\nmodel = \"stl\"\nbowl_stl = \"a.stl\"\n"
-     "rod_stl = \"b.stl\"\n", "needs the analytic or facet rod"),
 ])
 def test_bad_surface_input_is_one_line_and_exit_2(tmp_path, capsys, toml, needle):
     cfg = tmp_path / "bad.toml"

@@ -22,6 +22,11 @@ same window from 0.25 revolutions to the end, records whose middle lies in it; t
 stress of a column is its patches' normal-force integral over the window's time and the
 column's area).
 LIGGGHTS' samples are block-averaged (diffdem.statistics.block_sem) for their standard error.
+LIGGGHTS books a contact on the rim edge (side meets cap) on the cap's triangle, whose stress
+|f . n| keeps only its vertical part; diffdem counts it on the side. The per-triangle force
+vectors (``stresscomponents``) give the cap triangles' push towards the rod's axis, which no
+flat face contact gives: added back to the side segment at the same angle, it is the
+profile's second comparison (``with_rim``).
 Angles are counted in the rod's frame from its direction of motion towards the bowl's wall.
 Writes
 liggghts_CASE.json, liggghts_CASE.md and liggghts_CASE.png here.
@@ -75,7 +80,8 @@ def run_liggghts(work: Path, cfg, dump_every: int) -> dict:
     shutil.copy(ROOT / "src" / "diffdem" / "data" / "bowl_initial_packing.csv", work)
     subprocess.run([sys.executable, str(PEER / "make_inputs.py")], cwd=work, check=True)
     text = (PEER / "in.bowl").read_text()
-    dump = (f"dump dmesh all mesh/vtk {dump_every} post/rod_*.vtk output face stress rod\n")
+    dump = (f"dump dmesh all mesh/vtk {dump_every} post/rod_*.vtk output face stress "
+            "stresscomponents rod\n")
     assert text.rstrip().endswith("run ${ndrag}")
     (work / "in.stress").write_text(text.rstrip()[:-len("run ${ndrag}")] + dump
                                     + "run ${ndrag}\n")
@@ -115,7 +121,16 @@ def read_vtk(path: Path):
             vals += lines[j].split()
             j += 1
         fields.append(np.asarray(vals[:cells], float))
-    return points, fields[0], fields[1]
+    vector = None  # stresscomponents: each triangle's force / area (absent in older runs)
+    k = next((i for i, s in enumerate(lines) if s.startswith("stress 3")), None)
+    if k is not None:
+        cells = int(lines[k].split()[2])
+        vals, j = [], k + 1
+        while len(vals) < 3 * cells:
+            vals += lines[j].split()
+            j += 1
+        vector = np.asarray(vals[:3 * cells], float).reshape(cells, 3)
+    return points, fields[0], fields[1], vector
 
 
 def liggghts_profile(work: Path, facts: dict, angles: int, window) -> dict:
@@ -127,13 +142,13 @@ def liggghts_profile(work: Path, facts: dict, angles: int, window) -> dict:
     dt, nsettle, period = facts["dt_s"], facts["nsettle"], facts["period_s"]
     omega = 2 * math.pi / period
     d = 0.025
-    samples, shear, phi, side = [], [], None, None
+    samples, shear, rim, phi, side = [], [], [], None, None
     for f in files:
         step = int(f.stem.split("_")[1])
         t_drag = (step - nsettle) * dt  # time since the rod started
         if not window[0] <= t_drag <= window[1]:
             continue
-        points, stress, tangential = read_vtk(f)
+        points, stress, tangential, vector = read_vtk(f)
         if phi is None:  # the triangles in the rod's frame, from this dump's pose
             theta = omega * t_drag
             c, s = math.cos(theta), math.sin(theta)
@@ -147,6 +162,15 @@ def liggghts_profile(work: Path, facts: dict, angles: int, window) -> dict:
             side = np.abs(normals[:, 2]) < 1e-6 * np.linalg.norm(normals, axis=1)
         samples.append(stress)
         shear.append(tangential)
+        if vector is not None:  # the cap triangles' push towards the rod's axis (N)
+            theta = omega * t_drag
+            centre = points.reshape(-1, 3, 3).mean(axis=1)[:, :2]
+            e_r = centre - d * np.array([math.cos(theta), math.sin(theta)])
+            e_r /= np.linalg.norm(e_r, axis=1, keepdims=True)
+            tri = points.reshape(-1, 3, 3)
+            area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]),
+                                        axis=1)
+            rim.append(np.where(side, 0.0, -np.sum(vector[:, :2] * e_r, axis=1) * area))
     samples, shear = np.asarray(samples), np.asarray(shear)
     bins = np.floor(phi / (360.0 / angles)).astype(int) % angles
     out = {"samples": len(samples), "mean_Pa": [], "sem_Pa": [], "sem_converged": [],
@@ -161,6 +185,19 @@ def liggghts_profile(work: Path, facts: dict, angles: int, window) -> dict:
         tangential = shear[:, side & (bins == b)].mean(axis=1)
         out["shear_Pa"].append(float(tangential.mean()))
         out["shear_sem_Pa"].append(block_sem(tangential).sem)
+    if rim:  # the side's load with the rim's contacts LIGGGHTS books on the cap given back
+        rim = np.asarray(rim)
+        tri = points.reshape(-1, 3, 3)
+        area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]),
+                                    axis=1)
+        out["with_rim_Pa"], out["with_rim_sem_Pa"] = [], []
+        for b in range(angles):
+            a_side = area[side & (bins == b)].sum()
+            load = (samples[:, side & (bins == b)] * area[side & (bins == b)]).sum(1) \
+                + rim[:, ~side & (bins == b)].sum(1)
+            out["with_rim_Pa"].append(float(load.mean() / a_side))
+            out["with_rim_sem_Pa"].append(block_sem(load / a_side).sem)
+        out["cap_horizontal_push_N"] = float(rim.sum(1).mean())
     cap = samples[:, ~side].mean(axis=1)
     out["cap_mean_Pa"], out["cap_sem_Pa"] = float(cap.mean()), block_sem(cap).sem
     # the rod's force along its motion over the same window (force.csv: every 20 steps)
@@ -181,9 +218,17 @@ def diffdem_profile(path: Path) -> dict:
     from diffdem import surface_maps as sm
 
     patches, tally, replicas = sm.read(path)
-    column, merged = sm.coarsened(patches, tally, 1, patches.heights, patches.rings)
-    m = sm.maps(column, merged, replicas)
-    a = column.angles
+    a = patches.angles
+    if patches.facets:  # the mesh's triangles into the angle bins of their centres, the cap
+        angle, _ = patches.centres()
+        side = patches.side_mask()
+        labels = np.where(side, np.floor(angle / (360.0 / a)).astype(int) % a, a)
+        m = sm.grouped(patches, tally, labels, replicas)
+        m["areas_m2"] = patches.areas() @ (labels[:, None] == np.arange(a + 1)).astype(float)
+        m["window_s"] = float(np.sum(np.asarray(tally["time"])[-1]))
+    else:
+        column, merged = sm.coarsened(patches, tally, 1, patches.heights, patches.rings)
+        m = sm.maps(column, merged, replicas)
     # LIGGGHTS' shear stress is |the triangle's summed tangential force| / area at a step,
     # diffdem's the sum of its contacts' |F_t| / area: the same with one contact per
     # triangle (the rod holds about four at a time), an upper bound with more
@@ -205,7 +250,8 @@ def diffdem_profile(path: Path) -> dict:
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--case", default="long_facets", choices=("long_facets", "long", "paper"),
+    ap.add_argument("--case", default="long_facets",
+                    choices=("long_facets", "long_triangles", "long", "paper"),
                     help="the case of run.py whose diffdem run is compared (LIGGGHTS runs its "
                     "scene, once per length: cases of one length share its run)")
     ap.add_argument("--reuse", action="store_true", help="compare the LIGGGHTS run in runs/")
@@ -232,7 +278,16 @@ def main(argv=None):
     with np.errstate(invalid="ignore", divide="ignore"):
         zt = np.where(empty, 0.0, (np.asarray(ours["tangential_Pa"]) - theirs["shear_Pa"])
                       / np.hypot(ours["tangential_sem_Pa"], theirs["shear_sem_Pa"]))
-    doc = {"case": args.case, "walls": cfg["walls"]["model"], "z_tangential": zt.tolist(),
+    if "with_rim_Pa" in theirs:
+        with np.errstate(invalid="ignore", divide="ignore"):
+            zr = np.where(empty, 0.0, (a - np.asarray(theirs["with_rim_Pa"]))
+                          / np.hypot(sa, theirs["with_rim_sem_Pa"]))
+        rim_agree = empty | (np.abs(zr) <= 2.0)
+        rim = {"z_with_rim": zr.tolist(), "share_agreeing_with_rim": float(rim_agree.mean()),
+               "share_agreeing_with_rim_where_touched": float(rim_agree[touched].mean())}
+    else:
+        rim = {}
+    doc = {"case": args.case, "walls": cfg["walls"]["model"], "z_tangential": zt.tolist(), **rim,
            "window_rev": [cfg["run"]["window_start"], cfg["run"]["window_end"]],
            "diffdem": ours, "liggghts": theirs, "liggghts_run": facts,
            "z": z.tolist(), "agree_within_2se": agree.tolist(), "empty_in_both": empty.tolist(),
@@ -285,6 +340,16 @@ def markdown(doc: dict) -> str:
                      f"{ours['tangential_Pa'][k]:.1f} +- {ours['tangential_sem_Pa'][k]:.1f} | "
                      f"{theirs['shear_Pa'][k]:.1f} +- {theirs['shear_sem_Pa'][k]:.1f} | "
                      f"{doc['z_tangential'][k]:+.2f} |")
+    if "with_rim_Pa" in theirs:
+        lines += ["", "LIGGGHTS books a contact on the rod's rim edge on the cap's triangle, "
+                  "whose |f . n| counts only its vertical part: its cap triangles took "
+                  f"{theirs['cap_horizontal_push_N']:.3f} N of push towards the rod's axis. With "
+                  "that push given back to the side segment at its angle, the side's profile "
+                  f"agrees with diffdem's in {100 * doc['share_agreeing_with_rim']:.0f} % of "
+                  f"the bins ({100 * doc['share_agreeing_with_rim_where_touched']:.0f} % of the "
+                  "touched), z by angle: " + ", ".join(
+                      f"{(k + 0.5) * 360 / n:.1f}: {z:+.1f}" for k, z in
+                      enumerate(doc["z_with_rim"]) if not doc["empty_in_both"][k]) + "."]
     lines += ["", f"The rod's F_n over the window: diffdem {ours['F_n_mean_N']:.3f} N (the "
               f"patches' sum), LIGGGHTS {theirs['F_n_mean_N']:.3f} +- {theirs['F_n_sem_N']:.3f} N "
               "(its force.csv).", "", f"Cap (bottom face, mean over its area): diffdem "

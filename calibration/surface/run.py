@@ -17,6 +17,9 @@ file kept in runs/):
   the comparison with LIGGGHTS (liggghts.py) and the maps with four times the window;
 * ``long_facets``: the same with the walls as LIGGGHTS' reference input has them: a 64-segment
   bowl and a 24-segment rod of flat facets (the identical bowl of the comparison);
+* ``long_triangles``: long_facets mapped by the rod's own triangles (surface.assignment =
+  "facets"), as LIGGGHTS' fix mesh/surface/stress maps its own: each contact on the triangle
+  it touches, an edge's contacts on the triangle diffdem's mesh gives them;
 * ``small_x0.01`` and ``small_x1``: a smaller bed (the lowest 500 spheres, 0.1 s of settling,
   0.35 revolutions, window 0.1-0.35) at stiffness x0.01 and x1 (physical, dt 10x smaller):
   stiffness.py sets the statistics of the two against each other.
@@ -48,6 +51,9 @@ CASES = {
     "long_facets": {("run", "revolutions"): 4.25, ("run", "window_end"): 4.25,
                     ("walls", "model"): "facets", ("walls", "segments"): 64,
                     ("walls", "rod_segments"): 24},
+    "long_triangles": {("run", "revolutions"): 4.25, ("run", "window_end"): 4.25,
+                       ("walls", "model"): "facets", ("walls", "segments"): 64,
+                       ("walls", "rod_segments"): 24, ("surface", "assignment"): "facets"},
     "small_x0.01": dict(SMALL),
     "small_x1": {**SMALL, ("run", "stiffness_scale"): 1.0},
 }

@@ -137,6 +137,10 @@ class Patches:
     record_dt: float
     bins: tuple
     smooth: bool = False
+    #: a mesh workpiece mapped by its own triangles: their corners in the body frame, (T * 9)
+    #: numbers (empty: the rod's angle x height patches); ``angles`` and ``heights`` then only
+    #: bin the profiles
+    facets: tuple = ()
     #: the virtual probe, (angle deg, height m, radius m); not part of what the scan compiles
     probe: tuple = field(default=(), compare=False)
 
@@ -147,18 +151,49 @@ class Patches:
     @property
     def corners(self) -> int:
         """The patches a contact is shared between: the four nearest centres (smooth), or
-        the one it lies on."""
-        return 4 if self.smooth else 1
+        the one it lies on (nearest, facets)."""
+        return 4 if self.smooth and not self.facets else 1
+
+    def triangles(self) -> np.ndarray:
+        """(T, 3, 3) m: a facet map's triangles in the body frame."""
+        return np.asarray(self.facets, float).reshape(-1, 3, 3)
+
+    def side_mask(self) -> np.ndarray:
+        """(P,) bool: the patches of the side (the others: the cap; a facet map's triangles
+        whose normal is more than 45 deg from the horizontal)."""
+        if self.facets:
+            t = self.triangles()
+            n = np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0])
+            return np.abs(n[:, 2]) < math.sqrt(0.5) * np.linalg.norm(n, axis=1)
+        return np.arange(self.count) < self.side_count
+
+    def centres(self) -> tuple[np.ndarray, np.ndarray]:
+        """(angle deg in [0, 360) from the front, height m) of each patch's centre (a facet's
+        centroid)."""
+        if self.facets:
+            c = self.triangles().mean(axis=1)
+            fwd, out = self._frame()
+            d = c[:, :2] - np.asarray(self.center, float)
+            return np.degrees(np.arctan2(d @ out, d @ fwd)) % 360.0, c[:, 2]
+        a = np.repeat(self.angle_centres(), self.heights)
+        h = np.tile(self.height_centres(), self.angles)
+        return (np.concatenate([a, np.repeat(self.angle_centres(), self.rings)]),
+                np.concatenate([h, np.full(self.angles * self.rings, self.bottom)]))
 
     @property
     def count(self) -> int:
+        if self.facets:
+            return len(self.facets) // 9
         return self.side_count + self.angles * self.rings
 
     # -- geometry (host) --------------------------------------------------------------------
 
     def areas(self) -> np.ndarray:
         """(P,) m^2 of each patch: side ``R dphi dh``, cap ring sectors ``pi R^2 / (angles
-        rings)`` (equal area)."""
+        rings)`` (equal area); a facet map's triangles' areas."""
+        if self.facets:
+            t = self.triangles()
+            return 0.5 * np.linalg.norm(np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0]), axis=1)
         side = self.radius * (2 * math.pi / self.angles) * (self.top - self.bottom) / self.heights
         cap = math.pi * self.radius**2 / (self.angles * self.rings)
         return np.concatenate([np.full(self.side_count, side), np.full(self.count
@@ -184,6 +219,8 @@ class Patches:
     def polygons(self, segments: int = 4) -> list[np.ndarray]:
         """Each patch's outline in the body frame, (V, 3) m (``segments`` points per arc):
         what the VTK map is drawn with."""
+        if self.facets:
+            return list(self.triangles())
         fwd, out = self._frame()
         c = np.asarray(self.center, float)
 
@@ -296,8 +333,12 @@ class Patches:
             rot_mid = wall.kinematics(middle)[0]
         else:
             rot, c, rot_mid = jnp.eye(3), jnp.zeros(3), jnp.eye(3)
-        point, normal = (d.point - c) @ rot, d.normal @ rot
-        where, weight = self.assign(point, normal)
+        pairs = layout.wall_pairs[self.wall] if layout.wall_pairs else None
+        if self.facets:  # each listed contact on its triangle
+            where = jnp.clip(pairs[1], 0, self.count - 1).astype(jnp.int32)[:, None]
+            weight = jnp.ones(where.shape, state.position.dtype)
+        else:
+            where, weight = self.assign((d.point - c) @ rot, d.normal @ rot)
         touch = d.delta > 0
         fn = jnp.where(touch, d.normal_force, 0.0)
         ft = jnp.where(touch[:, None], d.tangential_force, 0.0)
@@ -309,17 +350,21 @@ class Patches:
         frame = jnp.array([[fx, fy, 0.0], [fy, -fx, 0.0], [0.0, 0.0, 1.0]]).T
         on_wall = -(fn[:, None] * d.normal + ft) @ rot_mid @ frame
         # the contact state of each sphere: begun, ended (one contact per sphere followed)
-        pairs = layout.wall_pairs[self.wall] if layout.wall_pairs else None
         valid = jnp.ones_like(touch) if pairs is None else pairs[1] >= 0  # not padding
         if wall.mesh is None:
-            first = valid  # an analytic wall's list holds a sphere once
-        else:  # a mesh's: once per triangle near it; its lowest entry speaks for it
+            first = speaks = valid  # an analytic wall's list holds a sphere once
+        else:  # a mesh's: once per triangle near it; one entry speaks for the sphere: its
+            # lowest touching entry for a contact begun, its lowest entry for one ended
             entry = jnp.arange(p.shape[0])
-            lowest = jnp.full(n_spheres, p.shape[0]).at[jnp.where(valid, p, n_spheres)].min(
-                entry, mode="drop")
-            first = valid & (lowest[p] == entry)
+
+            def lowest(mask):
+                low = jnp.full(n_spheres, p.shape[0]).at[jnp.where(mask, p, n_spheres)].min(
+                    entry, mode="drop")
+                return mask & (low[p] == entry)
+
+            first, speaks = lowest(valid), lowest(valid & touch)
         was = tally.touching[p]
-        new = touch & ~was & first
+        new = touch & ~was & speaks
         ended = was & first & ~jnp.zeros(n_spheres, bool).at[p].max(touch)[p]
         m = sphere_mass(params.radius[p], params.density[layout.particle_material[p]])
         energy = 0.5 * m * approach**2

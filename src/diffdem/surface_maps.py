@@ -157,8 +157,8 @@ def totals(patches, m: dict, tally: dict, replicas: int = 1) -> dict:
     of the patches merged into one before the ratio (patches correlate: their errors do not
     add in quadrature); None where the window held too few chunks."""
     time, sums = _batched(tally, replicas)
-    side = np.arange(patches.count) < patches.side_count
-    out = {"window_s": m["window_s"], "patches": patches.count, "side_patches": patches.side_count}
+    side = patches.side_mask()
+    out = {"window_s": m["window_s"], "patches": patches.count, "side_patches": int(side.sum())}
     levelled = True
     for part, where in (("", slice(None)), ("_side", side), ("_cap", ~side)):
         one = _statistics(time, sums[..., where, :].sum(-2, keepdims=True), np.ones(1))
@@ -176,13 +176,13 @@ def probe(patches, m: dict, angle_deg: float, height: float, radius: float) -> d
     """The virtual probe: the side patches whose centres lie within ``radius`` (m, along the
     surface) of (``angle_deg``, ``height``): the impacts' normal-speed distribution there (the
     measurement a laser probe on the workpiece would make), their rate per area and mean."""
-    a = np.radians(patches.angle_centres() - angle_deg)
-    arc = patches.radius * np.angle(np.exp(1j * a))  # wrapped to +-pi R
-    dz = patches.height_centres() - height
-    near = np.hypot(arc[:, None], dz[None, :]) <= radius
+    angle, z = patches.centres()
+    arc = patches.radius * np.angle(np.exp(1j * np.radians(angle - angle_deg)))  # +-pi R
+    far = np.where(patches.side_mask(), np.hypot(arc, z - height), np.inf)
+    near = far <= radius
     if not near.any():  # a probe smaller than a patch reads the patch it stands on
-        near[np.argmin(np.abs(arc)), np.argmin(np.abs(dz))] = True
-    idx = np.flatnonzero(near.reshape(-1))  # side patch index a * heights + h
+        near[np.argmin(far)] = True
+    idx = np.flatnonzero(near)
     counts = m["hist"][idx, HISTOGRAMS.index("normal_speed")].sum(0)
     edges = m["edges"][HISTOGRAMS.index("normal_speed")]
     area = float(m["areas_m2"][idx].sum())
@@ -200,9 +200,16 @@ def unrolled(patches, values) -> np.ndarray:
     return np.asarray(values)[:patches.side_count].reshape(patches.angles, patches.heights).T
 
 
+#: what the heat maps show
+SHOWN = (("normal_stress_Pa", "mean normal stress (Pa)"),
+         ("impact_rate_per_m2_s", "impacts per m² per s"),
+         ("preston_Pa_m", "Preston integral F_n |v_t| per area (Pa m)"))
+
+
 def plot_maps(path: Path, patches, m: dict, title: str = "") -> Path:
     """The unrolled angle-height heat maps of the side (normal stress, impact rate, Preston
-    integral) and the cap's normal stress by angle and ring, one PNG."""
+    integral) and the cap's normal stress by angle and ring, one PNG (a facet map: each
+    triangle at its centre's angle and height)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -210,9 +217,9 @@ def plot_maps(path: Path, patches, m: dict, title: str = "") -> Path:
 
     from diffdem.io._atomic import replacing
 
-    shown = (("normal_stress_Pa", "mean normal stress (Pa)"),
-             ("impact_rate_per_m2_s", "impacts per m² per s"),
-             ("preston_Pa_m", "Preston integral F_n |v_t| per area (Pa m)"))
+    if patches.facets:
+        return _plot_facets(path, patches, m, title)
+    shown = SHOWN
     fig, axes = plt.subplots(1, len(shown) + 1, figsize=(4.2 * (len(shown) + 1), 4.4))
     # the front in the middle: columns from -180 deg (the side towards the bowl's centre) to
     # +180 deg, through +90 deg (towards the bowl's wall)
@@ -251,6 +258,33 @@ def plot_maps(path: Path, patches, m: dict, title: str = "") -> Path:
     return Path(path)
 
 
+def _plot_facets(path: Path, patches, m: dict, title: str) -> Path:
+    import matplotlib.pyplot as plt
+
+    from diffdem.io._atomic import replacing
+
+    angle, z = patches.centres()
+    angle = (angle + 180.0) % 360.0 - 180.0
+    side = patches.side_mask()
+    fig, axes = plt.subplots(1, len(SHOWN), figsize=(4.6 * len(SHOWN), 4.4))
+    for ax, (name, label) in zip(axes, SHOWN, strict=True):
+        for where, marker, what in ((side, "s", "side"), (~side, "v", "cap")):
+            sc = ax.scatter(angle[where], 1e3 * z[where], c=np.asarray(m[name])[where],
+                            marker=marker, s=30, cmap="viridis", label=what,
+                            vmin=0.0, vmax=max(float(np.max(m[name])), 1e-300))
+        fig.colorbar(sc, ax=ax, shrink=0.8)
+        ax.set(title=label, xlabel="angle of the triangle's centre (deg)",
+               ylabel="its height (mm)", xlim=(-180, 180))
+        ax.legend(fontsize=7)
+    fig.suptitle(title or "contact intensities on the workpiece's triangles over the window "
+                 "(front: 0 deg, towards the bowl's wall: +90 deg)")
+    fig.tight_layout()
+    with replacing(path) as tmp:
+        fig.savefig(tmp, dpi=110, format="png")
+    plt.close(fig)
+    return Path(path)
+
+
 def plot_spectrum(path: Path, patches, m: dict, probe_result: dict | None = None) -> Path:
     """The cumulative impact-energy spectrum (impacts per second with energy above E) of the
     side, the cap and the whole rod, and the impacts' normal-speed distribution (the whole rod
@@ -264,7 +298,7 @@ def plot_spectrum(path: Path, patches, m: dict, probe_result: dict | None = None
 
     k = HISTOGRAMS.index("energy")
     edges = m["edges"][k]
-    side = np.arange(patches.count) < patches.side_count
+    side = patches.side_mask()
     fig, (a, b) = plt.subplots(1, 2, figsize=(10, 4))
     per_s = 1.0 / max(m["window_s"], 1e-300)
     for where, label in ((slice(None), "whole rod"), (side, "side"), (~side, "cap")):
@@ -316,9 +350,15 @@ def h5_arrays(patches, m: dict, tally: dict | None = None) -> dict:
     (``tally_time`` (C,) s and ``tally_sums`` (C, P, Q) cumulative after every chunk, a replica
     axis after C; ``tally_hist``): :func:`read` turns them back into a map, at these patches or
     coarser ones (:func:`coarsened`)."""
+    angle, z = patches.centres()
     out = {"areas_m2": m["areas_m2"], "hist": m["hist"], "hist_edges": m["edges"],
-           "angle_centres_deg": patches.angle_centres(),
-           "height_centres_m": patches.height_centres(), "ring_edges_m": patches.ring_edges()}
+           "patch_angle_deg": angle, "patch_height_m": z, "side": patches.side_mask()}
+    if patches.facets:
+        out["triangles_m"] = patches.triangles()
+    else:
+        out.update({"angle_centres_deg": patches.angle_centres(),
+                    "height_centres_m": patches.height_centres(),
+                    "ring_edges_m": patches.ring_edges()})
     for name in STATISTICS:
         out[name], out[f"{name}_sem"] = m[name], m[f"{name}_sem"]
     for name in INTEGRALS.values():
@@ -357,6 +397,19 @@ def read(path) -> tuple:
     return Patches(**d), tally, replicas
 
 
+def grouped(patches, tally: dict, labels, replicas: int = 1) -> dict:
+    """The statistics (:data:`STATISTICS`, with errors) of groups of patches: ``labels`` (P,)
+    int gives each patch its group (0 ... G - 1, -1: left out); a group's sums are its
+    patches' before the ratio, per area its patches' area (a facet map's triangles by angle,
+    say)."""
+    labels = np.asarray(labels)
+    g = int(labels.max()) + 1
+    onehot = (labels[:, None] == np.arange(g)[None, :]).astype(float)  # (P, G)
+    time, sums = _batched(tally, replicas)
+    merged = np.einsum("cbpk,pg->cbgk", sums, onehot)
+    return _statistics(time, merged, patches.areas() @ onehot)
+
+
 def coarsened(patches, tally: dict, angles: int = 1, heights: int = 1, rings: int = 1):
     """(patches, tally) with ``angles`` x ``heights`` neighbouring side patches, and
     ``angles`` x ``rings`` cap patches, merged into one (each must divide its count): the
@@ -364,6 +417,8 @@ def coarsened(patches, tally: dict, angles: int = 1, heights: int = 1, rings: in
     patches tallies (to rounding: the sums are added in another order)."""
     from dataclasses import replace
 
+    if patches.facets:
+        raise ValueError("a facet map's triangles are not merged here (they are its patches)")
     for n, k, what in ((patches.angles, angles, "angle bins"),
                        (patches.heights, heights, "height bins"),
                        (patches.rings, rings, "cap rings")):
@@ -395,15 +450,20 @@ def profile(patches, m: dict) -> dict:
     """Where the rod is hit, in numbers: the side's normal force by angle (its columns) and by
     height, their shares (the front within 45 and 90 deg, the half towards the bowl's wall,
     the lowest 10 mm of the side), the angle that carries the most, the highest patch touched,
-    and the cap's share of the whole normal force."""
-    side = np.arange(patches.count) < patches.side_count
+    and the cap's share of the whole normal force. Patches go to the bins (of the angle bins
+    and height bins) their centres lie in (a facet map: its triangles' centroids)."""
+    side = patches.side_mask()
     force = m["normal_stress_Pa"] * m["areas_m2"]  # N per patch
-    grid = unrolled(patches, force)  # (heights, angles)
-    by_angle, by_height = grid.sum(0), grid.sum(1)
+    angle, height = patches.centres()
+    a = np.clip((angle / 360.0 * patches.angles).astype(int), 0, patches.angles - 1)
+    dh = (patches.top - patches.bottom) / patches.heights
+    h = np.clip(((height - patches.bottom) / dh).astype(int), 0, patches.heights - 1)
+    by_angle = np.bincount(a[side], force[side], patches.angles)
+    by_height = np.bincount(h[side], force[side], patches.heights)
     total_side = float(by_angle.sum())
     ang = (patches.angle_centres() + 180.0) % 360.0 - 180.0  # -180 .. 180, front 0
     z = patches.height_centres()
-    touched = np.flatnonzero(unrolled(patches, m["contacts"]).max(axis=1) > 0)
+    touched = np.unique(h[side & (m["contacts"] > 0)])
 
     def share(mask):
         return float(by_angle[mask].sum() / total_side) if total_side > 0 else None
@@ -445,6 +505,13 @@ def report(scene, res: dict) -> tuple[dict, dict] | None:
 
 def describe(patches) -> dict:
     """The patches in words and numbers (the JSON's ``surface.patches_def``)."""
+    if patches.facets:
+        return {"facets": patches.count, "assignment": "facets (the mesh's own triangles)",
+                "side_facets": int(patches.side_mask().sum()),
+                "impact_speed_m_s": patches.impact_speed,
+                "angle": "deg from the rod's direction of motion, 90 towards the bowl's wall",
+                "quantities": [f"{n} ({u})" for n, u in QUANTITIES],
+                "histograms": list(HISTOGRAMS), "wall": patches.wall}
     return {"angle_bins": patches.angles, "height_bins": patches.heights,
             "height_step_m": (patches.top - patches.bottom) / patches.heights,
             "cap_rings": patches.rings, "assignment": "smooth" if patches.smooth else "nearest",

@@ -151,8 +151,10 @@ BOWL_TABLES = {
                             "approach speed at the first touch exceeds this", lo=0.0),
         "assignment": Key(STRING, "nearest", "–", "`\"nearest\"`: a contact counts on the patch "
                           "it lies on; `\"smooth\"`: shared between the four nearest patch "
-                          "centres with linear weights (differentiable maps)",
-                          choices=("nearest", "smooth")),
+                          "centres with linear weights (differentiable maps); `\"facets\"`: "
+                          "the patches are a mesh rod's own triangles (walls.model \"facets\"; "
+                          "an STL rod is always mapped so)",
+                          choices=("nearest", "smooth", "facets")),
         "histogram_bins": Key(INTEGER, 30, "–", "bins of each impact histogram (speeds, "
                               "angle, energy, peak force, duration)", lo=4, hi=1000),
         "probe_angle": Key(NUMBER, 0.0, "deg", "the virtual probe's centre: angle around the "
@@ -463,14 +465,14 @@ MAX_HISTOGRAM_CELLS = 50_000_000
 
 
 def check_surface(cfg: BowlConfig):
-    """InputError for a ``[surface]`` table the rod cannot take: an STL rod, a probe off the
-    rod's side."""
+    """InputError for a ``[surface]`` table the rod cannot take: facets without a mesh rod,
+    more patches or histogram cells than a run can carry, a probe off the rod's side."""
     srf, rod = cfg["surface"], cfg["rod"]
     if srf["map"] != "on":
         return
-    if cfg["walls"]["model"] == "stl":
-        raise InputError(f"{cfg.source}: surface.map = \"on\" needs the analytic or facet rod "
-                         "(walls.model); an STL workpiece's facets are not yet patches")
+    if srf["assignment"] == "facets" and cfg["walls"]["model"] == "analytic":
+        raise InputError(f"{cfg.source}: surface.assignment = \"facets\" maps a mesh rod's "
+                         "triangles: it needs walls.model = \"facets\" or \"stl\"")
     heights = math.ceil((rod["top"] - rod["bottom"]) / srf["height_step"] - 1e-9)
     patches = srf["angle_bins"] * (heights + srf["cap_rings"])
     if patches > MAX_PATCHES:
@@ -483,23 +485,26 @@ def check_surface(cfg: BowlConfig):
         raise InputError(f"{cfg.source}: surface.histogram_bins = {srf['histogram_bins']} on "
                          f"{patches} patches make {cells} histogram cells (at most "
                          f"{MAX_HISTOGRAM_CELLS}): fewer bins or coarser patches")
-    if srf["probe_height"] < rod["bottom"] or srf["probe_height"] > rod["top"]:
+    if cfg["walls"]["model"] != "stl" and not rod["bottom"] <= srf["probe_height"] <= rod["top"]:
         raise InputError(f"{cfg.source}: surface.probe_height = {plain(srf['probe_height'])} m "
                          f"is not on the rod's side ({plain(rod['bottom'])} to "
                          f"{plain(rod['top'])} m)")
 
 
 def surface_patches(cfg: BowlConfig, r: np.ndarray, record_dt: float, rod_wall: int,
-                    meshes=None):
+                    rod=None):
     """The rod's patches (:class:`diffdem.surface.Patches`) of the ``[surface]`` table, or
-    None when it is off; the impact histograms' ranges from the scene's scales: speeds up to
-    three times the rod's, peak forces and durations from the Hertz impact of a mean sphere on
-    the rod between the impact threshold and that speed."""
+    None when it is off: angle x height bins and cap rings, or the mesh rod's own triangles
+    (``rod``, the rod's wall, with assignment "facets" or an STL rod; their body frame is the
+    lab frame where the rod stands at the start); the impact histograms' ranges from the
+    scene's scales: speeds up to three times the rod's, peak forces and durations from the
+    Hertz impact of a mean sphere on the rod between the impact threshold and that speed."""
     from diffdem.surface import Bins, Patches
 
     srf = cfg["surface"]
     if srf["map"] != "on":
         return None
+    rod_mesh = rod
     rod, c = cfg["rod"], cfg["ceramic"]
     e_c, e_s = moduli(cfg)
     e_eq = float(effective_modulus(e_c, c["poisson_ratio"], e_s, cfg["steel"]["poisson_ratio"]))
@@ -514,9 +519,19 @@ def surface_patches(cfg: BowlConfig, r: np.ndarray, record_dt: float, rod_wall: 
             Bins(0.5 * m * v_low**2 / 10, 0.5 * m * v_max**2, b, True),
             Bins(0.3 * slow.force_max, 3.0 * fast.force_max, b, True),
             Bins(0.3 * fast.duration, 1000.0 * slow.duration, b, True))
-    span = rod["top"] - rod["bottom"]
-    return Patches(wall=rod_wall, center=(rod["axis_distance"], 0.0), forward=(0.0, 1.0),
-                   radius=rod["radius"], bottom=rod["bottom"], top=rod["top"],
+    facets, centre, radius, bottom, top = (), (rod["axis_distance"], 0.0), rod["radius"], \
+        rod["bottom"], rod["top"]
+    if srf["assignment"] == "facets" or cfg["walls"]["model"] == "stl":
+        corners = np.asarray(rod_mesh.mesh.triangle_corners, float)
+        facets = tuple(corners.reshape(-1).tolist())
+        v = corners.reshape(-1, 3)
+        if cfg["walls"]["model"] == "stl":  # the rod's bounding cylinder about its centre
+            centre = tuple(0.5 * (v[:, :2].min(0) + v[:, :2].max(0)))
+            radius = float(np.max(np.hypot(*(v[:, :2] - centre).T)))
+            bottom, top = float(v[:, 2].min()), float(v[:, 2].max())
+    span = top - bottom
+    return Patches(wall=rod_wall, center=tuple(float(c) for c in centre), forward=(0.0, 1.0),
+                   radius=radius, bottom=bottom, top=top, facets=facets,
                    angles=srf["angle_bins"], heights=max(1, math.ceil(span / srf["height_step"]
                                                                        - 1e-9)),
                    rings=srf["cap_rings"], impact_speed=srf["impact_speed"],
@@ -724,7 +739,7 @@ def scene(cfg: BowlConfig):
         references={"F_n": (("measured (Uhlmann et al. 2015)",) + MEASURED_F_N,
                             ("paper's Yade model", PAPER_DEM_F_N[0], None))},
         outline=_outline(cfg, R, rim, omega), census_warnings=census_warnings,
-        tally=surface_patches(cfg, r, dt * record_every, rod_wall, meshes),
+        tally=surface_patches(cfg, r, dt * record_every, rod_wall, params.walls[rod_wall]),
         reported={"walls": cfg["walls"]["model"],
                   "stiffness_scale": cfg["run"]["stiffness_scale"],
                   "rod_speed_m_s": cfg["rod"]["speed"]},
