@@ -421,8 +421,15 @@ def test_mesh_contacts_on_the_near_entries_only_equal_those_on_every_entry():
     assert 0 < near < len(particle) // 10 and np.any(np.asarray(every.force) != 0)
     for capacity in (near, near - 1):  # the last: more near entries than slots
         got_grad, got = run(jnp.asarray(x), capacity)
-        for a, b in zip(got, every, strict=True):
+        for a, b in zip(got[:-1], every[:-1], strict=True):
             np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-12, atol=1e-15)
+        # the contacts' detail (what a surface tally reads): the same where they touch, and
+        # no contact where the near entries alone did not run
+        touching = np.asarray(every.detail.delta) > 0
+        assert np.all(np.asarray(got.detail.delta)[~touching] <= 0) and touching.any()
+        for a, b in zip(got.detail, every.detail, strict=True):
+            np.testing.assert_allclose(np.asarray(a)[touching], np.asarray(b)[touching],
+                                       rtol=1e-12, atol=1e-15)
         np.testing.assert_allclose(np.asarray(got_grad), np.asarray(grad), rtol=1e-9,
                                    atol=1e-12)
 

@@ -276,12 +276,14 @@ def _near_wall_forces(b: Bodies, tab: Tables, wall, material, pairs, spring, t, 
                                (particle[src], jnp.where(used, triangle[src], -1)),
                                jnp.where(used[:, None], spring[src], 0.0), t, model)
 
-        def back(a):
-            return jnp.zeros((f,) + a.shape[1:], a.dtype).at[slot].set(a, mode="drop")
+        def back(a, fill=0.0):
+            return jnp.full((f,) + a.shape[1:], fill, a.dtype).at[slot].set(a, mode="drop")
 
+        # the entries not run have no contact: their detail is an overlap of -1 and zeros
+        detail = res.detail._replace(delta=back(res.detail.delta, -1.0))
         return WallForces(particle, back(res.force), back(res.torque), back(res.spring),
                           res.on_wall, res.on_wall_torque,
-                          ContactDetail(*(back(a) for a in res.detail)))
+                          ContactDetail(*(back(a) if k else a for k, a in enumerate(detail))))
 
     def every(_):
         return _all_wall_forces(b, tab, wall, material, pairs, spring, t, model)
