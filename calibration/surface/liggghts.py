@@ -258,6 +258,7 @@ def main(argv=None):
     ap.add_argument("--dump-every", type=int, default=100)
     args = ap.parse_args(argv)
 
+    from diffdem import __version__
     from diffdem.provenance import provenance
 
     cfg = case_config(args.case)
@@ -298,6 +299,7 @@ def main(argv=None):
            # touched agrees exactly); the touched bins' share is the stricter view, beside it
            "passed": bool(agree.mean() >= AGREE_SHARE),
            "passed_where_touched": bool(agree[touched].mean() >= AGREE_SHARE),
+           "diffdem_version": __version__,
            "provenance": provenance(sys.argv), "command": " ".join(["python", *sys.argv])}
     (HERE / f"liggghts_{args.case}.json").write_text(json.dumps(doc, indent=2) + "\n")
     (HERE / f"liggghts_{args.case}.md").write_text(markdown(doc))
@@ -312,7 +314,7 @@ def markdown(doc: dict) -> str:
     lines = ["# The rod's normal stress by angle: diffdem against LIGGGHTS (written by "
              "calibration/surface/liggghts.py; do not edit)", "",
              f"`{doc['command']}`, {p['utc']}, {p['machine']['cpu']}, diffdem "
-             f"{p['versions'].get('diffdem', '?')}, jax {p['versions']['jax']}; LIGGGHTS "
+             f"{doc['diffdem_version']}, jax {p['versions']['jax']}; LIGGGHTS "
              f"{doc['liggghts_run']['version']}: `{doc['liggghts_run']['command']}` "
              f"({doc['liggghts_run']['wall_s']:.0f} s).", "",
              f"The paper's bowl (stiffness x0.01, 0.5 m/s), window {doc['window_rev'][0]:g}-"
