@@ -391,8 +391,9 @@ def surface_headline(root: Path = ROOT) -> str:
             "side's normal force within 45 deg of the front; the side's "
             f"normal stress by angle agrees with LIGGGHTS' `fix mesh/surface/stress` on the "
             f"identical bowl within two standard errors in {_pct(lig['share_agreeing'], 0)} of "
-            f"the angle bins ({_pct(lig['share_agreeing_where_touched'], 0)} of those touched); "
-            f"the tally costs {_pct(cost['nearest']['cost_vs_off'])} of a step.")
+            f"the angle bins ({_pct(lig['share_agreeing_where_touched'], 0)} of those touched; "
+            f"{_pct(lig['share_agreeing_with_rim'], 0)} with the rim's contacts LIGGGHTS books on "
+            "its cap given back to the side); the tally costs {_pct(cost['nearest']['cost_vs_off'])} of a step.")
 
 
 BLOCKS = {"drop_study": drop_study, "bowl_study": bowl_study, "friction_fit": friction_fit,
