@@ -365,7 +365,8 @@ class Patches:
             first, speaks = lowest(valid), lowest(valid & touch)
         was = tally.touching[p]
         new = touch & ~was & speaks
-        ended = was & first & ~jnp.zeros(n_spheres, bool).at[p].max(touch)[p]
+        touching = jnp.zeros(n_spheres, bool).at[p].max(touch)  # each sphere, this step
+        ended = was & first & ~touching[p]
         m = sphere_mass(params.radius[p], params.density[layout.particle_material[p]])
         energy = 0.5 * m * approach**2
         hit = new & (approach > self.impact_speed) & gate
@@ -412,7 +413,6 @@ class Patches:
         hist = jax.lax.cond(jnp.any(hit) | jnp.any(done), add, lambda h: h, tally.hist)
         # the spheres' state: a new contact starts its record; one going on keeps its peak
         target = jnp.where(new, p, n_spheres)  # others dropped
-        touching = jnp.zeros(n_spheres, bool).at[p].max(touch)
         started = jnp.zeros(n_spheres, bool).at[target].set(True, mode="drop")
         return Tally(
             tally.window, tally.time + jnp.stack([jnp.where(inside, g, 0.0),

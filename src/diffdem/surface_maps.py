@@ -58,31 +58,41 @@ def _increments(cumulative):
 
 def _ratio(num, den):
     """(ratio, standard error, levelled off) of the sums of ``num`` and ``den`` (C, ...) over
-    their chunks; only chunks with a denominator count."""
+    their chunks; only chunks with a denominator count. No denominator (a mean per impact on
+    a patch no impact reached): NaN, not a number with no error."""
     total_n, total_d = num.sum(0), den.sum(0)
     with np.errstate(invalid="ignore", divide="ignore"):
-        r = np.where(total_d > 0, total_n / np.where(total_d > 0, total_d, 1.0), 0.0)
+        r = np.where(total_d > 0, total_n / np.where(total_d > 0, total_d, 1.0), np.nan)
     used = np.any(den > 0, axis=tuple(range(1, den.ndim))) if den.ndim > 1 else den > 0
     n, d = num[used], den[used]
     if len(n) < MIN_CHUNKS:
         return r, np.full(np.shape(r), np.nan), np.zeros(np.shape(r), bool)
     mean_d = np.where(d.mean(0) > 0, d.mean(0), 1.0)
-    resid = (n - r * d) / mean_d
+    resid = (n - np.nan_to_num(r) * d) / mean_d
     sem, _, converged = block_sems(resid)
-    return r, np.where(total_d > 0, sem, 0.0), converged | (total_d <= 0)
+    return r, np.where(total_d > 0, sem, np.nan), converged | (total_d <= 0)
 
 
 def _pooled(values, sems, weights):
-    """Replicas (leading axis) pooled: window-weighted mean and the larger of the combined
-    errors and the scatter (:func:`diffdem.statistics.pool`, patch by patch)."""
-    w = np.asarray(weights, float).reshape((-1,) + (1,) * (values.ndim - 1))
+    """Replicas (leading axis) pooled: weighted mean (``weights`` (B,) or of ``values``'
+    shape: each replica's window or impacts) and the larger of the combined errors and the
+    scatter (:func:`diffdem.statistics.pool`, patch by patch); a replica without a value
+    (NaN: nothing to average) weighs nothing, and where none has one the result is NaN."""
+    w = np.asarray(weights, float)
+    w = w.reshape(w.shape + (1,) * (values.ndim - w.ndim))
+    w = np.where(np.isfinite(values), w, 0.0)
+    v, e = np.nan_to_num(values), np.nan_to_num(sems, nan=0.0)
     total = w.sum(0)
-    mean = (w * values).sum(0) / total
-    block = np.sqrt(((w * sems) ** 2).sum(0)) / total
-    if values.shape[0] == 1:
-        return mean, block
-    scatter = np.sqrt((w * (values - mean) ** 2).sum(0) / ((values.shape[0] - 1) * total))
-    return mean, np.maximum(block, scatter)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean = np.where(total > 0, (w * v).sum(0) / total, np.nan)
+        block = np.where(total > 0, np.sqrt(((w * e) ** 2).sum(0)) / total, np.nan)
+        block = np.where(np.any((w > 0) & ~np.isfinite(sems), 0), np.nan, block)
+        if values.shape[0] == 1:
+            return mean, block
+        used = (w > 0).sum(0)
+        scatter = np.sqrt((w * (v - np.nan_to_num(mean)) ** 2).sum(0)
+                          / (np.maximum(used - 1, 1) * total))
+    return mean, np.where(used > 1, np.maximum(block, scatter), block)
 
 
 def maps(patches, tally: dict, replicas: int = 1) -> dict:
@@ -131,8 +141,8 @@ def _statistics(time, sums, area) -> dict:
             values.append(r / area if per_area else r)
             errors.append(se / area if per_area else se)
             levelled.append(ok)
-        weights = (time[-1] if den == "time" else
-                   np.maximum(sums[-1][..., Q[den]].sum(-1), 1e-300))
+        weights = (time[-1] if den == "time" else  # per impacts: each replica's, per patch
+                   sums[-1][..., Q[den]])
         mean, sem = _pooled(np.stack(values), np.stack(errors), weights)
         out[name], out[f"{name}_sem"] = mean, sem
         out[f"{name}_converged"] = np.all(np.stack(levelled), 0)
@@ -162,9 +172,9 @@ def totals(patches, m: dict, tally: dict, replicas: int = 1) -> dict:
     levelled = True
     for part, where in (("", slice(None)), ("_side", side), ("_cap", ~side)):
         one = _statistics(time, sums[..., where, :].sum(-2, keepdims=True), np.ones(1))
-        for name, key in TOTALS.items():
-            err = float(one[f"{name}_sem"][0])
-            out[f"{key}{part}"] = float(one[name][0])
+        for name, key in TOTALS.items():  # None: no error (too few chunks), no value (no
+            value, err = float(one[name][0]), float(one[f"{name}_sem"][0])  # impact to average)
+            out[f"{key}{part}"] = value if math.isfinite(value) else None
             out[f"{key}{part}_sem"] = err if math.isfinite(err) else None
         levelled &= bool(one["normal_stress_Pa_converged"][0])
     out["errors_levelled_off"] = levelled
@@ -215,7 +225,6 @@ def plot_maps(path: Path, patches, m: dict, title: str = "") -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from diffdem.io._atomic import replacing
 
     if patches.facets:
         return _plot_facets(path, patches, m, title)
@@ -251,6 +260,15 @@ def plot_maps(path: Path, patches, m: dict, title: str = "") -> Path:
     ax.set_title("cap, seen from above: normal stress (Pa)")
     fig.suptitle(title or "contact intensities on the rod over the window (front: 0 deg, "
                  "towards the bowl's wall: +90 deg, towards its centre: -90 deg)")
+    return _saved(fig, path)
+
+
+def _saved(fig, path: Path) -> Path:
+    """``fig`` laid out and written to ``path`` as PNG (whole or not at all), then closed."""
+    import matplotlib.pyplot as plt
+
+    from diffdem.io._atomic import replacing
+
     fig.tight_layout()
     with replacing(path) as tmp:
         fig.savefig(tmp, dpi=110, format="png")
@@ -261,7 +279,6 @@ def plot_maps(path: Path, patches, m: dict, title: str = "") -> Path:
 def _plot_facets(path: Path, patches, m: dict, title: str) -> Path:
     import matplotlib.pyplot as plt
 
-    from diffdem.io._atomic import replacing
 
     angle, z = patches.centres()
     angle = (angle + 180.0) % 360.0 - 180.0
@@ -278,11 +295,7 @@ def _plot_facets(path: Path, patches, m: dict, title: str) -> Path:
         ax.legend(fontsize=7)
     fig.suptitle(title or "contact intensities on the workpiece's triangles over the window "
                  "(front: 0 deg, towards the bowl's wall: +90 deg)")
-    fig.tight_layout()
-    with replacing(path) as tmp:
-        fig.savefig(tmp, dpi=110, format="png")
-    plt.close(fig)
-    return Path(path)
+    return _saved(fig, path)
 
 
 def plot_spectrum(path: Path, patches, m: dict, probe_result: dict | None = None) -> Path:
@@ -294,7 +307,6 @@ def plot_spectrum(path: Path, patches, m: dict, probe_result: dict | None = None
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from diffdem.io._atomic import replacing
 
     k = HISTOGRAMS.index("energy")
     edges = m["edges"][k]
@@ -321,11 +333,7 @@ def plot_spectrum(path: Path, patches, m: dict, probe_result: dict | None = None
     b.set(xlabel="normal speed at first touch (m/s)", ylabel="probability density (s/m)",
           title="impact speeds")
     b.legend()
-    fig.tight_layout()
-    with replacing(path) as tmp:
-        fig.savefig(tmp, dpi=110, format="png")
-    plt.close(fig)
-    return Path(path)
+    return _saved(fig, path)
 
 
 def write_vtk(path: Path, patches, m: dict, pose=None) -> Path:
