@@ -22,12 +22,11 @@ import argparse
 import math
 import os
 import sys
-import time
 from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
-from harness import heading, saved
+from harness import heading, in_turn, saved
 
 HERE = Path(__file__).resolve().parent
 STATE = HERE.parent / "calibration" / "bowl_sensitivity" / "runs" / "mu_cs_0.18.h5"
@@ -270,13 +269,9 @@ def main(argv=None):
         if engine.overflowed(jax.block_until_ready(run(sim.state, sim.nbrs))):
             sys.exit(f"{name}: the lists overflowed within {args.steps} steps")
         rooms[name] = (run, sim)
-    times = {f: [] for f in variants}
-    times.update({name: [] for name in {**tried, **rooms}})
-    for _ in range(args.repeats):
-        for f, (run, sim) in {**variants, **tried, **rooms}.items():
-            t0 = time.perf_counter()
-            jax.block_until_ready(run(sim.state, sim.nbrs).state.position)
-            times[f].append(time.perf_counter() - t0)
+    times = in_turn({f: (lambda run=run, sim=sim: jax.block_until_ready(
+        run(sim.state, sim.nbrs).state.position))
+        for f, (run, sim) in {**variants, **tried, **rooms}.items()}, args.repeats)
     base = float(np.median(times[args.factors[0]]))
     rows = []
     for f, (_, sim) in variants.items():

@@ -73,6 +73,19 @@ def clocked(go, repeats: int):
     return first, times, out
 
 
+def in_turn(calls: dict, repeats: int) -> dict:
+    """Each of ``calls`` (name -> a function that blocks on its result), ``repeats`` rounds of
+    one call each in turn (a shared machine's slow spells then fall on every variant alike):
+    name -> its seconds per call."""
+    times = {name: [] for name in calls}
+    for _ in range(repeats):
+        for name, go in calls.items():
+            t0 = time.perf_counter()
+            go()
+            times[name].append(time.perf_counter() - t0)
+    return times
+
+
 def median_time(fn, repeats: int, warm: bool = True) -> tuple[float, list]:
     """The median of ``repeats`` timings of ``fn()`` (which blocks on its result) and all of
     them, after one untimed call (``warm``: the compilation) unless the caller made it."""

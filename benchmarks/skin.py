@@ -18,11 +18,10 @@ from __future__ import annotations
 import argparse
 import os
 import sys
-import time
 from dataclasses import replace
 from pathlib import Path
 
-from harness import heading, saved
+from harness import heading, in_turn, saved
 
 HERE = Path(__file__).resolve().parent
 
@@ -61,12 +60,9 @@ def main(argv=None):
         if engine.overflowed(end):
             sys.exit(f"skin {s:g} r_max: the lists overflowed within {steps} steps")
         variants[s] = (run, sim, end)
-    times = {s: [] for s in variants}
-    for _ in range(args.repeats):
-        for s, (run, sim, _) in variants.items():
-            t0 = time.perf_counter()
-            jax.block_until_ready(run(sim.state, sim.nbrs).state.position)
-            times[s].append(time.perf_counter() - t0)
+    times = in_turn({s: (lambda run=run, sim=sim: jax.block_until_ready(
+        run(sim.state, sim.nbrs).state.position)) for s, (run, sim, _) in variants.items()},
+        args.repeats)
     base_skin = args.skins[0]
     base = float(np.median(times[base_skin]))
     x_ref = np.asarray(variants[base_skin][2].state.position)

@@ -17,11 +17,10 @@ from __future__ import annotations
 import argparse
 import os
 import sys
-import time
 from dataclasses import replace
 from pathlib import Path
 
-from harness import heading, saved
+from harness import heading, in_turn, saved
 
 HERE = Path(__file__).resolve().parent
 #: the issue's bound: the tally costs at most this share of the step
@@ -64,12 +63,9 @@ def main(argv=None):
         if engine.overflowed(end):
             sys.exit(f"{name}: the lists overflowed within {steps} steps")
         variants[name] = (run, sim, end)
-    times = {s: [] for s in variants}
-    for _ in range(args.repeats):
-        for name, (run, sim, _) in variants.items():
-            t0 = time.perf_counter()
-            jax.block_until_ready(run(sim.state, sim.nbrs, sim.tally).state.position)
-            times[name].append(time.perf_counter() - t0)
+    times = in_turn({name: (lambda run=run, sim=sim: jax.block_until_ready(
+        run(sim.state, sim.nbrs, sim.tally).state.position))
+        for name, (run, sim, _) in variants.items()}, args.repeats)
     base = float(np.median(times["off"]))
     x_ref = np.asarray(variants["off"][2].state.position)
     rows = []

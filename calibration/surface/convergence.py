@@ -25,11 +25,10 @@ Writes convergence.json and convergence.md here.
 
 from __future__ import annotations
 
-import json
-import sys
 from pathlib import Path
 
 import numpy as np
+from report import heading, saved, wrote
 
 HERE = Path(__file__).resolve().parent
 #: the structure, relative to the map, that halving the default patches may reveal beyond noise
@@ -121,7 +120,6 @@ def threshold_rows(patches, tally, replicas) -> list[dict]:
 
 def main(argv=None):
     from diffdem import surface_maps as sm
-    from diffdem.provenance import provenance
     from diffdem.scenes.bowl import BOWL_TABLES
 
     patches, tally, replicas = sm.read(HERE / "runs" / "fine.h5")
@@ -144,18 +142,14 @@ def main(argv=None):
                coarsest is not None and abs(coarsest["angle_deg"] - defaults["angle_deg"])
                < 1e-9 and abs(coarsest["height_mm"] - defaults["height_mm"]) < 1e-9
                and kept and abs(max(kept) - defaults["impact_speed_m_s"]) < 1e-12),
-           "provenance": provenance(sys.argv), "command": " ".join(["python", *sys.argv])}
-    (HERE / "convergence.json").write_text(json.dumps(doc, indent=2) + "\n")
-    (HERE / "convergence.md").write_text(markdown(doc))
-    print(markdown(doc))
+           }
+    saved(doc, "convergence", markdown)
 
 
 def markdown(doc: dict) -> str:
-    p = doc["provenance"]
-    lines = ["# Patch size and impact threshold of the rod's surface map (written by "
-             "calibration/surface/convergence.py; do not edit)", "",
-             f"`{doc['command']}`, {p['utc']}, {p['machine']['cpu']}, jax "
-             f"{p['versions']['jax']}. The paper's bowl (stiffness x0.01, 0.5 m/s), window "
+    lines = [*heading("Patch size and impact threshold of the rod's surface map",
+                      "convergence.py"),
+             wrote(doc) + " The paper's bowl (stiffness x0.01, 0.5 m/s), window "
              f"{doc['window_s']:.3f} s (1 revolution), one run on the finest patches merged "
              "into the coarser ones (exact). Side patches; noise: area-weighted relative "
              "standard error; hidden: what halving reveals beyond the halved patches' noise "

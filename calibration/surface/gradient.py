@@ -22,10 +22,11 @@ see). Writes gradient.json and gradient.md here.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from dataclasses import replace
 from pathlib import Path
+
+from report import heading, saved, wrote
 
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parents[1] / "benchmarks"))
@@ -45,7 +46,6 @@ def main(argv=None):
     from diffdem import compilation, engine
     from diffdem.config import load_bowl_config
     from diffdem.integrate import Model
-    from diffdem.provenance import provenance
     from diffdem.scenes import bowl
     from diffdem.surface import Q
 
@@ -92,19 +92,13 @@ def main(argv=None):
                          "relative_difference": abs(float(ds) - fd) / max(abs(fd), 1e-300)})
             print(rows[-1], flush=True)
     doc = {"state": str(STATE.relative_to(HERE.parents[1])), "mu_cs": mu0, "h": args.h,
-           "dt_s": dt, "rows": rows, "provenance": provenance(sys.argv),
-           "command": " ".join(["python", *sys.argv])}
-    (HERE / "gradient.json").write_text(json.dumps(doc, indent=2) + "\n")
-    (HERE / "gradient.md").write_text(markdown(doc))
-    print(markdown(doc))
+           "dt_s": dt, "rows": rows}
+    saved(doc, "gradient", markdown)
 
 
 def markdown(doc: dict) -> str:
-    p = doc["provenance"]
-    lines = ["# The derivative of a surface-map statistic (written by "
-             "calibration/surface/gradient.py; do not edit)", "",
-             f"`{doc['command']}`, {p['utc']}, {p['machine']['cpu']}, jax "
-             f"{p['versions']['jax']}. The paper's dragged bed ({doc['state']}, mu_cs = "
+    lines = [*heading("The derivative of a surface-map statistic", "gradient.py"),
+             wrote(doc) + f" The paper's dragged bed ({doc['state']}, mu_cs = "
              f"{doc['mu_cs']:g}), statistic: the coefficient of variation of the Preston "
              "rate's angular profile over the window; its frozen-bed derivative with respect "
              f"to mu_cs by forward mode through the scan and by central differences (h = "

@@ -46,6 +46,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from report import heading, saved, wrote
 
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parents[1]
@@ -258,8 +259,6 @@ def main(argv=None):
     ap.add_argument("--dump-every", type=int, default=100)
     args = ap.parse_args(argv)
 
-    from diffdem import __version__
-    from diffdem.provenance import provenance
 
     cfg = case_config(args.case)
     work = RUNS / f"liggghts_rev{cfg['run']['revolutions']:g}"
@@ -299,22 +298,17 @@ def main(argv=None):
            # touched agrees exactly); the touched bins' share is the stricter view, beside it
            "passed": bool(agree.mean() >= AGREE_SHARE),
            "passed_where_touched": bool(agree[touched].mean() >= AGREE_SHARE),
-           "diffdem_version": __version__,
-           "provenance": provenance(sys.argv), "command": " ".join(["python", *sys.argv])}
-    (HERE / f"liggghts_{args.case}.json").write_text(json.dumps(doc, indent=2) + "\n")
-    (HERE / f"liggghts_{args.case}.md").write_text(markdown(doc))
+           }
+    saved(doc, f"liggghts_{args.case}", markdown)
     plot(doc, HERE / f"liggghts_{args.case}.png")
-    print(markdown(doc))
 
 
 def markdown(doc: dict) -> str:
     ours, theirs = doc["diffdem"], doc["liggghts"]
-    p = doc["provenance"]
     n = ours["angles"]
-    lines = ["# The rod's normal stress by angle: diffdem against LIGGGHTS (written by "
-             "calibration/surface/liggghts.py; do not edit)", "",
-             f"`{doc['command']}`, {p['utc']}, {p['machine']['cpu']}, diffdem "
-             f"{doc['diffdem_version']}, jax {p['versions']['jax']}; LIGGGHTS "
+    lines = [*heading("The rod's normal stress by angle: diffdem against LIGGGHTS",
+                      "liggghts.py"),
+             wrote(doc)[:-1] + "; LIGGGHTS "
              f"{doc['liggghts_run']['version']}: `{doc['liggghts_run']['command']}` "
              f"({doc['liggghts_run']['wall_s']:.0f} s).", "",
              f"The paper's bowl (stiffness x0.01, 0.5 m/s), window {doc['window_rev'][0]:g}-"

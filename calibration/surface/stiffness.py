@@ -5,7 +5,7 @@ Usage:
     python calibration/surface/stiffness.py     # after run.py --cases small_x0.01 small_x1
 
 The two ``small`` cases of run.py (the lowest 500 spheres of the packaged packing, 0.1 s of
-settling, the rod at 0.5 m/s for 0.35 revolutions, window 0.1-0.35) differ only in the
+settling, the rod at 0.5 m/s for 1.1 revolutions, window 0.1-1.1) differ only in the
 stiffness scale (and the default time step with it: 10x smaller at x1). For each statistic of
 the whole rod (its patches merged: diffdem.surface_maps.totals) the table gives both values
 with their standard errors, their ratio x1 / x0.01 and its distance from 1 in combined
@@ -16,12 +16,11 @@ E^(-2/5) (6.31 and 0.158 for a factor 100). Writes stiffness.json and stiffness.
 
 from __future__ import annotations
 
-import json
 import math
-import sys
 from pathlib import Path
 
 import numpy as np
+from report import heading, saved, wrote
 
 HERE = Path(__file__).resolve().parent
 #: statistics of the whole rod set side by side, and what the docs expect of them
@@ -48,7 +47,7 @@ def median(counts, edges) -> float | None:
 
 def main(argv=None):
     from diffdem import surface_maps as sm
-    from diffdem.provenance import provenance
+    from diffdem.config import load_bowl_config
     from diffdem.surface import HISTOGRAMS
 
     cases = {}
@@ -80,21 +79,18 @@ def main(argv=None):
         rows.append({"statistic": key, "label": label, "expected": f"Hertz: x {hertz:.3g}",
                      "x0.01": a, "x1": b, "ratio": b / a if a and b else None,
                      "hertz_ratio": hertz})
-    doc = {"cases": cases, "rows": rows, "provenance": provenance(sys.argv),
-           "command": " ".join(["python", *sys.argv])}
-    (HERE / "stiffness.json").write_text(json.dumps(doc, indent=2) + "\n")
-    (HERE / "stiffness.md").write_text(markdown(doc))
-    print(markdown(doc))
+    cfg = load_bowl_config(None)
+    period = 2 * math.pi * cfg["rod"]["axis_distance"] / cfg["rod"]["speed"]
+    doc = {"cases": cases, "rows": rows, "window_rev": soft["window_s"] / period}
+    saved(doc, "stiffness", markdown)
 
 
 def markdown(doc: dict) -> str:
-    p = doc["provenance"]
     soft = doc["cases"]["small_x0.01"]
-    lines = ["# Surface statistics at stiffness x1 and x0.01 (written by "
-             "calibration/surface/stiffness.py; do not edit)", "",
-             f"`{doc['command']}`, {p['utc']}, {p['machine']['cpu']}, jax "
-             f"{p['versions']['jax']}. The lowest 500 spheres of the paper's bowl, rod at 0.5 m/s, "
-             f"window {soft['window_s']:.3f} s (0.25 revolutions), the whole rod's statistics "
+    lines = [*heading("Surface statistics at stiffness x1 and x0.01", "stiffness.py"),
+             wrote(doc) + " The lowest 500 spheres of the paper's bowl, rod at 0.5 m/s, "
+             f"window {soft['window_s']:.3f} s ({doc['window_rev']:.2g} revolutions), the whole "
+             "rod's statistics "
              "(patches merged) with block-averaged standard errors.", "",
              "| statistic | x0.01 | x1 (physical) | x1 / x0.01 | (x1 - x0.01) / SE | expected |",
              "|---|---|---|---|---|---|"]
